@@ -21,8 +21,10 @@ with test seed `1000 · s + i` (s the severity index, i the segment index) — r
 
 - `raw`: the corrupted input (NaN joint-frames, which only severe has, are skipped by the metrics);
 - `skeljax paper`: `RefineConfig.paper()`; `skeljax default`: `RefineConfig()`; extra
-  configurations given with `--configs` (JSON objects of `RefineConfig` fields applied to the
-  default; `{"preset": "paper", ...}` applies them to the paper preset);
+  configurations given with `--configs`: configuration files (`RefineConfig.load`, TOML or JSON,
+  e.g. the energy variants in `benchmarks/variants/`; row `skeljax <file stem>`), or JSON objects
+  of `RefineConfig` fields applied to the default (`{"preset": "paper", ...}`: to the paper
+  preset);
 - every filter of `skeljax.baselines.BASELINES` with its default parameters (`<name>`), and tuned
   (`<name> tuned`): the `DEFAULT_GRIDS` point with the lowest mean joint error pooled over all
   segments of that severity **corrupted with a different seed** (`test seed + 500`), i.e. tuned
@@ -44,7 +46,7 @@ with test seed `1000 · s + i` (s the severity index, i the segment index) — r
 
 Ratios are method / raw (lower is better).
 
-Run: `python benchmarks/accuracy.py [--quick] [--configs '{"lambda_accel": 0.5}' ...]
+Run: `python benchmarks/accuracy.py [--quick] [--configs benchmarks/variants/*.toml '{"lambda_accel": 0.5}' ...]
 [--data ../shared/data] [--out benchmarks/results]`.
 """
 
@@ -75,7 +77,8 @@ import skeljax
 from skeljax import baselines, synth
 from skeljax._io.bvh import read_bvh
 from skeljax._metrics import bone_lengths, joint_errors, limb_bone_cv, lr_asymmetry, acceleration_error
-from skeljax._refine import RefineConfig, _refine_jit, clip_arrays, unpack
+from skeljax import ClipArrays, RefineConfig, refine_arrays
+from skeljax._refine import unpack
 
 FPS = 30.0
 MAX_SEGMENT = 600
@@ -122,36 +125,26 @@ def _bucket(n: int) -> int:
 def refine_padded(clip: skeljax.Clip, config: RefineConfig) -> skeljax.Refined:
     """`skeljax.refine`, with the clip padded to a bucket length (inert frames) so that segments
     of different lengths share compiled programs."""
-    length = _bucket(clip.n_frames)
-    arrays = clip_arrays(clip)
-    pad = length - clip.n_frames
-
-    def grow(a):
-        return jax.numpy.pad(a, [(0, pad)] + [(0, 0)] * (a.ndim - 1))
-
-    for key in ("positions", "valid", "states", "frame_mask"):
-        arrays[key] = grow(arrays[key])
+    arrays = ClipArrays.from_clip(clip, _bucket(clip.n_frames))
     start = time.perf_counter()
-    out = jax.block_until_ready(_refine_jit(**arrays, config=config, topology=clip.topology))
+    out = jax.block_until_ready(refine_arrays(arrays, config, clip.topology))
     return unpack(clip, out, n_frames=clip.n_frames, seconds=time.perf_counter() - start)
 
 
 def config_fields(config: RefineConfig) -> dict:
-    out = {}
-    for f in dataclasses.fields(config):
-        v = getattr(config, f.name)
-        out[f.name] = float(np.asarray(v)) if hasattr(v, "shape") else v
-    return out
+    return config.to_dict()
 
 
 def parse_config(text: str) -> tuple[str, RefineConfig]:
+    """A variant: a TOML/JSON file (row named after the file) or a JSON object of fields."""
+    path = Path(text)
+    if path.suffix.lower() in (".toml", ".json") and path.exists():
+        return f"skeljax {path.stem}", RefineConfig.load(path)
     changes = json.loads(text)
     if not isinstance(changes, dict):
-        raise SystemExit(f"--configs expects JSON objects, got {text!r}")
-    preset = changes.pop("preset", "default")
-    base = RefineConfig.paper() if preset == "paper" else RefineConfig()
-    return "skeljax " + json.dumps(dict(changes, **({"preset": preset} if preset != "default" else {})),
-                                   sort_keys=True), base.replace(**changes)
+        raise SystemExit(f"--configs expects TOML/JSON files or JSON objects, got {text!r}")
+    name = "skeljax " + json.dumps(changes, sort_keys=True)
+    return name, RefineConfig.from_dict(changes)
 
 
 class Pool:
@@ -209,7 +202,7 @@ class Pool:
 
 def tune_pooled(name: str, pairs: list[tuple[np.ndarray, np.ndarray]]) -> tuple[dict, float]:
     """The `DEFAULT_GRIDS[name]` point with the lowest mean joint error pooled over `pairs`
-    of (noisy, clean) positions (same rule as `baselines.tune`, over several clips)."""
+    of (noisy, clean) positions (same rule as `baselines.tune_filter`, over several clips)."""
     fn, grid = baselines.BASELINES[name], baselines.DEFAULT_GRIDS[name]
     keys = list(grid)
     best, best_err = {}, math.inf
@@ -376,8 +369,10 @@ def main(argv=None) -> int:
     p.add_argument("--data", type=Path, default=DEFAULT_DATA)
     p.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results")
     p.add_argument("--quick", action="store_true", help="three 120-frame segments (CI, notebook)")
-    p.add_argument("--configs", nargs="*", default=[], metavar="JSON",
-                   help='extra RefineConfig variants, e.g. \'{"lambda_accel": 0.5}\' (rows "skeljax {...}")')
+    p.add_argument("--configs", nargs="*", default=[], metavar="TOML|JSON",
+                   help="extra RefineConfig variants side by side: TOML/JSON files (rows named after the "
+                        "file, e.g. benchmarks/variants/*.toml) or JSON objects of fields, e.g. "
+                        "'{\"lambda_accel\": 0.5}' (rows \"skeljax {...}\")")
     p.add_argument("--no-write", action="store_true", help="print only")
     args = p.parse_args(argv)
     result = run(args.data, args.quick, args.configs)

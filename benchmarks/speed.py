@@ -106,15 +106,13 @@ def run_case(case: dict) -> dict:
         import scipy.optimize
         from jax.flatten_util import ravel_pytree
 
-        from skeljax._refine import clip_arrays
-
         config = skeljax.RefineConfig()
         # config holds arrays: close over it instead of passing it static.
-        prep = jax.jit(lambda a: skeljax.prepare(**a, config=config, topology=noisy.topology))
-        p = jax.block_until_ready(prep(clip_arrays(noisy)))
+        prep = jax.jit(lambda a: skeljax.prepare(a, config, noisy.topology))
+        p = jax.block_until_ready(prep(skeljax.ClipArrays.from_clip(noisy)))
         flat0, unravel = ravel_pytree(p.y0)
-        args = p.args
-        value_and_grad = jax.jit(jax.value_and_grad(lambda flat: skeljax.energy(unravel(flat), args)))
+        data, terms = p.data, config.terms
+        value_and_grad = jax.jit(jax.value_and_grad(lambda flat: skeljax.energy(terms, unravel(flat), data)))
 
         def fun(x):
             v, g = value_and_grad(jnp.asarray(x))

@@ -22,16 +22,51 @@ from ._metrics import (
     lr_asymmetry as lr_asymmetry,
     mean_joint_error as mean_joint_error,
 )
-from ._energy import EnergyArgs as EnergyArgs, energy as energy, energy_terms as energy_terms
-from ._refine import (
-    Prepared as Prepared,
+from ._config import (
+    SOLVERS as SOLVERS,
     RefineConfig as RefineConfig,
+    ReferenceLengthOptions as ReferenceLengthOptions,
+    TrustOptions as TrustOptions,
+    default_terms as default_terms,
+    paper_terms as paper_terms,
+)
+from ._energy import (
+    AbstractBoneLengthTerm as AbstractBoneLengthTerm,
+    AbstractRobust as AbstractRobust,
+    AbstractTerm as AbstractTerm,
+    AccelerationTerm as AccelerationTerm,
+    Cauchy as Cauchy,
+    DampingTerm as DampingTerm,
+    DepthAwareObservationTerm as DepthAwareObservationTerm,
+    EnergyArgs as EnergyArgs,
+    GemanMcClure as GemanMcClure,
+    Huber as Huber,
+    KnownBoneLengthTerm as KnownBoneLengthTerm,
+    ObservationTerm as ObservationTerm,
+    PerBoneLengthTerm as PerBoneLengthTerm,
+    PredictionTerm as PredictionTerm,
+    SymmetricBoneLengthTerm as SymmetricBoneLengthTerm,
+    VelocityTerm as VelocityTerm,
+    energy as energy,
+    energy_terms as energy_terms,
+)
+from ._refine import (
+    ClipArrays as ClipArrays,
+    Prepared as Prepared,
     Refined as Refined,
+    pad_clips as pad_clips,
     prepare as prepare,
     refine as refine,
     refine_arrays as refine_arrays,
 )
-from ._solve import SOLVERS as SOLVERS, Solution as Solution, solve as solve
+from ._solve import Solution as Solution, initial_unknowns as initial_unknowns, solve as solve
+from ._weighting import (
+    AbstractWeighting as AbstractWeighting,
+    Evidence as Evidence,
+    PaperWeighting as PaperWeighting,
+    TrustedWeighting as TrustedWeighting,
+    Weights as Weights,
+)
 from ._trust import (
     angle_weights as angle_weights,
     bone_deviation_flags as bone_deviation_flags,

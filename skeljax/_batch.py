@@ -36,8 +36,10 @@ import numpy as np
 import optimistix as optx
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from ._cache import enable_compilation_cache
 from ._clip import Clip
-from ._refine import RefineConfig, Refined, RefinedArrays, _refine_jit, refine_arrays, unpack
+from ._config import RefineConfig
+from ._refine import ClipArrays, Refined, RefinedArrays, pad_clips, refine_arrays, unpack
 from ._topology import Topology
 
 STRATEGIES = ("auto", "threads", "loop", "vmap")
@@ -161,45 +163,6 @@ def count_compilations() -> Iterator[CompileCounter]:
 # Padding
 
 
-def _float_dtype(dtype=None) -> np.dtype:
-    return np.dtype(dtype or jax.numpy.result_type(float))
-
-
-def pad_arrays(clips: Sequence[Clip], length: int, dtype=None) -> dict[str, np.ndarray]:
-    """Numpy arrays for `refine_arrays`, stacked over `clips` (one topology) and padded to `length`
-    frames: padded frames have `frame_mask` False, `valid` False, position 0 and state 0."""
-    dtype = _float_dtype(dtype)
-    topo = clips[0].topology
-    b, j = len(clips), topo.n_joints
-    positions = np.zeros((b, length, j, 3), dtype)
-    valid = np.zeros((b, length, j), bool)
-    states = np.zeros((b, length, j), np.int8)
-    frame_mask = np.zeros((b, length), bool)
-    for i, clip in enumerate(clips):
-        if clip.topology != topo:
-            raise ValueError("pad_arrays: every clip of a bucket must have the same topology")
-        n = clip.n_frames
-        if n > length:
-            raise ValueError(f"pad_arrays: a clip of {n} frames does not fit in {length}")
-        pos = np.asarray(clip.positions, dtype=np.float64)
-        ok = np.isfinite(pos).all(axis=-1)
-        positions[i, :n] = np.where(ok[..., None], pos, 0.0)
-        valid[i, :n] = ok
-        states[i, :n] = clip.states
-        frame_mask[i, :n] = True
-    return dict(
-        positions=positions,
-        valid=valid,
-        states=states,
-        frame_mask=frame_mask,
-        fps=np.asarray([c.fps for c in clips], dtype),
-        speed_limits=np.tile(np.asarray(topo.speed_limits, dtype), (b, 1)),
-    )
-
-
-def _take(tree, i: int):
-    # np.asarray keeps 0-d items arrays (numpy scalars would be static under filter_jit).
-    return jax.tree.map(lambda a: np.asarray(a[i]), tree)
 
 
 # ---------------------------------------------------------------------------------------
@@ -207,15 +170,23 @@ def _take(tree, i: int):
 
 
 def config_lanes(config: RefineConfig, n: int) -> RefineConfig:
-    """`config` with every array leaf (λ1, λ2, σ, …) broadcast to `[n]`: one value per vmap lane."""
-    return jax.tree.map(lambda x: np.array(np.broadcast_to(np.asarray(x), (n, *np.shape(x)))), config)
+    """`config` with every array leaf (weights, σ, …) broadcast to `[n]`: one value per vmap
+    lane. Non-array leaves (the solver's tolerances and functions) stay as they are."""
+    return jax.tree.map(
+        lambda x: np.array(np.broadcast_to(np.asarray(x), (n, *np.shape(x)))) if eqx.is_array(x) else x, config
+    )
+
+
+def take_lane(tree, i: int):
+    """Lane `i` of every array leaf (numpy 0-d arrays stay arrays: scalars would be static)."""
+    return jax.tree.map(lambda a: np.asarray(a[i]) if eqx.is_array(a) else a, tree)
 
 
 @eqx.filter_jit
-def _solve_lanes(arrays: dict, configs: RefineConfig, topology: Topology) -> RefinedArrays:
+def _solve_lanes(arrays: ClipArrays, configs: RefineConfig, topology: Topology) -> RefinedArrays:
     # One lane per (clip, config) pair: the config's array leaves are batched too, so a λ grid and
     # a batch of clips are the same compiled program.
-    return jax.vmap(lambda a, c: refine_arrays(**a, config=c, topology=topology))(arrays, configs)
+    return eqx.filter_vmap(lambda a, c: refine_arrays(a, c, topology))(arrays, configs)
 
 
 def batch_sharding(devices: Sequence[jax.Device] | None = None) -> NamedSharding:
@@ -225,7 +196,7 @@ def batch_sharding(devices: Sequence[jax.Device] | None = None) -> NamedSharding
 
 
 def solve_lanes(
-    arrays: dict[str, np.ndarray],
+    arrays: ClipArrays,
     configs: RefineConfig,
     topology: Topology,
     devices: Sequence[jax.Device] | None = None,
@@ -235,14 +206,15 @@ def solve_lanes(
     0 and cut again. Returns numpy-backed `RefinedArrays` with a leading lane axis."""
     sharding = batch_sharding(devices)
     n_dev = sharding.mesh.devices.size
-    n = arrays["positions"].shape[0]
+    n = arrays.positions.shape[0]
     pad = -n % n_dev
     if pad:
         def grow(x):
-            return np.concatenate([x, np.repeat(x[:1], pad, axis=0)])
+            return np.concatenate([x, np.repeat(x[:1], pad, axis=0)]) if eqx.is_array(x) else x
         arrays = jax.tree.map(grow, arrays)
         configs = jax.tree.map(grow, configs)
-    arrays, configs = jax.device_put((arrays, configs), sharding)
+    dynamic, static = eqx.partition((arrays, configs), eqx.is_array)
+    arrays, configs = eqx.combine(jax.device_put(dynamic, sharding), static)
     out = jax.device_get(jax.block_until_ready(_solve_lanes(arrays, configs, topology)))
     return jax.tree.map(lambda x: x[:n], out) if pad else out
 
@@ -279,7 +251,7 @@ def _outcome(index: int, clip: Clip, out: RefinedArrays, seconds: float) -> Refi
     refined = unpack(clip, out, n_frames=clip.n_frames, seconds=seconds)
     message = optx.RESULTS[out.solution.result]
     name = _MESSAGES.get(message, "other")
-    if not (np.isfinite(refined.positions).all() and np.isfinite(refined.group_lengths).all()):
+    if not (np.isfinite(refined.positions).all() and np.isfinite(refined.bone_lengths).all()):
         return BatchFailure(index, clip, "nonfinite", "the solve produced non-finite positions (NaN or inf)", refined)
     if name == "successful":
         return refined
@@ -299,8 +271,8 @@ def _solve_one(index: int, clip: Clip, length: int, config: RefineConfig, topolo
     start = time.perf_counter()
     try:
         # The program `refine` compiles, at the bucket's length (so they share compilations).
-        arrays = _take(pad_arrays([clip], length), 0)
-        out = jax.device_get(jax.block_until_ready(_refine_jit(**arrays, config=config, topology=topology)))
+        arrays = ClipArrays.from_clip(clip, length)
+        out = jax.device_get(jax.block_until_ready(refine_arrays(arrays, config, topology)))
         return _outcome(index, clip, out, time.perf_counter() - start)
     except Exception as e:  # one clip's trouble never aborts the batch
         return BatchFailure(index, clip, "error", f"{type(e).__name__}: {e}")
@@ -334,7 +306,7 @@ def _run_vmap(items, length, config, topology, results, chunk, devices):
         clips = [c for _, c in part] + [part[0][1]] * (size - len(part))
         start = time.perf_counter()
         try:
-            out = solve_lanes(pad_arrays(clips, length), config_lanes(config, size), topology, devices)
+            out = solve_lanes(pad_clips(clips, length), config_lanes(config, size), topology, devices)
         except Exception:
             # Something went wrong for the batch as a whole: isolate the clips one by one.
             _run_loop(part, length, config, topology, results)
@@ -342,7 +314,7 @@ def _run_vmap(items, length, config, topology, results, chunk, devices):
         seconds = (time.perf_counter() - start) / len(part)
         for i, (index, clip) in enumerate(part):
             try:
-                results[index] = _outcome(index, clip, _take(out, i), seconds)
+                results[index] = _outcome(index, clip, take_lane(out, i), seconds)
             except Exception as e:
                 results[index] = BatchFailure(index, clip, "error", f"{type(e).__name__}: {e}")
 
@@ -381,6 +353,7 @@ def refine_batch(
     raised. A failing clip never aborts the batch.
     """
     config = RefineConfig() if config is None else config
+    enable_compilation_cache()
     strategy = default_strategy() if strategy == "auto" else strategy
     if strategy not in STRATEGIES:
         raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")

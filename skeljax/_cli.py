@@ -27,6 +27,12 @@ def _setup_jax(args) -> None:
 
     if getattr(args, "float64", False):  # otherwise leave JAX's (or JAX_ENABLE_X64's) choice
         jax.config.update("jax_enable_x64", True)
+    from ._cache import disable_compilation_cache, enable_compilation_cache
+
+    if getattr(args, "no_cache", False):
+        disable_compilation_cache()
+    else:
+        enable_compilation_cache()
 
 
 def _read_clips(path, fmt=None, topology=None):
@@ -75,7 +81,9 @@ def _cmd_info(args) -> int:
 
 def _cmd_convert(args) -> int:
     from . import write
+    from ._io._registry import check_writable
 
+    check_writable(args.output, args.output_format)
     clips = _read_clips(args.input, args.format, args.topology)
     write(args.output, clips, format=args.output_format)
     print(f"wrote {args.output}: {len(clips)} body track(s), {sum(c.n_frames for c in clips)} frames")
@@ -83,37 +91,6 @@ def _cmd_convert(args) -> int:
 
 
 # --- refine -----------------------------------------------------------------------------------
-
-
-def _config_from_args(args):
-    from ._errors import InputError
-    from ._refine import RefineConfig
-
-    fields = {}
-    if args.config:
-        path = Path(args.config)
-        try:
-            text = path.read_text()
-        except OSError as e:
-            raise InputError(f"cannot read config: {e.strerror}", path=path) from None
-        try:
-            if path.suffix.lower() == ".toml":
-                import tomllib
-
-                fields = tomllib.loads(text)
-            else:
-                fields = json.loads(text)
-        except ValueError as e:
-            raise InputError(f"invalid config: {e}", path=path) from None
-    preset = fields.pop("preset", None) or args.preset
-    for name in ("lambda1", "lambda2", "lambda_accel", "solver", "init_frames", "max_steps"):
-        value = getattr(args, name, None)
-        if value is not None:
-            fields[name] = value
-    try:
-        return RefineConfig.paper(**fields) if preset == "paper" else RefineConfig(**fields)
-    except (TypeError, ValueError) as e:
-        raise InputError(f"invalid refinement configuration: {e}", path=args.config) from None
 
 
 def refine_summary_rows(raw, refined) -> list[tuple[str, str, str]]:
@@ -136,23 +113,47 @@ def _cmd_refine(args) -> int:
     from . import write
     from ._refine import refine
 
-    config = _config_from_args(args)
+    from ._cli_config import config_from_args
+
+    import numpy as np
+
+    from ._errors import InputError
+    from ._io._registry import check_writable
+
+    config = config_from_args(args)
+    check_writable(args.output, args.output_format)  # before any work: `-o out.parquet` fails now
     clips = _read_clips(args.input, args.format, args.topology)
+    for clip in clips:
+        if not np.isfinite(np.asarray(clip.positions)).all(axis=-1).any():
+            body = clip.body_id if clip.body_id is not None else 0
+            raise InputError(f"body {body}: no finite joint position in any frame: nothing to refine", path=args.input)
     results, failed = [], 0
     for clip in clips:
-        r = refine(clip, config)
-        results.append(r)
         body = clip.body_id if clip.body_id is not None else 0
+        try:
+            r = refine(clip, config)
+        except ValueError as e:  # e.g. an empty track, or dense BFGS on a long clip
+            raise InputError(f"body {body}: cannot refine: {e}", path=args.input) from None
+        results.append(r)
         status = "converged" if r.converged else "NOT converged (result kept; try --max-steps)"
         failed += not r.converged
         print(f"body {body}: {clip.n_frames} frames, {r.steps} steps, {r.seconds:.2f} s, {status}; "
               f"energy {r.energy_initial:.4g} → {r.energy_final:.4g}; "
               f"unreliable joint-frames {1 - r.reliable.mean():.1%}")
+        print("  terms: " + ", ".join(f"{k} {v:.4g}" for k, v in r.term_values.items()))
         for name, before, after in refine_summary_rows(clip, r):
             print(f"  {name:<22} {before:>8} → {after:>8}")
     out = [r.clip for r in results]
-    options = {"raw": clips} if Path(args.output).suffix.lower() == ".mcap" else {}
-    write(args.output, out, format=args.output_format, **options)
+    fmt = check_writable(args.output, args.output_format)
+    options = {"raw": clips} if fmt.name == "mcap" else {}
+    if fmt.name == "npz":  # provenance (the NPZ contract only grows)
+        from . import __version__
+
+        options["metadata"] = {
+            "config": config.to_json(), "skeljax_version": __version__,
+            "solver": json.dumps([{"steps": r.steps, "converged": r.converged, "terms": r.term_values} for r in results]),
+        }
+    write(args.output, out, format=fmt.name, **options)
     print(f"wrote {args.output}")
     return EXIT_FAILED if failed else EXIT_OK
 
@@ -165,7 +166,8 @@ def _cmd_demo(args) -> int:
 
     from . import synth, write
     from ._metrics import bone_length_cv, mean_joint_error
-    from ._refine import RefineConfig, refine
+    from ._config import RefineConfig
+    from ._refine import refine
 
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
@@ -215,6 +217,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="skeljax", description="Refine depth-camera skeletons (Li et al., Sensors 2019).")
     parser.add_argument("--version", action="version", version=f"skeljax {__version__}")
     parser.add_argument("--float64", action="store_true", help="solve in float64 (1.4–3x slower, measured; default float32)")
+    parser.add_argument("--no-cache", dest="no_cache", action="store_true",
+                        help="do not keep compiled programs on disk (default: kept in $SKELJAX_CACHE_DIR, "
+                             "else $XDG_CACHE_HOME/skeljax/jax, else ~/.cache/skeljax/jax; SKELJAX_CACHE_DIR=off "
+                             "switches it off too)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
 
@@ -236,14 +242,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", type=Path, required=True, help="output file (.npz, .mcap, .csv)")
     _add_io_args(p)
     p.add_argument("--output-format", help="output format (default: from the output extension)")
-    p.add_argument("--config", help="JSON/TOML file of RefineConfig fields (and optionally preset = 'paper')")
-    p.add_argument("--preset", choices=("default", "paper"), default="default")
-    p.add_argument("--lambda1", type=float)
-    p.add_argument("--lambda2", type=float)
-    p.add_argument("--lambda-accel", dest="lambda_accel", type=float)
-    p.add_argument("--solver", choices=("lbfgs", "bfgs", "nonlinear_cg"))
-    p.add_argument("--init-frames", type=int, help="N: frames used for the reference lengths (default all)")
-    p.add_argument("--max-steps", type=int)
+    from ._cli_config import add_config_args
+
+    add_config_args(p)
     p.set_defaults(func=_cmd_refine)
 
     p = sub.add_parser("demo", help="refine a built-in synthetic Kinect recording and compare with ground truth")
@@ -277,6 +278,11 @@ def main(argv=None) -> int:
     except SkeljaxError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_USAGE
+    except BrokenPipeError:
+        # `skeljax info FILE | head -1`: the reader left; no traceback (Python's documented recipe).
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return EXIT_OK
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
         return 130

@@ -12,6 +12,7 @@ import glob
 import json
 import os
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -24,42 +25,19 @@ REPORT_NAME = "batch_report.json"
 
 
 def _config(args):
-    from ._errors import InputError
-    from ._refine import RefineConfig
+    from ._cli_config import config_from_args
 
-    fields = {}
-    for name in ("lambda1", "lambda2", "lambda_accel", "rtol", "atol", "max_steps"):
-        value = getattr(args, name, None)
-        if value is not None:
-            fields[name] = value
-    try:
-        return RefineConfig.paper(**fields) if getattr(args, "preset", "default") == "paper" else RefineConfig(**fields)
-    except (TypeError, ValueError) as e:
-        raise InputError(f"invalid refinement configuration: {e}") from None
+    return config_from_args(args)
 
 
 def _config_json(config) -> dict:
-    import dataclasses
-
-    import jax
-    import numpy as np
-
-    out = {}
-    for f in dataclasses.fields(config):
-        v = getattr(config, f.name)
-        out[f.name] = float(np.asarray(v)) if isinstance(v, (jax.Array, np.ndarray)) else v
-    return out
+    return config.summary()
 
 
 def _add_config_args(p) -> None:
-    p.add_argument("--preset", choices=("default", "paper"), default="default",
-                   help="RefineConfig() (default) or RefineConfig.paper()")
-    p.add_argument("--lambda1", type=float, help="weight of the data term E1 (eq. 9)")
-    p.add_argument("--lambda2", type=float, help="weight of the bone-length term E2 (eq. 9)")
-    p.add_argument("--lambda-accel", dest="lambda_accel", type=float, help="weight of the acceleration penalty")
-    p.add_argument("--rtol", type=float, help="solver relative tolerance (default 1e-6)")
-    p.add_argument("--atol", type=float, help="solver absolute tolerance (default 1e-6)")
-    p.add_argument("--max-steps", dest="max_steps", type=int, help="solver step cap (default 3000)")
+    from ._cli_config import add_config_args
+
+    add_config_args(p)
     p.add_argument("--strategy", choices=("auto", "threads", "loop", "vmap"), default="auto",
                    help="threads: one compiled solve per clip, one thread per CPU core (fastest on CPU); "
                         "loop: the same on one thread; vmap: one vmapped solve per length bucket, sharded "
@@ -68,7 +46,7 @@ def _add_config_args(p) -> None:
 
 def _write_json(path: Path, data) -> None:
     """Write JSON atomically (temporary file in the same folder + rename)."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
     tmp.write_text(json.dumps(data, indent=2, allow_nan=False) + "\n")
     os.replace(tmp, path)
 
@@ -211,7 +189,7 @@ def run_batch(
     from . import __version__, read, write
     from ._batch import BatchFailure, refine_batch
     from ._errors import InputError
-    from ._refine import RefineConfig
+    from ._config import RefineConfig
 
     out = sys.stdout if out is None else out
     config = RefineConfig() if config is None else config
@@ -468,7 +446,7 @@ def run_search(
     """
     from . import read
     from ._errors import InputError
-    from ._refine import RefineConfig
+    from ._config import RefineConfig
     from .search import CRITERIA, ratio_grid
 
     out = sys.stdout if out is None else out

@@ -1,18 +1,19 @@
-"""Minimising the refinement energy with optimistix.
+"""Minimising a composed energy with optimistix.
 
-The problem is badly conditioned (Hessian eigenvalues ≈ 0.01 … 1e4: every bone-length variable
-couples all frames, and the acceleration penalty couples each joint's frames like an elastic
+The problem is badly conditioned (Hessian eigenvalues ≈ 0.01 … 1e4: every length variable
+couples all frames, and an acceleration penalty couples each joint's frames like an elastic
 beam, worst across the gaps where unreliable joints have no data term). So the solvers work on
-preconditioned offsets from the initial guess, with the lengths eliminated in closed form
-(`optimal_lengths`: E2 is the only term in them, and quadratic):
+preconditioned offsets from the initial guess, with the lengths eliminated in closed form by the
+bone-length term (`AbstractBoneLengthTerm.optimal_lengths`; no other term depends on them):
 
-- joints: `x = x0 + M⁻¹ z` per joint and coordinate, with `M = diag(√a) + c K`, `a` the
-  Hessian diagonal of the non-temporal terms, `K` the tridiagonal second-difference matrix over
-  real frames and `c = √(2 λ_accel s)`. Then `M² ≈ diag(a) + 2 λ_accel s K² ≈ H` (K² ≈ DᵀD, the
-  acceleration operator), and `M⁻¹` is one batched tridiagonal solve (O(frames·joints)).
+- joints: `x = x0 + M⁻¹ z` per joint and coordinate, with `M = diag(√a) + c K`, `a` the sum of
+  the terms' Hessian diagonals (`AbstractTerm.curvature`, or `probed_curvature` for a term that
+  does not give one), `K` the tridiagonal second-difference matrix over real frames and
+  `c = √(2 Σ weight·s)` over the terms with a `temporal_stiffness` s. Then `M² ≈ diag(a) + c² K²
+  ≈ H`, and `M⁻¹` is one batched tridiagonal solve (O(frames·joints)).
 
-With `λ_accel = 0` this is plain Jacobi scaling. The minimiser does not depend on the change of
-variables, so derivatives through the solve (implicit adjoint) are those of the original problem.
+The minimiser does not depend on the change of variables, so derivatives through the solve
+(implicit adjoint) are those of the original problem.
 """
 
 from __future__ import annotations
@@ -24,10 +25,8 @@ import lineax as lx
 import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
 
-from ._energy import EnergyArgs, Unknowns, energy, hessian_diagonal
-from ._trust import safe_norm
+from ._energy import AbstractTerm, EnergyArgs, Unknowns, _mean_bone_lengths, energy, energy_terms, length_term
 
-SOLVERS = ("lbfgs", "bfgs", "nonlinear_cg")
 # Dense BFGS stores an n×n inverse Hessian: refuse sizes that would take gigabytes.
 MAX_DENSE_UNKNOWNS = 6000
 
@@ -35,17 +34,20 @@ MAX_DENSE_UNKNOWNS = 6000
 class Solution(eqx.Module):
     """Output of `solve`.
 
-    **Fields:** `y` (joints `[frames, joints, 3]` m, lengths `[groups]` m), `steps`, `converged`
-    (bool: optimistix reported success), `result` (the optimistix `RESULTS` item),
-    `energy_initial`, `energy_final`.
+    **Fields:** `y` (joints `[frames, joints, 3]` m, the bone-length term's lengths), `bone_lengths`
+    `[bones]` m, `steps`, `converged` (bool: optimistix reported success), `result` (the
+    optimistix `RESULTS` item), `energy_initial`, `energy_final`, `term_values` (each term's
+    final weighted value, by name).
     """
 
     y: Unknowns
+    bone_lengths: Float[Array, " bones"]
     steps: Int[Array, ""]
     converged: Bool[Array, ""]
     result: optx.RESULTS
     energy_initial: Float[Array, ""]
     energy_final: Float[Array, ""]
+    term_values: dict[str, Float[Array, ""]]
 
 
 class Preconditioner(eqx.Module):
@@ -61,52 +63,90 @@ class Preconditioner(eqx.Module):
         return jnp.transpose(dx, (2, 0, 1))
 
 
-def preconditioner(y0: Unknowns, args: EnergyArgs) -> Preconditioner:
+def _depth_parity(data: EnergyArgs, n_joints: int) -> list[int]:
+    depth = [0] * n_joints
+    parent = {c: p for p, c in zip(data.parents, data.children)}
+    for j in range(n_joints):
+        k, d = j, 0
+        while k in parent:
+            k, d = parent[k], d + 1
+        depth[j] = d % 2
+    return depth
+
+
+def probed_curvature(term: AbstractTerm, y: Unknowns, data: EnergyArgs, period: int = 3) -> Float[Array, "frames joints 3"]:
+    """The Hessian diagonal of `term.energy` in the joints (weight included), by coloured probing.
+
+    Joint-frame coordinates are coloured by (frame mod `period`, depth parity of the joint in the
+    bone tree, coordinate): 6·`period` Hessian-vector products, each with the indicator of one
+    colour. The result is exact for terms that couple only frames fewer than `period` apart,
+    joints adjacent in the tree and a joint with itself; otherwise each entry also sums the
+    couplings to same-coloured unknowns (its magnitude is used).
+    """
+    joints, lengths = y
+    n_frames, n_joints, _ = joints.shape
+    parity = jnp.asarray(_depth_parity(data, n_joints))
+    t = jnp.arange(n_frames) % period
+
+    def f(x):
+        return term.energy((x, lengths), data)
+
+    def hvp(v):
+        return jax.jvp(jax.grad(f), (joints,), (v,))[1]
+
+    diag = jnp.zeros_like(joints)
+    for c in range(period):
+        for p in range(2):
+            for k in range(3):
+                mask = ((t == c)[:, None, None] & (parity == p)[None, :, None] & (jnp.arange(3) == k)[None, None, :])
+                v = mask.astype(joints.dtype)
+                diag = diag + v * hvp(v)
+    return jnp.abs(diag)
+
+
+def preconditioner(terms: tuple[AbstractTerm, ...], y0: Unknowns, data: EnergyArgs) -> Preconditioner:
     """The change of variables described in the module docstring."""
-    diag_x, _ = hessian_diagonal(y0, args, include_accel=False)
-    m = args.frame_mask
-    c = jnp.sqrt(2.0 * args.lambda_accel * args.accel_scale)
+    joints = y0[0]
+    diag_x = jnp.zeros_like(joints)
+    stiffness = jnp.zeros((), joints.dtype)
+    for term in terms:
+        s = term.temporal_stiffness(data)
+        if s is not None:
+            stiffness = stiffness + term.weight * s
+            continue
+        curv = term.curvature(y0, data)
+        diag_x = diag_x + (probed_curvature(term, y0, data) if curv is None else term.weight * curv)
+    m = data.frame_mask
+    c = jnp.sqrt(2.0 * stiffness)
     pair = m[1:] * m[:-1]
     off = -c * pair
     neighbours = jnp.zeros_like(m).at[1:].add(pair).at[:-1].add(pair)
     d = jnp.sqrt(jnp.maximum(diag_x, 1e-12)) + (c * neighbours)[:, None, None]
     d = jnp.where(m[:, None, None] > 0, d, 1.0)
     zero = jnp.zeros((1,), d.dtype)
-    shape = (y0[0].shape[1], 3, m.shape[0])
+    shape = (joints.shape[1], 3, m.shape[0])
     lower = jnp.broadcast_to(jnp.concatenate([zero, off]), shape)
     upper = jnp.broadcast_to(jnp.concatenate([off, zero]), shape)
     return Preconditioner(lower=lower, diag=jnp.transpose(d, (1, 2, 0)), upper=upper)
 
 
-def optimal_lengths(joints: Float[Array, "frames joints 3"], args: EnergyArgs) -> Float[Array, " groups"]:
-    """`argmin_l E2`: the mean length of each group's bones over the real frames (E2 is the only
-    term with the lengths, and quadratic in them)."""
-    d = joints[:, jnp.asarray(args.children)] - joints[:, jnp.asarray(args.parents)]
-    lengths = jnp.sum(args.frame_mask[:, None] * safe_norm(d), axis=0)
-    group = jnp.asarray(args.group)
-    n_groups = max(args.group) + 1
-    num = jax.ops.segment_sum(lengths, group, num_segments=n_groups)
-    den = jax.ops.segment_sum(jnp.full_like(lengths, jnp.sum(args.frame_mask)), group, num_segments=n_groups)
-    return num / jnp.maximum(den, 1.0)
+def initial_unknowns(terms: tuple[AbstractTerm, ...], joints: Float[Array, "frames joints 3"], data: EnergyArgs) -> Unknowns:
+    """`(joints, lengths)` with the bone-length term's starting lengths (none without one)."""
+    owner = length_term(terms)
+    lengths = jnp.zeros((0,), joints.dtype) if owner is None else owner.initial_lengths(data).astype(joints.dtype)
+    return joints, lengths
+
+
+def _lengths(owner, joints, data, like):
+    return like if owner is None else owner.optimal_lengths(joints, data)
 
 
 def _reduced_energy(zx: Float[Array, "frames joints 3"], pargs) -> Float[Array, ""]:
     # Variable projection: the lengths are eliminated in closed form, which removes the stiff
     # coupling between every frame and the shared lengths from the problem the solver sees.
-    args, y0, precond = pargs
+    terms, data, y0, precond = pargs
     joints = y0[0] + precond(zx)
-    return energy((joints, optimal_lengths(joints, args)), args)
-
-
-def make_solver(name: str, rtol: float, atol: float, history_length: int = 10):
-    """The optimistix minimiser for a solver name in `SOLVERS`."""
-    if name == "lbfgs":
-        return optx.LBFGS(rtol=rtol, atol=atol, history_length=history_length)
-    if name == "bfgs":
-        return optx.BFGS(rtol=rtol, atol=atol)
-    if name == "nonlinear_cg":
-        return optx.NonlinearCG(rtol=rtol, atol=atol)
-    raise ValueError(f"unknown solver {name!r}; expected one of {SOLVERS}")
+    return energy(terms, (joints, _lengths(length_term(terms), joints, data, y0[1])), data)
 
 
 def implicit_adjoint(rtol: float = 1e-8, atol: float = 1e-8, max_steps: int = 2000) -> optx.ImplicitAdjoint:
@@ -116,55 +156,58 @@ def implicit_adjoint(rtol: float = 1e-8, atol: float = 1e-8, max_steps: int = 20
 
 
 def solve(
+    terms: tuple[AbstractTerm, ...],
     y0: Unknowns,
-    args: EnergyArgs,
+    data: EnergyArgs,
     *,
-    solver: str = "lbfgs",
-    rtol: float = 1e-6,
-    atol: float = 1e-6,
-    max_steps: int = 2000,
-    history_length: int = 10,
+    solver: optx.AbstractMinimiser | None = None,
+    max_steps: int = 3000,
     adjoint: optx.AbstractAdjoint | None = None,
 ) -> Solution:
-    """Minimise `energy(y, args)` from `y0` (paper eq. 9, "a quasi-Newton solver").
+    """Minimise `energy(terms, y, data)` from `y0` (paper eq. 9, "a quasi-Newton solver").
 
     **Arguments:**
 
-    - `y0`: initial joints `[frames, joints, 3]` and lengths `[groups]` (metres).
-    - `args`: `EnergyArgs`.
-    - `solver`: `"lbfgs"` (default, O(frames·joints) memory), `"bfgs"` (dense; small problems
-      only), `"nonlinear_cg"`.
-    - `rtol`, `atol`: optimistix tolerances, on the scaled problem.
+    - `terms`: the energy's terms (at most one `AbstractBoneLengthTerm`).
+    - `y0`: initial joints `[frames, joints, 3]` and lengths (metres; `initial_unknowns`).
+    - `data`: `EnergyArgs`.
+    - `solver`: an optimistix minimiser; default `optx.LBFGS(rtol=1e-6, atol=1e-6)`. Its
+      tolerances apply to the preconditioned problem.
     - `max_steps`: step cap; never raises: `converged` is False instead (`throw=False`).
     - `adjoint`: for differentiating through the solve; default `implicit_adjoint()`.
 
     **Returns:** a `Solution`.
     """
-    n = y0[0].size + y0[1].size
-    if solver == "bfgs" and n > MAX_DENSE_UNKNOWNS:
+    solver = optx.LBFGS(rtol=1e-6, atol=1e-6) if solver is None else solver
+    n = y0[0].size
+    if isinstance(solver, optx.BFGS) and n > MAX_DENSE_UNKNOWNS:
         raise ValueError(
-            f"dense BFGS needs an {n}×{n} matrix for this clip; use solver='lbfgs' "
-            f"(bfgs is limited to {MAX_DENSE_UNKNOWNS} unknowns, ≈ 80 frames of 25 joints)"
+            f"dense BFGS needs an {n}×{n} matrix for this clip; use optx.LBFGS "
+            f"(BFGS is limited to {MAX_DENSE_UNKNOWNS} unknowns, ≈ 80 frames of 25 joints)"
         )
-    precond = jax.lax.stop_gradient(preconditioner(y0, args))
-    z0 = jnp.zeros_like(y0[0])
+    terms = tuple(terms)
+    owner = length_term(terms)
+    precond = jax.lax.stop_gradient(preconditioner(terms, y0, data))
     sol = optx.minimise(
         _reduced_energy,
-        make_solver(solver, rtol, atol, history_length),
-        z0,
-        (args, y0, precond),
+        solver,
+        jnp.zeros_like(y0[0]),
+        (terms, data, y0, precond),
         max_steps=max_steps,
         throw=False,
         adjoint=implicit_adjoint() if adjoint is None else adjoint,
         tags=frozenset({lx.symmetric_tag, lx.positive_semidefinite_tag}),
     )
     joints = y0[0] + precond(sol.value)
-    y = (joints, optimal_lengths(joints, args))
+    y = (joints, _lengths(owner, joints, data, y0[1]))
+    bone_lengths = _mean_bone_lengths(joints, data) if owner is None else owner.bone_lengths(y[1], data)
     return Solution(
         y=y,
+        bone_lengths=bone_lengths,
         steps=sol.stats["num_steps"],
         converged=sol.result == optx.RESULTS.successful,
         result=sol.result,
-        energy_initial=energy(y0, args),
-        energy_final=energy(y, args),
+        energy_initial=energy(terms, y0, data),
+        energy_final=energy(terms, y, data),
+        term_values=energy_terms(terms, y, data),
     )

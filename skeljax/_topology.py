@@ -109,6 +109,15 @@ class Topology:
     def n_bones(self) -> int:
         return self.n_joints - 1
 
+    def tree_order(self) -> list[int]:
+        """Joint indices with every parent before its children (depth first from the root)."""
+        order, stack = [], [self.parents.index(-1)]
+        while stack:
+            j = stack.pop()
+            order.append(j)
+            stack.extend(c for c, p in enumerate(self.parents) if p == j)
+        return order
+
     @property
     def bone_names(self) -> tuple[str, ...]:
         return tuple(f"{self.joints[p]}-{self.joints[c]}" for p, c in self.bones)

@@ -241,7 +241,7 @@ def jump_flags(
     return available & (dist > max_distance[None, :])
 
 
-def fill_gaps(
+def bridge_gaps(
     positions: Float[Array, "frames joints 3"],
     keep: Bool[Array, "frames joints"],
     extrapolate: bool = False,

@@ -12,7 +12,7 @@ The filters need the optional dependencies scipy, filterpy and OneEuroFilter
 (`pip install skeljax[baselines]`); they are imported when a filter is called.
 
 `BASELINES` maps a name to each filter; `DEFAULT_GRIDS` holds a small parameter grid per filter
-for `tune`, which picks the grid point with the lowest mean joint error on a noisy/clean pair.
+for `tune_filter`, which picks the grid point with the lowest mean joint error on a noisy/clean pair.
 """
 
 from __future__ import annotations
@@ -36,8 +36,8 @@ __all__ = [
     "one_euro",
     "kalman_rts",
     "kinect_double_exponential",
-    "fill_gaps",
-    "tune",
+    "interpolate_missing",
+    "tune_filter",
 ]
 
 _INSTALL_HINT = "pip install skeljax[baselines]"
@@ -64,7 +64,7 @@ def _check(positions: np.ndarray, fps) -> np.ndarray:
     return np.asarray(positions, dtype=np.float64)
 
 
-def fill_gaps(
+def interpolate_missing(
     positions: Float[np.ndarray, "frames joints 3"],
 ) -> Float[np.ndarray, "frames joints 3"]:
     """Fill NaN values by linear interpolation over frames, per joint coordinate.
@@ -87,7 +87,7 @@ def fill_gaps(
 
 def _series(positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Gap-filled `[frames, series]` view of the finite joint coordinates, and their columns."""
-    flat = fill_gaps(positions).reshape(positions.shape[0], -1)
+    flat = interpolate_missing(positions).reshape(positions.shape[0], -1)
     cols = np.flatnonzero(np.isfinite(flat).all(axis=0))
     return flat, cols
 
@@ -415,7 +415,7 @@ def kinect_double_exponential(
     if prediction < 0 or max_deviation_radius < 0:
         raise ValueError("prediction and max_deviation_radius must be >= 0")
     n, J, _ = x.shape
-    raw = fill_gaps(x)
+    raw = interpolate_missing(x)
     valid = np.isfinite(raw).all(axis=-1).all(axis=0)  # joints with data (all-NaN stay NaN)
     jitter = np.full((n, J), max(float(jitter_radius), 1e-4))
     max_dev = np.full((n, J), float(max_deviation_radius))
@@ -482,10 +482,10 @@ DEFAULT_GRIDS: dict[str, dict[str, tuple]] = {
                                   "prediction": (0.0, 0.5),
                                   "jitter_radius": (0.01, 0.03, 0.05)},
 }
-"""Small default parameter grid per baseline for `tune`; every grid contains the defaults."""
+"""Small default parameter grid per baseline for `tune_filter`; every grid contains the defaults."""
 
 
-def tune(
+def tune_filter(
     name: str,
     noisy: Float[np.ndarray, "frames joints 3"],
     clean: Float[np.ndarray, "frames joints 3"],
@@ -530,7 +530,7 @@ def tune(
             best_params, best_error = params, error
     if not math.isfinite(best_error):
         raise ValueError(
-            f"tune({name!r}): no grid point gave a finite error"
+            f"tune_filter({name!r}): no grid point gave a finite error"
             + (f" (last failure: {last_error})" if last_error else "")
         )
     return best_params, float(best_error)

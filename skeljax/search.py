@@ -45,10 +45,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._batch import bucket_length, config_lanes, cpu_workers, pad_arrays, solve_lanes
-from ._refine import _refine_jit
+from ._batch import bucket_length, config_lanes, cpu_workers, solve_lanes, take_lane
 from ._clip import NOT_TRACKED, TRACKED, Clip
-from ._refine import RefineConfig, refine_arrays
+from ._config import WEIGHT_ALIASES, RefineConfig
+from ._refine import ClipArrays, pad_clips, refine_arrays
 from ._topology import Topology
 from ._trust import safe_norm
 
@@ -62,6 +62,8 @@ __all__ = [
     "hide_observations",
     "ratio_grid",
     "tune",
+    "weight_gradient",
+    "weight_grid",
 ]
 
 CRITERIA = ("mpjpe", "holdout", "bone_variance", "energy")
@@ -191,6 +193,7 @@ class GridResult:
     best_value: float
     solves: int
     seconds: float
+    weights: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
 
     def to_json(self) -> dict:
         """A JSON-serialisable dict (lists of floats; NaN as null)."""
@@ -214,6 +217,8 @@ class GridResult:
             },
             "solves": self.solves,
             "seconds": self.seconds,
+            "weights": {k: clean(v) for k, v in self.weights.items()},
+            "per_clip": [clean(v) for v in np.moveaxis(self.per_clip, -1, 0)],
         }
 
 
@@ -230,8 +235,7 @@ def _bone_variance(positions: np.ndarray, frame_mask: np.ndarray, topology: Topo
 
 def _evaluate(
     clips: Sequence[Clip],
-    lambda1: np.ndarray,
-    lambda2: np.ndarray,
+    weights: dict[str, np.ndarray],
     criterion: str,
     references,
     config: RefineConfig | None,
@@ -243,7 +247,8 @@ def _evaluate(
     devices,
     strategy: str = "vmap",
 ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """Criteria at the points `(lambda1[p], lambda2[p])`, `[points]` pooled and `[points, clips]` per clip."""
+    """Criteria at the points `{name: values[p]}` (weights by name, as `RefineConfig.with_weight`
+    takes them), `[points]` pooled and `[points, clips]` per clip."""
     config = RefineConfig() if config is None else config
     if strategy not in ("vmap", "loop", "threads"):
         raise ValueError(f"strategy must be 'vmap', 'loop' or 'threads', got {strategy!r}")
@@ -252,7 +257,7 @@ def _evaluate(
         _, ref_targets, ref_masks = _targets(clips, "mpjpe", references, holdout_fraction, seed)
     else:
         ref_targets, ref_masks = targets, masks
-    n_points, n_clips = lambda1.size, len(inputs)
+    n_points, n_clips = next(iter(weights.values())).size, len(inputs)
     err_sum = np.zeros((n_points, n_clips))
     err_count = np.zeros((n_points, n_clips))
     ref_sum = np.zeros((n_points, n_clips))
@@ -267,7 +272,7 @@ def _evaluate(
         groups.setdefault((clip.topology, bucket_length(clip.n_frames, bucket_sizes)), []).append(i)
     for (topology, length), members in groups.items():
         b = len(members)
-        arrays = pad_arrays([inputs[i] for i in members], length)
+        arrays = pad_clips([inputs[i] for i in members], length)
         padded = [_pad_target(targets[i], masks[i], length, topology.n_joints) for i in members]
         tgt = np.stack([t for t, _ in padded])
         tmask = np.stack([m for _, m in padded])
@@ -277,23 +282,20 @@ def _evaluate(
         # Lane k is grid point k // b, clip k % b.
         lanes = n_points * b
         lane_arrays = jax.tree.map(lambda x: np.concatenate([x] * n_points), arrays)
-        configs = eqx.tree_at(
-            lambda c: (c.lambda1, c.lambda2),
-            config_lanes(config, lanes),
-            (np.repeat(lambda1, b).astype(arrays["fps"].dtype), np.repeat(lambda2, b).astype(arrays["fps"].dtype)),
-        )
+        configs = config_lanes(config, lanes)
+        for name, values in weights.items():
+            configs = configs.with_weight(name, np.repeat(values, b).astype(arrays.fps.dtype))
         step = lanes if chunk is None else max(int(chunk), 1)
         for lo in range(0, lanes, step):
             sl = slice(lo, min(lo + step, lanes))
             if strategy == "vmap":
-                out = solve_lanes(
-                    jax.tree.map(lambda x: x[sl], lane_arrays), jax.tree.map(lambda x: x[sl], configs), topology, devices
-                )
+                cut = (lambda x: x[sl] if eqx.is_array(x) else x)
+                out = solve_lanes(jax.tree.map(cut, lane_arrays), jax.tree.map(cut, configs), topology, devices)
             else:  # one compiled solve per lane, the program `refine` uses
 
                 def solve(k):
-                    a, c = jax.tree.map(lambda x: np.asarray(x[k]), (lane_arrays, configs))
-                    return jax.device_get(_refine_jit(**a, config=c, topology=topology))
+                    a, c = take_lane((lane_arrays, configs), k)
+                    return jax.device_get(refine_arrays(a, c, topology))
 
                 ks = range(sl.start, sl.stop)
                 if strategy == "threads" and len(ks) > 1:
@@ -307,7 +309,7 @@ def _evaluate(
             point, member = idx // b, idx % b
             col = np.asarray(members)[member]
             pos = np.asarray(out.solution.y[0], dtype=np.float64)
-            frame_mask = lane_arrays["frame_mask"][sl]
+            frame_mask = lane_arrays.frame_mask[sl]
             d = np.linalg.norm(pos - tgt[member], axis=-1)
             m = tmask[member]
             err_sum[point, col] = np.where(m, d, 0.0).sum(axis=(1, 2))
@@ -334,7 +336,7 @@ def _evaluate(
     return result
 
 
-def _grid_result(criterion, l1, l2, shape, evaluated, n_clips, seconds) -> GridResult:
+def _grid_result(criterion, l1, l2, shape, evaluated, n_clips, seconds, weights=None) -> GridResult:
     values, per_clip = evaluated[criterion]
     values = values.reshape(shape)
     finite = np.where(np.isfinite(values), values, np.inf)
@@ -356,6 +358,7 @@ def _grid_result(criterion, l1, l2, shape, evaluated, n_clips, seconds) -> GridR
         best_value=float(values[best]),
         solves=int(values.size * n_clips),
         seconds=seconds,
+        weights={k: np.asarray(v).reshape(shape) for k, v in (weights or {"lambda1": l1, "lambda2": l2}).items()},
     )
 
 
@@ -407,7 +410,7 @@ def grid(
     a1, a2 = _positive("lambda1s", lambda1s), _positive("lambda2s", lambda2s)
     l1, l2 = np.meshgrid(a1, a2, indexing="ij")
     evaluated = _evaluate(
-        clips, l1.ravel(), l2.ravel(), criterion, references, config, holdout_fraction=holdout_fraction,
+        clips, {"lambda1": l1.ravel(), "lambda2": l2.ravel()}, criterion, references, config, holdout_fraction=holdout_fraction,
         seed=seed, bucket_sizes=bucket_sizes, chunk=chunk, devices=devices, strategy=strategy,
     )
     return _grid_result(criterion, l1, l2, l1.shape, evaluated, len(clips), time.perf_counter() - start)
@@ -441,10 +444,51 @@ def ratio_grid(
     l1 = np.full_like(r, float(config.lambda1))
     l2 = r * l1
     evaluated = _evaluate(
-        clips, l1, l2, criterion, references, config, holdout_fraction=holdout_fraction, seed=seed,
+        clips, {"lambda1": l1, "lambda2": l2}, criterion, references, config, holdout_fraction=holdout_fraction, seed=seed,
         bucket_sizes=bucket_sizes, chunk=chunk, devices=devices, strategy=strategy,
     )
     return _grid_result(criterion, l1, l2, r.shape, evaluated, len(clips), time.perf_counter() - start)
+
+
+def weight_grid(
+    clips: Sequence[Clip],
+    axes: dict[str, Sequence[float]],
+    criterion: str = "mpjpe",
+    references=None,
+    config: RefineConfig | None = None,
+    *,
+    holdout_fraction: float = DEFAULT_HOLDOUT_FRACTION,
+    seed: int = 0,
+    bucket_sizes: Sequence[int] | None = None,
+    chunk: int | None = None,
+    devices=None,
+    strategy: str = "vmap",
+) -> GridResult:
+    """A grid over any weights by name (the Cartesian product of `axes`), e.g.
+    `{"lambda2": [0.5, 1, 2], "lambda_accel": [0.1, 0.2, 0.4]}` or a user term's own name.
+    Arguments as in `grid`; one compiled program per bucket whatever the number of points.
+
+    **Returns:** a `GridResult` with `values` of shape `[len(v) for v in axes.values()]` and the
+    points in `weights`; `lambda1`, `lambda2` hold the config's values at each point.
+    """
+    start = time.perf_counter()
+    config = RefineConfig() if config is None else config
+    if not axes:
+        raise ValueError("weight_grid needs at least one axis")
+    names = list(axes)
+    mesh = np.meshgrid(*[_positive(n, axes[n]) for n in names], indexing="ij")
+    points = {n: m.ravel() for n, m in zip(names, mesh)}
+    for n in names:
+        config.with_weight(n, 1.0)  # an unknown name fails here, before any work
+    l1 = points.get("lambda1", np.full(mesh[0].size, float(config.weight("lambda1", 0.0))))
+    l2 = points.get("lambda2", np.full(mesh[0].size, float(config.weight("lambda2", 0.0))))
+    evaluated = _evaluate(
+        clips, points, criterion, references, config, holdout_fraction=holdout_fraction, seed=seed,
+        bucket_sizes=bucket_sizes, chunk=chunk, devices=devices, strategy=strategy,
+    )
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return _grid_result(criterion, l1, l2, mesh[0].shape, evaluated, len(clips), time.perf_counter() - start,
+                            weights=points)
 
 
 # ---------------------------------------------------------------------------------------
@@ -452,12 +496,12 @@ def ratio_grid(
 
 
 @eqx.filter_jit
-def _error_value_and_grad(config: RefineConfig, arrays: dict, target, mask, topology: Topology):
+def _error_value_and_grad(config: RefineConfig, arrays: ClipArrays, target, mask, topology: Topology):
     """Σ over the masked joint-frames of |refined − target| (m), and its gradient w.r.t. every
     array leaf of `config` (through the solve: implicit adjoint)."""
 
     def error(cfg):
-        out = refine_arrays(**arrays, config=cfg, topology=topology)
+        out = refine_arrays(arrays, cfg, topology)
         d = safe_norm(out.solution.y[0] - target)
         return jnp.sum(jnp.where(mask, d, 0.0)), out.solution.converged
 
@@ -482,8 +526,8 @@ def criterion_and_grad(
     tight solver tolerances (`RefineConfig(rtol=1e-10, atol=1e-10)`, float64) when it matters.
 
     **Returns:** `(value, grads, all_converged)`: the pooled mean error (metres), a `RefineConfig`
-    whose array leaves hold d value / d leaf (e.g. `grads.lambda2`), and whether every solve
-    converged. One solve (plus one adjoint solve) per clip, each clip padded to its bucket.
+    whose array leaves hold d value / d leaf (`weight_gradient(grads, "lambda2")` for a weight by
+    name), and whether every solve converged. One solve (plus one adjoint solve) per clip, each clip padded to its bucket.
     """
     if criterion not in ("mpjpe", "holdout"):
         raise ValueError(f"only 'mpjpe' and 'holdout' are differentiable criteria, got {criterion!r}")
@@ -492,18 +536,39 @@ def criterion_and_grad(
     total, count, grad_total, all_ok = 0.0, 0, None, True
     for clip, target, mask in zip(inputs, targets, masks):
         length = bucket_length(clip.n_frames, bucket_sizes)
-        arrays = jax.tree.map(lambda x: np.asarray(x[0]), pad_arrays([clip], length))
+        arrays = ClipArrays.from_clip(clip, length)
         t, m = _pad_target(target, mask, length, clip.topology.n_joints)
-        value, grads, ok = _error_value_and_grad(config, arrays, t.astype(arrays["positions"].dtype), m, clip.topology)
+        value, grads, ok = _error_value_and_grad(config, arrays, t.astype(arrays.positions.dtype), m, clip.topology)
         total += float(value)
         count += int(m.sum())
         all_ok &= bool(ok)
         grads = jax.device_get(grads)
         grad_total = grads if grad_total is None else jax.tree.map(np.add, grad_total, grads)
+    # (the gradient tree has None at non-array leaves, which tree.map skips)
     if count == 0:
         raise ValueError("nothing to score: no finite reference / no hidden observation")
     grads = jax.tree.map(lambda g: np.asarray(g) / count, grad_total)
     return total / count, grads, all_ok
+
+
+def weight_gradient(grads: RefineConfig, name: str) -> float:
+    """d criterion / d weight `name` from the gradient tree of `criterion_and_grad` (a shared
+    weight such as λ1 sums over its terms)."""
+    targets = WEIGHT_ALIASES.get(name, (name,))
+    total, found = 0.0, False
+    for term in grads.terms:
+        if term.name in targets:
+            total += float(np.asarray(term.weight))
+            found = True
+    if not found:
+        raise ValueError(f"no weight named {name!r} in the configuration")
+    return total
+
+
+def _with_weights(config: RefineConfig, names, values) -> RefineConfig:
+    for name, value in zip(names, values):
+        config = config.with_weight(name, jnp.asarray(value, dtype=jnp.result_type(float)))
+    return config
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -556,8 +621,8 @@ def tune(
       trailing entries start from `config`.
     - `steps`: gradient evaluations (each one solve and one adjoint solve per clip).
     - `lr`: Adam step size in log space (0.4 ≈ a factor 1.5 per step at first).
-    - `params`: names of positive array leaves of `RefineConfig` to tune (e.g. add
-      `"lambda_accel"`).
+    - `params`: names of weights to tune (as `RefineConfig.weight` takes them: `"lambda1"`,
+      `"lambda2"`, `"lambda_accel"`, or any term's name, a user's own included).
     - `criterion`: `"mpjpe"` (default) or `"holdout"`.
     - `config`: the other settings; default `RefineConfig()`.
 
@@ -566,7 +631,7 @@ def tune(
     start = time.perf_counter()
     config = RefineConfig() if config is None else config
     params = tuple(params)
-    init = list(init) + [float(getattr(config, p)) for p in params[len(init) :]]
+    init = list(init) + [float(config.weight(p)) for p in params[len(init) :]]
     if len(init) != len(params):
         raise ValueError(f"{len(init)} initial values for {len(params)} parameters")
     if any(not (math.isfinite(v) and v > 0) for v in init):
@@ -579,13 +644,12 @@ def tune(
     best = (math.inf, theta.copy())
     for k in range(1, int(steps) + 1):
         values = np.exp(theta)
-        cfg = eqx.tree_at(lambda c: tuple(getattr(c, p) for p in params), config, tuple(
-            jnp.asarray(x, dtype=jnp.result_type(float)) for x in values))
+        cfg = _with_weights(config, params, values)
         value, grads, ok = criterion_and_grad(
             clips, cfg, references, criterion, holdout_fraction=holdout_fraction, seed=seed,
             bucket_sizes=bucket_sizes,
         )
-        g = np.asarray([float(getattr(grads, p)) for p in params]) * values  # d/d log p
+        g = np.asarray([weight_gradient(grads, p) for p in params]) * values  # d/d log p
         history.append({
             "step": k, "params": dict(zip(params, map(float, values))), "value": value,
             "grad_log": dict(zip(params, map(float, g))), "converged": ok,
@@ -598,8 +662,7 @@ def tune(
         v = b2 * v + (1 - b2) * g * g
         theta = theta - lr * (m / (1 - b1**k)) / (np.sqrt(v / (1 - b2**k)) + eps)
     best_values = np.exp(best[1])
-    best_cfg = eqx.tree_at(lambda c: tuple(getattr(c, p) for p in params), config, tuple(
-        jnp.asarray(x, dtype=jnp.result_type(float)) for x in best_values))
+    best_cfg = _with_weights(config, params, best_values)
     return TuneResult(
         params=dict(zip(params, map(float, best_values))),
         value=float(best[0]),

@@ -96,7 +96,7 @@ def test_nan_gaps_are_filled_and_all_nan_joints_stay_nan(name):
 def test_fill_gaps_is_linear_and_holds_ends():
     x = np.zeros((6, 1, 3))
     x[:, 0, 0] = [np.nan, 1.0, np.nan, np.nan, 4.0, np.nan]
-    out = baselines.fill_gaps(x)
+    out = baselines.interpolate_missing(x)
     np.testing.assert_allclose(out[:, 0, 0], [1.0, 1.0, 2.0, 3.0, 4.0, 4.0])
 
 
@@ -220,7 +220,7 @@ def test_tune_beats_or_ties_defaults(name):
     rng = np.random.default_rng(8)
     clean = sine(0.8, frames=90, amplitude=0.2)
     noisy = clean + rng.normal(scale=0.01, size=clean.shape)
-    params, error = baselines.tune(name, noisy, clean, FPS)
+    params, error = baselines.tune_filter(name, noisy, clean, FPS)
     grid = baselines.DEFAULT_GRIDS[name]
     assert set(params) == set(grid) and all(params[k] in grid[k] for k in grid)
     fn = baselines.BASELINES[name]
@@ -232,12 +232,12 @@ def test_tune_custom_grid_skips_invalid_points_and_rejects_unknown_names():
     rng = np.random.default_rng(9)
     clean = sine(0.5, frames=60)
     noisy = clean + rng.normal(scale=0.01, size=clean.shape)
-    params, error = baselines.tune("butterworth", noisy, clean, 20.0, grid={"cutoff": [4.0, 12.0]})
+    params, error = baselines.tune_filter("butterworth", noisy, clean, 20.0, grid={"cutoff": [4.0, 12.0]})
     assert params == {"cutoff": 4.0}  # 12 Hz is above the 10 Hz Nyquist frequency
     with pytest.raises(ValueError, match="no grid point"):
-        baselines.tune("butterworth", noisy, clean, 20.0, grid={"cutoff": [12.0]})
+        baselines.tune_filter("butterworth", noisy, clean, 20.0, grid={"cutoff": [12.0]})
     with pytest.raises(ValueError, match="unknown baseline"):
-        baselines.tune("wiener", noisy, clean, FPS)
+        baselines.tune_filter("wiener", noisy, clean, FPS)
 
 
 def test_missing_optional_dependency_names_the_extra(monkeypatch):

@@ -26,7 +26,6 @@ from skeljax._batch import (
     cpu_workers,
     default_bucket,
     default_strategy,
-    pad_arrays,
     refine_batch,
 )
 from skeljax._cli_batch import find_inputs, run_batch
@@ -137,18 +136,18 @@ def test_default_buckets():
     assert default_strategy() == ("threads" if cpu_workers() > 1 else "loop")  # on a CPU
 
 
-def test_pad_arrays_masks_padding():
+def test_pad_clips_masks_padding():
     _, clip = demo(0)
     pos = clip.positions.copy()
     pos[5, 3] = np.nan
     clip = clip.replace(positions=pos)
-    a = pad_arrays([clip], 64)
-    assert a["positions"].shape == (1, 64, 21, 3)
-    assert a["frame_mask"][0].tolist() == [True] * 48 + [False] * 16
-    assert not a["valid"][0, 48:].any() and not a["valid"][0, 5, 3] and a["valid"][0, 5, 2]
-    assert (a["positions"][0, 48:] == 0).all() and (a["states"][0, 48:] == 0).all()
-    np.testing.assert_array_equal(a["positions"][0, :5], clip.positions[:5])
-    assert a["speed_limits"].shape == (1, 21)
+    a = skeljax.pad_clips([clip], 64)
+    assert a.positions.shape == (1, 64, 21, 3)
+    assert a.frame_mask[0].tolist() == [True] * 48 + [False] * 16
+    assert not a.valid[0, 48:].any() and not a.valid[0, 5, 3] and a.valid[0, 5, 2]
+    assert (a.positions[0, 48:] == 0).all() and (a.states[0, 48:] == 0).all()
+    np.testing.assert_array_equal(a.positions[0, :5], clip.positions[:5])
+    assert a.speed_limits.shape == (1, 21)
 
 
 def test_loop_equals_single_refine_padding_and_topologies(data):

@@ -42,6 +42,13 @@ def test_refine_writes_npz_with_contract_keys(npz, tmp_path, capsys):
         for key in ("positions", "states", "fps", "topology", "bone_lengths", "reliable"):
             assert key in f.files
         assert f["positions"].shape == (40, 21, 3) and f["reliable"].dtype == bool
+        assert str(f["skeljax_version"]) == skeljax.__version__
+        config = json.loads(str(f["config"]))
+        solver = json.loads(str(f["solver"]))
+    assert solver[0]["converged"] and set(solver[0]["terms"]) >= {"observation", "bone_lengths"}
+    # The stored configuration is one `--config` reads, and it describes the run.
+    assert skeljax.RefineConfig.from_dict(config).to_dict() == skeljax.RefineConfig().to_dict()
+    assert skeljax.read(out)[0].n_frames == 40  # readers ignore the provenance keys
 
 
 def test_refine_mcap_has_raw_and_refined(npz, tmp_path):
@@ -85,3 +92,56 @@ def test_demo_runs_end_to_end(tmp_path):
     raw = float(proc.stdout.split("raw input")[1].split("mm")[0])
     default = float(proc.stdout.split("skeljax default")[1].split("mm")[0])
     assert default < raw
+
+
+def test_refine_with_a_toml_energy_and_flags(npz, tmp_path, capsys):
+    cfg = tmp_path / "variant.toml"
+    cfg.write_text('lambda2 = 3.0\n[[terms]]\ntype = "Huber"\nscale = 0.03\n'
+                   'term = { type = "ObservationTerm", weight = 0.2 }\n'
+                   '[[terms]]\ntype = "SymmetricBoneLengthTerm"\nweight = 1.0\n')
+    out = tmp_path / "refined.npz"
+    assert main(["refine", str(npz), "-o", str(out), "--config", str(cfg), "--lambda-accel", "0.1"]) == 0
+    with np.load(out) as f:
+        config = skeljax.RefineConfig.from_dict(json.loads(str(f["config"])))
+    assert isinstance(config.terms[0], skeljax.Huber)
+    assert float(config.lambda2) == 3.0 and float(config.lambda_accel) == pytest.approx(0.1)
+    printed = capsys.readouterr().out
+    assert "terms: " in printed and "observation" in printed
+    cfg.write_text("lamda2 = 3.0\n")
+    assert main(["refine", str(npz), "-o", str(out), "--config", str(cfg)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and "variant.toml" in err and "lamda2" in err and "lambda2" in err
+    assert len(err.splitlines()) == 1
+
+
+def test_refine_rejects_nothing_to_refine_and_unwritable_outputs_before_work(tmp_path, capsys):
+    pos = np.full((10, 21, 3), np.nan)
+    empty = tmp_path / "empty.npz"
+    skeljax.write(empty, skeljax.Clip(pos, topology="kinect_v2_21"))
+    assert main(["refine", str(empty), "-o", str(tmp_path / "o.npz")]) == 2
+    err = capsys.readouterr().err
+    assert "empty.npz" in err and "nothing to refine" in err and "Warning" not in err
+    assert not (tmp_path / "o.npz").exists()
+    _, clip = noisy_clip(20)
+    src = tmp_path / "in.npz"
+    skeljax.write(src, clip)
+    assert main(["refine", str(src), "-o", str(tmp_path / "o.parquet")]) == 2
+    assert "o.parquet" in capsys.readouterr().err
+
+
+def test_outputs_honour_the_umask(npz, tmp_path):
+    import os
+
+    old = os.umask(0o022)
+    try:
+        out = tmp_path / "copy.csv"
+        assert main(["convert", str(npz), str(out)]) == 0
+    finally:
+        os.umask(old)
+    assert out.stat().st_mode & 0o777 == 0o644
+
+
+def test_info_into_a_closed_pipe_has_no_traceback(npz):
+    proc = subprocess.run(f"{sys.executable} -m skeljax info {npz} | head -1", shell=True,
+                          capture_output=True, text=True)
+    assert proc.stdout.strip() and "Traceback" not in proc.stderr and "BrokenPipe" not in proc.stderr

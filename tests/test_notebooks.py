@@ -13,7 +13,7 @@ pytest.importorskip("ipykernel")
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 
 
-@pytest.mark.parametrize("name", ["paper_figures.py", "accuracy.py"])
+@pytest.mark.parametrize("name", ["paper_figures.py", "accuracy.py", "energy_variants.py"])
 def test_notebook_executes(name, shared_data, tmp_path, monkeypatch):
     monkeypatch.setenv("SKELJAX_DATA", str(shared_data))
     monkeypatch.setenv("SKELJAX_ROOT", str(NOTEBOOKS.parent))

@@ -1,3 +1,4 @@
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -7,6 +8,7 @@ from helpers import clean_motion, noisy_clip, true_lengths
 import skeljax
 from skeljax import RefineConfig, refine
 from skeljax._refine import clip_arrays, prepare
+from skeljax._energy import energy
 from skeljax._topology import KINECT_V2_21
 
 TOPO = KINECT_V2_21
@@ -101,20 +103,24 @@ def test_combined_prediction_eq8_and_counter():
 
 
 def _prepared(clip, config=None):
-    return prepare(**clip_arrays(clip), config=config or RefineConfig(), topology=clip.topology)
+    return eqx.filter_jit(prepare)(clip_arrays(clip), config or RefineConfig(), clip.topology)
+
+
+TERMS = RefineConfig().terms
 
 
 def test_energy_gradient_matches_finite_differences():
     _, clip = noisy_clip(12, sigma=0.02)
     pr = _prepared(clip)
     y0 = pr.y0
-    g = jax.grad(skeljax.energy)(y0, pr.args)
+    f = jax.jit(lambda y: energy(TERMS, y, pr.data))
+    g = jax.grad(f)(y0)
     rng = np.random.default_rng(3)
     for _ in range(3):
         v = (jnp.asarray(rng.normal(size=y0[0].shape)), jnp.asarray(rng.normal(size=y0[1].shape)))
         h = 1e-6
-        plus = skeljax.energy(jax.tree.map(lambda a, b: a + h * b, y0, v), pr.args)
-        minus = skeljax.energy(jax.tree.map(lambda a, b: a - h * b, y0, v), pr.args)
+        plus = f(jax.tree.map(lambda a, b: a + h * b, y0, v))
+        minus = f(jax.tree.map(lambda a, b: a - h * b, y0, v))
         fd = (plus - minus) / (2 * h)
         an = jnp.vdot(g[0], v[0]) + jnp.vdot(g[1], v[1])
         np.testing.assert_allclose(float(an), float(fd), rtol=1e-6)
@@ -123,7 +129,7 @@ def test_energy_gradient_matches_finite_differences():
 def test_energy_gradient_finite_at_coincident_joints():
     pos = np.zeros((5, TOPO.n_joints, 3)) + np.array([0, 0, 2.0])  # every joint on top of each other
     pr = _prepared(skeljax.Clip(pos, topology=TOPO))
-    g = jax.grad(skeljax.energy)(pr.y0, pr.args)
+    g = jax.jit(jax.grad(lambda y: energy(TERMS, y, pr.data)))(pr.y0)
     assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(g))
 
 
@@ -224,19 +230,21 @@ def test_dense_bfgs_agrees_with_lbfgs_on_a_small_clip():
 
 def test_config_rejects_unknown_choices():
     with pytest.raises(ValueError, match="weighting"):
-        RefineConfig(weighting="nope")
+        RefineConfig.from_dict({"weighting": "nope"})
     with pytest.raises(ValueError, match="solver"):
         RefineConfig(solver="nope")
+    with pytest.raises(ValueError, match="lamda2.*valid"):
+        RefineConfig(lamda2=3.0)
 
 
 def test_fill_gaps_interpolates_and_extrapolates_edges():
-    from skeljax._trust import fill_gaps
+    from skeljax._trust import bridge_gaps
 
     x = jnp.arange(10.0)[:, None, None] * jnp.ones((1, 1, 3))
     keep = jnp.array([0, 0, 1, 1, 0, 1, 1, 0, 0, 0], bool)[:, None]
-    held, has = fill_gaps(x, keep)
+    held, has = bridge_gaps(x, keep)
     np.testing.assert_allclose(np.asarray(held[:, 0, 0]), [2, 2, 2, 3, 4, 5, 6, 6, 6, 6])
-    line, _ = fill_gaps(x, keep, extrapolate=True, max_extrapolation=2)
+    line, _ = bridge_gaps(x, keep, extrapolate=True, max_extrapolation=2)
     # Continued along x(t) = t for at most 2 frames past the last kept frame, then held.
     np.testing.assert_allclose(np.asarray(line[:, 0, 0]), [0, 1, 2, 3, 4, 5, 6, 7, 8, 8])
     assert bool(has[0])

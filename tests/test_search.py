@@ -122,13 +122,13 @@ def test_gradient_through_the_solve_matches_finite_differences(pair):
     value, grads, ok = search.criterion_and_grad([clip], config, [clean])
     single = skeljax.refine(clip, TIGHT.replace(lambda2=0.5, lambda_accel=2.0))
     assert ok and value == pytest.approx(mpjpe(single.positions, clean.positions), abs=TOL)
-    for name in ("lambda2", "lambda_accel"):
+    for name in ("lambda1", "lambda2", "lambda_accel"):
         x = float(getattr(config, name))
         h = 1e-2 * x
         up = search.criterion_and_grad([clip], config.replace(**{name: x + h}), [clean])[0]
         down = search.criterion_and_grad([clip], config.replace(**{name: x - h}), [clean])[0]
         fd = (up - down) / (2 * h)
-        g = float(getattr(grads, name))
+        g = search.weight_gradient(grads, name)
         assert abs(fd) > 1e-5  # a real slope, not noise
         assert abs(g - fd) / abs(fd) < 1e-3, (name, g, fd)
 

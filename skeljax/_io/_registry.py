@@ -129,6 +129,23 @@ def read(
     return clips
 
 
+def current_umask() -> int:
+    """The process's file-mode creation mask (read without changing it for good)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def check_writable(path: str | os.PathLike, format: str | None = None) -> Format:
+    """The format `write` would use for `path`; raises `InputError` before any work is done
+    when there is none (e.g. `out.parquet`)."""
+    path = Path(path)
+    fmt = _get(format, path) if format else detect_format(path, for_writing=True)
+    if fmt.write is None:
+        raise InputError(f"format {fmt.name!r} cannot be written", path=path)
+    return fmt
+
+
 def write(
     path: str | os.PathLike, clips: Clip | Sequence[Clip], *, format: str | None = None, **options: Any
 ) -> Path:
@@ -139,14 +156,14 @@ def write(
     path = Path(path)
     if isinstance(clips, Clip):
         clips = [clips]
-    fmt = _get(format, path) if format else detect_format(path, for_writing=True)
-    if fmt.write is None:
-        raise InputError(f"format {fmt.name!r} cannot be written", path=path)
+    fmt = check_writable(path, format)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     os.close(fd)
     try:
         fmt.write(Path(tmp), list(clips), **options)
+        # mkstemp creates 0600; a finished output gets what a plain open() would (0666 & ~umask).
+        os.chmod(tmp, 0o666 & ~current_umask())
         os.replace(tmp, path)
     except BaseException:
         try:

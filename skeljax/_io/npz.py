@@ -13,6 +13,9 @@ Keys of body 0 (every array is a plain numeric, boolean or unicode array):
 - `timestamps`: float `[F]` seconds, optional.
 - `bone_lengths`: float `[bones]` metres, `reliable`: bool `[F, J]`, `confidence`: float
   `[F, J]` (raw source confidence), `body_id`: unicode scalar — each written when present.
+- Refined outputs of the CLI also hold unicode scalars `config` (the `RefineConfig` as JSON, the
+  form `--config` reads), `skeljax_version` and `solver` (JSON list, per body: steps, converged,
+  each term's final value).
 
 More than one body: body `k >= 1` uses the same keys prefixed `body{k}/` (`body1/positions`,
 `body1/states`, ...), and the int scalar `n_bodies` is written. Readers that only know the plain
@@ -39,7 +42,7 @@ def _prefix(k: int) -> str:
     return "" if k == 0 else f"body{k}/"
 
 
-def write_npz(path: Path, clips: list[Clip], *, compress: bool = True) -> None:
+def write_npz(path: Path, clips: list[Clip], *, compress: bool = True, metadata: dict[str, str] | None = None) -> None:
     """Write `clips` to `path` in the skeljax NPZ layout (see the module docstring).
 
     **Arguments:**
@@ -47,6 +50,9 @@ def write_npz(path: Path, clips: list[Clip], *, compress: bool = True) -> None:
     - `path`: the file, written exactly there (no `.npz` is appended).
     - `clips`: one or more clips; body `k` gets the key prefix `body{k}/` for `k >= 1`.
     - `compress`: zip-deflate the arrays (default) or store them.
+    - `metadata`: extra unicode-scalar keys (refined outputs: `config`, the `RefineConfig` as
+      JSON, readable by `--config`; `skeljax_version`; `solver`, JSON per body: steps,
+      converged, term values).
     """
     if not clips:
         raise InputError("nothing to write: no clips", path=path)
@@ -66,6 +72,10 @@ def write_npz(path: Path, clips: list[Clip], *, compress: bool = True) -> None:
             arrays[p + "body_id"] = np.asarray(str(clip.body_id))
     if len(clips) > 1:
         arrays["n_bodies"] = np.asarray(len(clips), dtype=np.int64)
+    for key, value in (metadata or {}).items():
+        if key in arrays:
+            raise InputError(f"metadata key {key!r} collides with a data key", path=path)
+        arrays[key] = np.asarray(str(value))
     for key, value in arrays.items():
         if value.dtype.kind not in "biufU":
             raise InputError(f"key {key!r}: cannot store dtype {value.dtype} without pickling", path=path)

@@ -1,0 +1,64 @@
+"""The refinement-configuration flags, defined once for every command that refines."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+# Flag → RefineConfig.replace keyword.
+_FLAGS = ("lambda1", "lambda2", "lambda_accel", "solver", "init_frames", "rtol", "atol", "max_steps")
+
+
+def add_config_args(p) -> None:
+    """`--config`, `--preset` and the flags that override single fields."""
+    p.add_argument("--config", help="TOML/JSON file: a RefineConfig (terms, weighting, solver, ...) "
+                                    "or flat fields, optionally with preset = 'paper' (README: Configuration)")
+    p.add_argument("--preset", choices=("default", "paper"), default=None,
+                   help="RefineConfig() (default) or RefineConfig.paper()")
+    p.add_argument("--lambda1", type=float, help="weight of the data term E1 (eq. 9)")
+    p.add_argument("--lambda2", type=float, help="weight of the bone-length term E2 (eq. 9)")
+    p.add_argument("--lambda-accel", dest="lambda_accel", type=float, help="weight of the acceleration penalty")
+    p.add_argument("--solver", choices=("lbfgs", "bfgs", "nonlinear_cg"), help="optimistix minimiser (default lbfgs)")
+    p.add_argument("--init-frames", dest="init_frames", type=int,
+                   help="N: frames used for the reference lengths (default all)")
+    p.add_argument("--rtol", type=float, help="solver relative tolerance (default 1e-6)")
+    p.add_argument("--atol", type=float, help="solver absolute tolerance (default 1e-6)")
+    p.add_argument("--max-steps", dest="max_steps", type=int, help="solver step cap (default 3000)")
+
+
+def config_from_args(args):
+    """The `RefineConfig` the flags describe: the `--config` file (or the preset), then the flags.
+    Raises `InputError` naming the file for anything invalid."""
+    from ._config import RefineConfig
+    from ._errors import InputError
+
+    data: dict = {}
+    path = getattr(args, "config", None)
+    if path:
+        path = Path(path)
+        try:
+            text = path.read_text()
+        except OSError as e:
+            raise InputError(f"cannot read config: {e.strerror}", path=path) from None
+        try:
+            if path.suffix.lower() == ".toml":
+                import tomllib
+
+                data = tomllib.loads(text)
+            else:
+                import json
+
+                data = json.loads(text)
+        except ValueError as e:
+            raise InputError(f"invalid config: {e}", path=path) from None
+        if not isinstance(data, dict):
+            raise InputError("invalid config: expected a table of fields", path=path)
+    if getattr(args, "preset", None):
+        data["preset"] = args.preset
+    for name in _FLAGS:
+        value = getattr(args, name, None)
+        if value is not None:
+            data[name] = value
+    try:
+        return RefineConfig.from_dict(data)
+    except (TypeError, ValueError) as e:
+        raise InputError(f"invalid refinement configuration: {e}", path=path) from None
