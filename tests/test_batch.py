@@ -28,7 +28,7 @@ from skeljax._batch import (
     default_strategy,
     refine_batch,
 )
-from skeljax._cli_batch import find_inputs, run_batch
+from skeljax._cli.batch import find_inputs, run_batch
 from skeljax._topology import KINECT_V2_21
 
 # Tight solver tolerances make "equal" meaningful: batched and single-clip solves then agree to

@@ -12,7 +12,7 @@ import pytest
 import skeljax
 from skeljax import search, synth
 from skeljax._batch import count_compilations
-from skeljax._cli_batch import parse_ratios, run_search
+from skeljax._cli.search import parse_ratios, run_search
 
 TIGHT = skeljax.RefineConfig(rtol=1e-9, atol=1e-9)
 GRAD = TIGHT.replace(rtol=1e-10, atol=1e-10)  # gradient checks: the tightest solves

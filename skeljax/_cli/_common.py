@@ -1,8 +1,53 @@
-"""The refinement-configuration flags, defined once for every command that refines."""
+"""What the commands share: exit codes, reading inputs, atomic JSON, the configuration flags."""
 
 from __future__ import annotations
 
+import json
+import os
+import threading
 from pathlib import Path
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+
+
+def read_clips(path, fmt=None, topology=None):
+    from .. import read
+
+    clips = read(path, format=fmt, topology=topology)
+    if not clips:
+        from .._errors import InputError
+
+        raise InputError("no body track found in the file", path=path)
+    return clips
+
+
+def add_io_args(p, topology_help="reduce or map to this topology (preset name or .json/.toml file)"):
+    p.add_argument("--format", help="input format (default: detected from extension and content)")
+    p.add_argument("--topology", help=topology_help)
+
+
+def write_json(path: Path, data) -> None:
+    """Write JSON atomically (temporary file in the same folder + rename)."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+    tmp.write_text(json.dumps(data, indent=2, allow_nan=False) + "\n")
+    os.replace(tmp, path)
+
+
+def mean_cv(positions, topology) -> float:
+    import numpy as np
+
+    from .._metrics import bone_length_cv
+
+    cv = bone_length_cv(np.asarray(positions, dtype=np.float64), topology)
+    cv = cv[np.isfinite(cv)]
+    return float(cv.mean()) if cv.size else float("nan")
+
+
+def nan_to_none(x):
+    import math
+
+    return None if x is None or (isinstance(x, float) and not math.isfinite(x)) else x
+
 
 # Flag → RefineConfig.replace keyword.
 _FLAGS = ("lambda1", "lambda2", "lambda_accel", "solver", "init_frames", "rtol", "atol", "max_steps")
@@ -28,8 +73,8 @@ def add_config_args(p) -> None:
 def config_from_args(args):
     """The `RefineConfig` the flags describe: the `--config` file (or the preset), then the flags.
     Raises `InputError` naming the file for anything invalid."""
-    from ._config import RefineConfig
-    from ._errors import InputError
+    from .._config import RefineConfig
+    from .._errors import InputError
 
     data: dict = {}
     path = getattr(args, "config", None)
@@ -62,3 +107,10 @@ def config_from_args(args):
         return RefineConfig.from_dict(data)
     except (TypeError, ValueError) as e:
         raise InputError(f"invalid refinement configuration: {e}", path=path) from None
+
+
+def add_strategy_arg(p) -> None:
+    p.add_argument("--strategy", choices=("auto", "threads", "loop", "vmap"), default="auto",
+                   help="threads: one compiled solve per clip, one thread per CPU core (fastest on CPU); "
+                        "loop: the same on one thread; vmap: one vmapped solve per length bucket, sharded "
+                        "over all devices (accelerators); auto (default): threads on CPU, vmap otherwise")

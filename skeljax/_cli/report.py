@@ -6,7 +6,7 @@ import re
 from pathlib import Path
 
 
-def add_report_command(subparsers) -> None:
+def register_parser(subparsers) -> None:
     """Register the `report` subcommand on an argparse subparsers object."""
     p = subparsers.add_parser(
         "report", help="refine a recording and write figures (bone variance, lengths, predictions, skeletons)"
@@ -15,16 +15,16 @@ def add_report_command(subparsers) -> None:
     p.add_argument("-o", "--output", type=Path, help="output folder (default ./<input stem>_report)")
     p.add_argument("--format", help="input format (default: detected from extension and content)")
     p.add_argument("--topology", help="reduce or map to this topology (preset name or .json/.toml file)")
-    p.set_defaults(func=_cmd_report)
+    p.set_defaults(func=run)
 
 
 def _safe(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "_", text).strip("_") or "body"
 
 
-def _cmd_report(args) -> int:
-    from . import InputError, read, refine
-    from . import plot
+def run(args) -> int:
+    from .. import InputError, read, refine
+    from .. import plot
 
     clips = read(args.input, format=args.format, topology=args.topology)
     if not clips:

@@ -1,0 +1,77 @@
+"""The `skeljax` command line: one module per command, each with `register_parser(subparsers)`
+and `run(args)`. User errors print one line `error: …` and exit with status 2."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+from . import batch, convert, demo, info, refine, report, search
+from ._common import EXIT_FAILED, EXIT_OK, EXIT_USAGE
+
+__all__ = ["EXIT_FAILED", "EXIT_OK", "EXIT_USAGE", "build_parser", "main"]
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # argparse's own usage errors: one line, exit 2
+        self.print_usage(sys.stderr)
+        print(f"error: {message}", file=sys.stderr)
+        raise SystemExit(EXIT_USAGE)
+
+
+def _setup_jax(args) -> None:
+    # Set before JAX is first used. float32 is the default: on the demo clips it agrees with
+    # float64 to 0.01 mm mean / 1 mm max and solves 1.4–3x faster (README).
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    import jax
+
+    if getattr(args, "float64", False):  # otherwise leave JAX's (or JAX_ENABLE_X64's) choice
+        jax.config.update("jax_enable_x64", True)
+    from .._cache import disable_compilation_cache, enable_compilation_cache
+
+    if getattr(args, "no_cache", False):
+        disable_compilation_cache()
+    else:
+        enable_compilation_cache()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .. import __version__
+
+    parser = _Parser(prog="skeljax", description="Refine depth-camera skeletons (Li et al., Sensors 2019).")
+    parser.add_argument("--version", action="version", version=f"skeljax {__version__}")
+    parser.add_argument("--float64", action="store_true", help="solve in float64 (1.4–3x slower, measured; default float32)")
+    parser.add_argument("--no-cache", dest="no_cache", action="store_true",
+                        help="do not keep compiled programs on disk (default: kept in $SKELJAX_CACHE_DIR, "
+                             "else $XDG_CACHE_HOME/skeljax/jax, else ~/.cache/skeljax/jax; SKELJAX_CACHE_DIR=off "
+                             "switches it off too)")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+
+    for command in (info, convert, refine, demo, batch, search, report):
+        command.register_parser(sub)
+    return parser
+
+
+def main(argv=None) -> int:
+    from .._errors import SkeljaxError
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    _setup_jax(args)
+    try:
+        return int(args.func(args) or 0)
+    except SkeljaxError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except BrokenPipeError:
+        # `skeljax info FILE | head -1`: the reader left; no traceback (Python's documented recipe).
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return EXIT_OK
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return 130
+
+

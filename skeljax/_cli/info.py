@@ -1,0 +1,42 @@
+"""`skeljax info FILE`: joints, frames, fps, bodies, states, bone lengths, CV, L/R asymmetry."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from ._common import EXIT_OK, add_io_args, read_clips
+
+def run(args) -> int:
+    from .._metrics import clip_summary
+
+    clips = read_clips(args.input, args.format, args.topology)
+    summaries = [clip_summary(c) for c in clips]
+    if args.json:
+        print(json.dumps({"file": str(args.input), "bodies": summaries}, indent=2))
+        return EXIT_OK
+    print(f"{args.input}: {len(clips)} body track(s)")
+    for c, s in zip(clips, summaries):
+        print(f"\nbody {c.body_id if c.body_id is not None else 0}: topology {c.topology.name}, "
+              f"{c.n_joints} joints, {c.n_frames} frames, {c.fps:g} fps, {s['duration_s']:.2f} s")
+        print(f"  states: tracked {s['tracked']:.1%}, inferred {s['inferred']:.1%}, "
+              f"not tracked {s['not_tracked']:.1%}")
+        print(f"  {'bone':<30} {'mean (m)':>9} {'CV':>7}")
+        for b in s["bones"]:
+            mean = "—" if b["mean_length_m"] is None else f"{b['mean_length_m']:.3f}"
+            cv = "—" if b["cv"] is None else f"{b['cv']:.1%}"
+            print(f"  {b['name']:<30} {mean:>9} {cv:>7}")
+        if s["symmetric"]:
+            print(f"  {'left/right bones':<46} {'asymmetry':>9}")
+            for a in s["symmetric"]:
+                v = "—" if a["asymmetry"] is None else f"{a['asymmetry']:.1%}"
+                print(f"  {a['left'] + ' / ' + a['right']:<46} {v:>9}")
+    return EXIT_OK
+
+
+def register_parser(sub) -> None:
+    p = sub.add_parser("info", help="describe a recording: joints, frames, states, bone lengths")
+    p.add_argument("input", type=Path)
+    add_io_args(p)
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(func=run)

@@ -1,0 +1,80 @@
+"""`skeljax refine IN -o OUT`: refine every body of one recording."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from ._common import EXIT_FAILED, EXIT_OK, add_config_args, add_io_args, config_from_args, read_clips
+
+def refine_summary_rows(raw, refined) -> list[tuple[str, str, str]]:
+    """Before/after rows (bone-length CV, L/R asymmetry) for one body."""
+    import numpy as np
+
+    from .._metrics import bone_length_cv, lr_asymmetry
+
+    cv0 = np.nanmean(bone_length_cv(raw.positions, raw.topology))
+    cv1 = np.nanmean(bone_length_cv(refined.positions, raw.topology))
+    rows = [("mean bone-length CV", f"{cv0:.2%}", f"{cv1:.2%}")]
+    if raw.topology.symmetric:
+        a0 = np.nanmean(lr_asymmetry(raw.positions, raw.topology))
+        a1 = np.nanmean(lr_asymmetry(refined.positions, raw.topology))
+        rows.append(("mean L/R asymmetry", f"{a0:.2%}", f"{a1:.2%}"))
+    return rows
+
+
+def run(args) -> int:
+    from .. import write
+    from .._refine import refine
+
+    import numpy as np
+
+    from .._errors import InputError
+    from .._io._registry import check_writable
+
+    config = config_from_args(args)
+    check_writable(args.output, args.output_format)  # before any work: `-o out.parquet` fails now
+    clips = read_clips(args.input, args.format, args.topology)
+    for clip in clips:
+        if not np.isfinite(np.asarray(clip.positions)).all(axis=-1).any():
+            body = clip.body_id if clip.body_id is not None else 0
+            raise InputError(f"body {body}: no finite joint position in any frame: nothing to refine", path=args.input)
+    results, failed = [], 0
+    for clip in clips:
+        body = clip.body_id if clip.body_id is not None else 0
+        try:
+            r = refine(clip, config)
+        except ValueError as e:  # e.g. an empty track, or dense BFGS on a long clip
+            raise InputError(f"body {body}: cannot refine: {e}", path=args.input) from None
+        results.append(r)
+        status = "converged" if r.converged else "NOT converged (result kept; try --max-steps)"
+        failed += not r.converged
+        print(f"body {body}: {clip.n_frames} frames, {r.steps} steps, {r.seconds:.2f} s, {status}; "
+              f"energy {r.energy_initial:.4g} → {r.energy_final:.4g}; "
+              f"unreliable joint-frames {1 - r.reliable.mean():.1%}")
+        print("  terms: " + ", ".join(f"{k} {v:.4g}" for k, v in r.term_values.items()))
+        for name, before, after in refine_summary_rows(clip, r):
+            print(f"  {name:<22} {before:>8} → {after:>8}")
+    out = [r.clip for r in results]
+    fmt = check_writable(args.output, args.output_format)
+    options = {"raw": clips} if fmt.name == "mcap" else {}
+    if fmt.name == "npz":  # provenance (the NPZ contract only grows)
+        from .. import __version__
+
+        options["metadata"] = {
+            "config": config.to_json(), "skeljax_version": __version__,
+            "solver": json.dumps([{"steps": r.steps, "converged": r.converged, "terms": r.term_values} for r in results]),
+        }
+    write(args.output, out, format=fmt.name, **options)
+    print(f"wrote {args.output}")
+    return EXIT_FAILED if failed else EXIT_OK
+
+
+def register_parser(sub) -> None:
+    p = sub.add_parser("refine", help="refine one recording (every body in it)")
+    p.add_argument("input", type=Path)
+    p.add_argument("-o", "--output", type=Path, required=True, help="output file (.npz, .mcap, .csv)")
+    add_io_args(p)
+    p.add_argument("--output-format", help="output format (default: from the output extension)")
+    add_config_args(p)
+    p.set_defaults(func=run)
