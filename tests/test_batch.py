@@ -274,6 +274,10 @@ def test_batch_command_end_to_end(tmp_path, data, background):
     report = json.loads((out / "batch_report.json").read_text())
     assert report["files"] == {"total": 4, "done": 0, "skipped": 2, "failed": 2}
     assert (out / "a.npz").stat().st_mtime_ns == stamp
+    # The report is cumulative: the first run's finished clips are kept, with when.
+    assert sorted(Path(d["file"]).name for d in report["done_earlier"]) == ["a.npz", "b.npz"]
+    assert all(d["finished_unix"] > 0 and d["steps"] for d in report["done_earlier"])
+    assert [r["done"] for r in report["runs"]] == [2, 0]
     # --overwrite refines again; only good files: exit 0.
     with open(log, "w") as fh:
         rc = run_batch([src / "a.npz", src / "b.npz"], out, config=TIGHT, overwrite=True, progress=False, out=fh)

@@ -22,7 +22,8 @@ def read_clips(path, fmt=None, topology=None):
 
 
 def add_io_args(p, topology_help="reduce or map to this topology (preset name or .json/.toml file)"):
-    p.add_argument("--format", help="input format (default: detected from extension and content)")
+    p.add_argument("--format", "--input-format", dest="format",
+                   help="input format (default: detected from extension and content)")
     p.add_argument("--topology", help=topology_help)
 
 

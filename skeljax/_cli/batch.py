@@ -6,7 +6,9 @@ prints `error: …` and exits 2).
 
 from __future__ import annotations
 
+import dataclasses
 import glob
+import json
 import sys
 import time
 from pathlib import Path
@@ -140,10 +142,9 @@ def run_batch(
     Raises `InputError` for usage errors (no input matches, unknown format, two inputs with the
     same output name).
     """
-    from .. import __version__, read, write
-    from .._batch import BatchFailure, refine_batch
-    from .._errors import InputError
+    from .. import __version__, read
     from .._config import RefineConfig
+    from .._errors import InputError
 
     out = sys.stdout if out is None else out
     config = RefineConfig() if config is None else config
@@ -167,115 +168,173 @@ def run_batch(
         targets[f] = target
     output_dir.mkdir(parents=True, exist_ok=True)
 
-    started = time.time()
-    wall0 = time.perf_counter()
-    done, skipped, failed, not_converged = [], [], [], []
-    totals = {"clips": 0, "frames": 0, "refine_seconds": 0.0}
-    cv_before, cv_after = [], []
-    report_path = output_dir / REPORT_NAME
+    report = BatchReport(
+        path=output_dir / REPORT_NAME, output_dir=str(output_dir), format=fmt.name, strategy=strategy,
+        config=config.summary(), version=__version__, total_files=len(files),
+    )
+    report.carry_over(targets, overwrite)
     bar = _Progress(len(files), progress)
-    processed = 0
-
-    def report(finished: bool) -> dict:
-        rate = totals["frames"] / totals["refine_seconds"] if totals["refine_seconds"] > 0 else None
-        mean = (lambda xs: nan_to_none(sum(xs) / len(xs)) if xs else None)
-        return {
-            "command": "batch",
-            "skeljax_version": __version__,
-            "finished": finished,
-            "started_unix": started,
-            "wall_seconds": time.perf_counter() - wall0,
-            "output_dir": str(output_dir),
-            "format": fmt.name,
-            "strategy": strategy,
-            "config": config.summary(),
-            "files": {"total": len(files), "done": len(done), "skipped": len(skipped), "failed": len(failed)},
-            "clips": totals["clips"],
-            "frames": totals["frames"],
-            "refine_seconds": totals["refine_seconds"],
-            "frames_per_second": rate,
-            "mean_bone_length_cv": {"before": mean(cv_before), "after": mean(cv_after)},
-            "not_converged": not_converged,
-            "done": done,
-            "skipped": skipped,
-            "failed": failed,
-        }
-
-    def flush(pending):
-        if not pending:
-            return
-        clips = [c for _, cs in pending for c in cs]
-        t = time.perf_counter()
-        try:
-            results = refine_batch(clips, config, strategy=strategy)
-        except Exception as e:  # refine_batch isolates clips; this is a last resort
-            results = [BatchFailure(i, c, "error", f"{type(e).__name__}: {e}") for i, c in enumerate(clips)]
-        seconds = time.perf_counter() - t
-        k = 0
-        for f, cs in pending:
-            res = results[k : k + len(cs)]
-            k += len(cs)
-            # A solve that ran out of steps still holds a finite, nearly converged result: keep it
-            # (as `skeljax refine` does) and say so in the report.
-            slow = [(i, r) for i, r in enumerate(res)
-                    if isinstance(r, BatchFailure) and r.code == "not_converged" and r.result is not None]
-            res = [r.result if isinstance(r, BatchFailure) and r.code == "not_converged" and r.result is not None
-                   else r for r in res]
-            bad = [(i, r) for i, r in enumerate(res) if isinstance(r, BatchFailure)]
-            if bad:
-                failed.append({
-                    "file": str(f), "stage": "refine",
-                    "reason": "; ".join(f"body {i}: {r.reason}" for i, r in bad),
-                    "bodies": [{"body": i, "code": r.code, "reason": r.reason} for i, r in bad],
-                })
-                continue
-            try:
-                write(targets[f], [r.clip for r in res], format=fmt.name)
-            except Exception as e:
-                failed.append({"file": str(f), "stage": "write", "reason": f"{type(e).__name__}: {e}"})
-                continue
-            n_frames = sum(c.n_frames for c in cs)
-            done.append({"file": str(f), "output": str(targets[f]), "bodies": len(cs), "frames": n_frames,
-                         "steps": [r.steps for r in res], "converged": [r.converged for r in res]})
-            for i, r in slow:
-                not_converged.append({"file": str(f), "body": i, "steps": r.result.steps, "reason": r.reason})
-            totals["clips"] += len(cs)
-            totals["frames"] += n_frames
-            for c, r in zip(cs, res):
-                cv_before.append(mean_cv(c.positions, c.topology))
-                cv_after.append(mean_cv(r.positions, c.topology))
-        totals["refine_seconds"] += seconds
-        write_json(report_path, report(False))
-
-    pending, n_pending = [], 0
-    for f in files:
-        processed += 1
+    pending: list[tuple[Path, list]] = []
+    for processed, f in enumerate(files, 1):
         target = targets[f]
         if target.exists() and not overwrite:
-            skipped.append({"file": str(f), "output": str(target)})
+            report.skipped.append({"file": str(f), "output": str(target)})
             continue
         try:
             clips = read(f, format=input_format, topology=topology)
         except Exception as e:  # an unreadable file is logged, the run goes on
-            failed.append({"file": str(f), "stage": "read", "reason": str(e) if isinstance(e, InputError)
-                           else f"{type(e).__name__}: {e}"})
+            report.fail(f, "read", str(e) if isinstance(e, InputError) else f"{type(e).__name__}: {e}")
             continue
         if not clips:
-            failed.append({"file": str(f), "stage": "read", "reason": "no body track in the file"})
+            report.fail(f, "read", "no body track in the file")
             continue
         pending.append((f, clips))
-        n_pending += len(clips)
-        if n_pending >= batch_size:
-            flush(pending)
-            pending, n_pending = [], 0
-            bar.update(processed, totals["clips"], totals["frames"], totals["refine_seconds"])
-    flush(pending)
-    bar.update(processed, totals["clips"], totals["frames"], totals["refine_seconds"])
+        if sum(len(cs) for _, cs in pending) >= batch_size:
+            _refine_files(pending, targets, fmt, config, strategy, report)
+            pending = []
+            bar.update(processed, report.clips, report.frames, report.refine_seconds)
+    _refine_files(pending, targets, fmt, config, strategy, report)
+    bar.update(len(files), report.clips, report.frames, report.refine_seconds)
     bar.close()
-    final = report(True)
-    write_json(report_path, final)
-    _print_summary(final, report_path, out)
-    return EXIT_FAILED if failed else EXIT_OK
+    final = report.write(finished=True)
+    _print_summary(final, report.path, out)
+    return EXIT_FAILED if report.failed else EXIT_OK
+
+
+@dataclasses.dataclass
+class BatchReport:
+    """What a batch run did, written to `OUTPUT_DIR/batch_report.json` after every chunk.
+
+    Cumulative over reruns: outputs an earlier run finished, and still on disk, are listed under
+    `done_earlier` (with when), and every run appends one line to `runs`.
+    """
+
+    path: Path
+    output_dir: str
+    format: str
+    strategy: str
+    config: dict
+    version: str
+    total_files: int
+    started: float = dataclasses.field(default_factory=time.time)
+    wall0: float = dataclasses.field(default_factory=time.perf_counter)
+    done: list = dataclasses.field(default_factory=list)
+    skipped: list = dataclasses.field(default_factory=list)
+    failed: list = dataclasses.field(default_factory=list)
+    not_converged: list = dataclasses.field(default_factory=list)
+    done_earlier: list = dataclasses.field(default_factory=list)
+    runs: list = dataclasses.field(default_factory=list)
+    clips: int = 0
+    frames: int = 0
+    refine_seconds: float = 0.0
+    cv_before: list = dataclasses.field(default_factory=list)
+    cv_after: list = dataclasses.field(default_factory=list)
+
+    def carry_over(self, targets: dict, overwrite: bool) -> None:
+        """Keep an earlier report's finished entries whose outputs this run will not redo."""
+        try:
+            old = json.loads(self.path.read_text())
+        except (OSError, ValueError):
+            return
+        if not isinstance(old, dict):
+            return
+        redo = {str(f) for f, t in targets.items() if overwrite or not t.exists()}
+        seen = set()
+        for entry in [*old.get("done_earlier", []), *old.get("done", [])]:
+            if not isinstance(entry, dict) or entry.get("file") in redo or entry.get("file") in seen:
+                continue
+            if entry.get("output") and Path(entry["output"]).exists():
+                entry.setdefault("finished_unix", old.get("started_unix"))
+                seen.add(entry.get("file"))
+                self.done_earlier.append(entry)
+        self.runs = [r for r in old.get("runs", []) if isinstance(r, dict)]
+
+    def fail(self, file, stage: str, reason: str, **extra) -> None:
+        self.failed.append({"file": str(file), "stage": stage, "reason": reason, **extra})
+
+    def to_json(self, finished: bool) -> dict:
+        rate = self.frames / self.refine_seconds if self.refine_seconds > 0 else None
+        mean = (lambda xs: nan_to_none(sum(xs) / len(xs)) if xs else None)  # noqa: E731
+        wall = time.perf_counter() - self.wall0
+        run = {"started_unix": self.started, "wall_seconds": wall, "done": len(self.done),
+               "skipped": len(self.skipped), "failed": len(self.failed), "finished": finished}
+        return {
+            "command": "batch",
+            "skeljax_version": self.version,
+            "finished": finished,
+            "started_unix": self.started,
+            "wall_seconds": wall,
+            "output_dir": self.output_dir,
+            "format": self.format,
+            "strategy": self.strategy,
+            "config": self.config,
+            "files": {"total": self.total_files, "done": len(self.done), "skipped": len(self.skipped),
+                      "failed": len(self.failed)},
+            "clips": self.clips,
+            "frames": self.frames,
+            "refine_seconds": self.refine_seconds,
+            "frames_per_second": rate,
+            "mean_bone_length_cv": {"before": mean(self.cv_before), "after": mean(self.cv_after)},
+            "not_converged": self.not_converged,
+            "done": self.done,
+            "skipped": self.skipped,
+            "failed": self.failed,
+            "done_earlier": self.done_earlier,
+            "runs": [*self.runs, run],
+        }
+
+    def write(self, finished: bool = False) -> dict:
+        data = self.to_json(finished)
+        write_json(self.path, data)
+        return data
+
+
+def _refine_files(pending, targets, fmt, config, strategy, report: BatchReport) -> None:
+    """Refine the clips of `pending` files in one `refine_batch` call; write each file's output."""
+    from .. import write
+    from .._batch import BatchFailure, refine_batch
+
+    if not pending:
+        return
+    clips = [c for _, cs in pending for c in cs]
+    t = time.perf_counter()
+    try:
+        results = refine_batch(clips, config, strategy=strategy)
+    except Exception as e:  # refine_batch isolates clips; this is a last resort
+        results = [BatchFailure(i, c, "error", f"{type(e).__name__}: {e}") for i, c in enumerate(clips)]
+    report.refine_seconds += time.perf_counter() - t
+    k = 0
+    for f, cs in pending:
+        res = results[k : k + len(cs)]
+        k += len(cs)
+        # A solve that ran out of steps still holds a finite, nearly converged result: keep it
+        # (as `skeljax refine` does) and say so in the report.
+        slow = [(i, r) for i, r in enumerate(res)
+                if isinstance(r, BatchFailure) and r.code == "not_converged" and r.result is not None]
+        res = [r.result if isinstance(r, BatchFailure) and r.code == "not_converged" and r.result is not None
+               else r for r in res]
+        bad = [(i, r) for i, r in enumerate(res) if isinstance(r, BatchFailure)]
+        if bad:
+            report.fail(f, "refine", "; ".join(f"body {i}: {r.reason}" for i, r in bad),
+                        bodies=[{"body": i, "code": r.code, "reason": r.reason} for i, r in bad])
+            continue
+        try:
+            write(targets[f], [r.clip for r in res], format=fmt.name)
+        except Exception as e:
+            report.fail(f, "write", f"{type(e).__name__}: {e}")
+            continue
+        n_frames = sum(c.n_frames for c in cs)
+        report.done.append({"file": str(f), "output": str(targets[f]), "bodies": len(cs), "frames": n_frames,
+                            "steps": [r.steps for r in res], "converged": [r.converged for r in res],
+                            "finished_unix": time.time()})
+        for i, r in slow:
+            report.not_converged.append({"file": str(f), "body": i, "steps": r.result.steps, "reason": r.reason})
+        report.clips += len(cs)
+        report.frames += n_frames
+        for c, r in zip(cs, res):
+            report.cv_before.append(mean_cv(c.positions, c.topology))
+            report.cv_after.append(mean_cv(r.positions, c.topology))
+    report.write()
 
 
 def _print_summary(rep: dict, report_path: Path, out) -> None:

@@ -88,7 +88,7 @@ def detect_format(path: str | os.PathLike, *, for_writing: bool = False) -> Form
         if f.sniff is None or f.sniff(path, head):
             return f
     raise InputError(
-        "unrecognised file format; pass --format with one of: " + ", ".join(sorted(FORMATS)),
+        "unrecognised file format; pass --input-format (or --format) with one of: " + ", ".join(sorted(FORMATS)),
         path=path,
     )
 
