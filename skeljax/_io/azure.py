@@ -35,10 +35,10 @@ from typing import Any
 import numpy as np
 
 from .._clip import NOT_TRACKED, TRACKED, Clip
-from .._errors import FormatError, InputError
+from .._errors import FormatError
 from .._topology import AZURE_KINECT, Topology
 from ._registry import Format
-from .kinect_csv import estimate_fps, float_table, fmt_float, read_text_lines
+from .kinect_csv import estimate_fps, float_table, fmt_float, read_text_lines, write_body_rows
 
 MM_PER_M = 1000.0
 # k4abt confidence level → skeljax state: NONE → not tracked, LOW → inferred, MEDIUM/HIGH → tracked.
@@ -185,39 +185,19 @@ def write_azure_csv(path: Path, clips: list[Clip]) -> None:
     column is `clip.confidence` when present, else the state (0, 1, 2 → NONE, LOW, MEDIUM).
     Frames where a clip has no joint at all are not written.
     """
-    if not clips:
-        raise InputError("nothing to write: no clips", path=path)
     header = ["timestamp", "body_idx"] + [f"{j} ({c})" for j in AZURE_KINECT.joints for c in "cxyz"]
-    records = []
-    used: set[int] = set()
-    for k, clip in enumerate(clips):
-        if clip.topology.joints != AZURE_KINECT.joints:
-            raise InputError(
-                f"an Azure Kinect CSV holds the 32 k4abt joints; clip {k} has topology {clip.topology.name!r}",
-                path=path,
-            )
-        try:
-            body = int(clip.body_id)
-        except (TypeError, ValueError):
-            body = k
-        if body in used:
-            raise InputError(f"two clips would share body_idx {body}", path=path)
-        used.add(body)
-        times = np.rint(clip.times * 1e6).astype(np.int64)
-        conf = clip.states if clip.confidence is None else clip.confidence
+
+    def row(clip, body, f, time_us):
+        conf = clip.states[f] if clip.confidence is None else clip.confidence[f]
         conf = np.where(np.isfinite(conf), conf, 0).astype(np.int64)
-        mm = skeljax_to_k4a(clip.positions)
-        for f in np.flatnonzero(np.isfinite(clip.positions).all(-1).any(-1)):
-            fields = [str(times[f]), str(body)]
-            xyz = fmt_float(mm[f])
-            for j in range(clip.n_joints):
-                fields.append(str(conf[f, j]))
-                fields.extend(xyz[3 * j: 3 * j + 3])
-            records.append((times[f], body, ";".join(fields)))
-    records.sort(key=lambda r: (r[0], r[1]))
-    with open(path, "w", newline="") as fh:
-        fh.write(";".join(header) + "\n")
-        fh.writelines(r[2] + "\n" for r in records)
+        xyz = fmt_float(skeljax_to_k4a(clip.positions[f]))
+        fields = [str(time_us), str(body)]
+        for j in range(clip.n_joints):
+            fields.append(str(conf[j]))
+            fields.extend(xyz[3 * j: 3 * j + 3])
+        return fields
+
+    write_body_rows(path, clips, AZURE_KINECT, "an Azure Kinect CSV", "body_idx", header, ";", row)
 
 
 def _sniff_csv(path: Path, head: bytes) -> bool:

@@ -153,6 +153,38 @@ def fmt_float(values: np.ndarray) -> list[str]:
     return [repr(v) for v in np.asarray(values, dtype=np.float64).ravel().tolist()]
 
 
+def write_body_rows(
+    path: Path, clips: list[Clip], target: Topology, what: str, id_name: str, header: list[str], sep: str, row
+) -> None:
+    """The multi-body CSV writers' shared loop: each clip must have `target`'s joints; its id is
+    its integer `body_id`, else its index (ids must differ); `row(clip, id, frame, time_us)` gives
+    one line's fields for every frame with any joint; lines are sorted by time, then id."""
+    if not clips:
+        raise InputError("nothing to write: no clips", path=path)
+    records = []
+    used: set[int] = set()
+    for k, clip in enumerate(clips):
+        if clip.topology.joints != target.joints:
+            raise InputError(
+                f"{what} holds the {target.n_joints} {target.name} joints; clip {k} has topology {clip.topology.name!r}",
+                path=path,
+            )
+        try:
+            uid = int(clip.body_id)
+        except (TypeError, ValueError):
+            uid = k
+        if uid in used:
+            raise InputError(f"two clips would share {id_name} {uid}", path=path)
+        used.add(uid)
+        times = np.rint(clip.times * 1e6).astype(np.int64)
+        for f in np.flatnonzero(np.isfinite(clip.positions).all(-1).any(-1)):
+            records.append((times[f], uid, sep.join(row(clip, uid, f, times[f]))))
+    records.sort(key=lambda r: (r[0], r[1]))
+    with open(path, "w", newline="") as fh:
+        fh.write(sep.join(header) + "\n")
+        fh.writelines(r[2] + "\n" for r in records)
+
+
 def _check_joints(clip: Clip, target: Topology, path: Path, fmt: str) -> None:
     if clip.topology.joints != target.joints:
         raise InputError(

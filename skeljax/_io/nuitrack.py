@@ -41,10 +41,10 @@ from pathlib import Path
 import numpy as np
 
 from .._clip import NOT_TRACKED, TRACKED, Clip
-from .._errors import FormatError, InputError
+from .._errors import FormatError
 from .._topology import NUITRACK, Topology
 from ._registry import Format
-from .kinect_csv import estimate_fps, float_table, fmt_float, read_text_lines
+from .kinect_csv import estimate_fps, float_table, fmt_float, read_text_lines, write_body_rows
 
 _MM_THRESHOLD = 20.0  # median |z| above this means millimetres (a person 20 m away is implausible)
 _AXES = np.array([-1.0, 1.0, 1.0])  # NuiTrack (x right, y up, z forward) <-> skeljax (x left)
@@ -183,33 +183,13 @@ def write_nuitrack_csv(path: Path, clips: list[Clip]) -> None:
     The user `id` is the clip's `body_id` when it is an integer, else its index; rows are sorted
     by timestamp, then id; frames where a clip has no joint are not written.
     """
-    if not clips:
-        raise InputError("nothing to write: no clips", path=path)
     header = ["timestamp", "serial", "id"] + [f"{_enum_name(j)}.{c}" for j in NUITRACK.joints for c in "xyz"]
-    records = []
-    used: set[int] = set()
-    for k, clip in enumerate(clips):
-        if clip.topology.joints != NUITRACK.joints:
-            raise InputError(
-                f"a NuiTrack CSV holds the 20 nuitrack joints; clip {k} has topology {clip.topology.name!r}",
-                path=path,
-            )
-        try:
-            uid = int(clip.body_id)
-        except (TypeError, ValueError):
-            uid = k
-        if uid in used:
-            raise InputError(f"two clips would share user id {uid}", path=path)
-        used.add(uid)
-        times = np.rint(clip.times * 1e6).astype(np.int64)
-        pos = clip.positions * _AXES
-        for f in np.flatnonzero(np.isfinite(clip.positions).all(-1).any(-1)):
-            values = ["" if v == "nan" else v for v in fmt_float(pos[f])]
-            records.append((times[f], uid, ",".join([str(times[f]), "", str(uid), *values])))
-    records.sort(key=lambda r: (r[0], r[1]))
-    with open(path, "w", newline="") as fh:
-        fh.write(",".join(header) + "\n")
-        fh.writelines(r[2] + "\n" for r in records)
+
+    def row(clip, uid, f, time_us):
+        values = ["" if v == "nan" else v for v in fmt_float(clip.positions[f] * _AXES)]
+        return [str(time_us), "", str(uid), *values]
+
+    write_body_rows(path, clips, NUITRACK, "a NuiTrack CSV", "user id", header, ",", row)
 
 
 def _sniff(path: Path, head: bytes) -> bool:
