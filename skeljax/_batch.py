@@ -27,7 +27,7 @@ import math
 import os
 import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 
 import equinox as eqx
@@ -283,12 +283,13 @@ def _run_loop(items, length, config, topology, results):
         results[index] = _solve_one(index, clip, length, config, topology)
 
 
-def _run_threads(buckets, config, results, workers: int):
+def _run_threads(buckets, config, results, workers: int, progress=None):
     """Every clip of every bucket on a pool of threads (XLA runs each solve on the calling thread
     and releases the GIL): one clip per bucket first, alone, so that each program compiles once."""
     jobs = []
     for (topology, length), items in buckets.items():
         index, clip = items[0]
+        _notify(progress, event="bucket", topology=topology.name, length=length, clips=len(items))
         results[index] = _solve_one(index, clip, length, config, topology)
         jobs.extend((index, clip, length, topology) for index, clip in items[1:])
     with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
@@ -319,6 +320,23 @@ def _run_vmap(items, length, config, topology, results, chunk, devices):
                 results[index] = BatchFailure(index, clip, "error", f"{type(e).__name__}: {e}")
 
 
+class _Results:
+    """The per-clip outputs, reporting each one as it is set (thread-safe: one slot per clip)."""
+
+    def __init__(self, n: int, progress):
+        self.items: list = [None] * n
+        self.progress = progress
+
+    def __setitem__(self, index: int, value) -> None:
+        self.items[index] = value
+        _notify(self.progress, event="clip", index=index, ok=not isinstance(value, BatchFailure))
+
+
+def _notify(progress, **event) -> None:
+    if progress is not None:
+        progress(event)
+
+
 def refine_batch(
     clips: Sequence[Clip],
     config: RefineConfig | None = None,
@@ -328,6 +346,7 @@ def refine_batch(
     chunk: int = DEFAULT_CHUNK,
     devices: Sequence[jax.Device] | None = None,
     workers: int | None = None,
+    progress: Callable[[dict], None] | None = None,
 ) -> list[Refined | BatchFailure]:
     """Refine many clips (Algorithm 1 of the paper on each), one compiled program per bucket shape.
 
@@ -346,6 +365,10 @@ def refine_batch(
       then to a multiple of the device count, with copies of a real clip).
     - `devices`: the devices to shard over with `"vmap"`; default `jax.devices()`.
     - `workers`: threads for `"threads"`; default the usable CPU cores (`cpu_workers()`).
+    - `progress`: called with a dict per event, from any thread: `{"event": "start", "clips",
+      "buckets"}`, `{"event": "bucket", "topology", "length", "clips"}` before a bucket's first
+      solve (which compiles its program unless cached), `{"event": "clip", "index", "ok"}` as each
+      clip finishes.
 
     **Returns:** one entry per input clip, in order: a `Refined` (its `seconds` is the clip's share
     of its bucket's wall time), or a `BatchFailure` when the clip has no data, the solver did not
@@ -357,7 +380,7 @@ def refine_batch(
     strategy = default_strategy() if strategy == "auto" else strategy
     if strategy not in STRATEGIES:
         raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
-    results: list[Refined | BatchFailure | None] = [None] * len(clips)
+    results = _Results(len(clips), progress)
     buckets: dict[tuple[Topology, int], list[tuple[int, Clip]]] = {}
     for index, clip in enumerate(clips):
         bad = _pre_check(clip)
@@ -366,12 +389,14 @@ def refine_batch(
             continue
         key = (clip.topology, bucket_length(clip.n_frames, bucket_sizes))
         buckets.setdefault(key, []).append((index, clip))
+    _notify(progress, event="start", clips=len(clips), buckets=len(buckets))
     if strategy == "threads":
-        _run_threads(buckets, config, results, cpu_workers() if workers is None else workers)
-        return results  # type: ignore[return-value]
+        _run_threads(buckets, config, results, cpu_workers() if workers is None else workers, progress)
+        return results.items  # type: ignore[return-value]
     for (topology, length), items in buckets.items():
+        _notify(progress, event="bucket", topology=topology.name, length=length, clips=len(items))
         if strategy == "vmap":
             _run_vmap(items, length, config, topology, results, chunk, devices)
         else:
             _run_loop(items, length, config, topology, results)
-    return results  # type: ignore[return-value]
+    return results.items  # type: ignore[return-value]

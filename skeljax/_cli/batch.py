@@ -10,6 +10,7 @@ import dataclasses
 import glob
 import json
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -82,24 +83,59 @@ def _output_format(name: str | None):
 
 
 class _Progress:
-    """One stderr status line: rewritten in place on a terminal, one line per update otherwise."""
+    """The status line on stderr: rewritten in place on a terminal (every clip), plain lines at
+    most every `LOG_EVERY` seconds otherwise (a log file), and a line whenever a new length bucket
+    starts (its first solve compiles the bucket's program unless the cache holds it)."""
+
+    LOG_EVERY = 2.0
 
     def __init__(self, total_files: int, enabled: bool = True):
         self.total = total_files
         self.enabled = enabled
         self.tty = sys.stderr.isatty()
         self.start = time.perf_counter()
+        self.last = -float("inf")
+        self.files = self.clips = self.frames = 0
+        self.refine_seconds = 0.0
+        self.chunk_done = 0
+        self.lock = threading.Lock()
+
+    def _line(self) -> str:
+        rate = self.frames / self.refine_seconds if self.refine_seconds > 0 else 0.0
+        return (f"[{self.files}/{self.total} files] {self.clips + self.chunk_done} clips, {self.frames} frames, "
+                f"{rate:,.0f} frames/s, {time.perf_counter() - self.start:.0f} s")
+
+    def _show(self, line: str, force: bool = False) -> None:
+        now = time.perf_counter()
+        if self.tty:
+            print("\r" + line.ljust(79), end="", file=sys.stderr, flush=True)
+        elif force or now - self.last >= self.LOG_EVERY:
+            print(line, file=sys.stderr, flush=True)
+        else:
+            return
+        self.last = now
+
+    def event(self, ev: dict) -> None:
+        """`refine_batch`'s progress callback."""
+        if not self.enabled:
+            return
+        with self.lock:
+            if ev["event"] == "bucket":
+                if self.tty:
+                    print(file=sys.stderr)
+                self._show(f"{ev['clips']} clips of ≤ {ev['length']} frames ({ev['topology']}): compiling "
+                           "their program on first use (kept in the cache)…", force=True)
+            elif ev["event"] == "clip":
+                self.chunk_done += 1
+                self._show(self._line())
 
     def update(self, files: int, clips: int, frames: int, refine_seconds: float) -> None:
         if not self.enabled:
             return
-        rate = frames / refine_seconds if refine_seconds > 0 else 0.0
-        line = (f"[{files}/{self.total} files] {clips} clips, {frames} frames, {rate:,.0f} frames/s, "
-                f"{time.perf_counter() - self.start:.0f} s")
-        if self.tty:
-            print("\r" + line.ljust(79), end="", file=sys.stderr, flush=True)
-        else:
-            print(line, file=sys.stderr, flush=True)
+        with self.lock:
+            self.files, self.clips, self.frames, self.refine_seconds = files, clips, frames, refine_seconds
+            self.chunk_done = 0
+            self._show(self._line(), force=True)
 
     def close(self) -> None:
         if self.enabled and self.tty:
@@ -174,6 +210,7 @@ def run_batch(
     )
     report.carry_over(targets, overwrite)
     bar = _Progress(len(files), progress)
+    bar.update(0, 0, 0, 0.0)  # a first line at once: reading and compiling come next
     pending: list[tuple[Path, list]] = []
     for processed, f in enumerate(files, 1):
         target = targets[f]
@@ -190,10 +227,10 @@ def run_batch(
             continue
         pending.append((f, clips))
         if sum(len(cs) for _, cs in pending) >= batch_size:
-            _refine_files(pending, targets, fmt, config, strategy, report)
+            _refine_files(pending, targets, fmt, config, strategy, report, bar.event)
             pending = []
             bar.update(processed, report.clips, report.frames, report.refine_seconds)
-    _refine_files(pending, targets, fmt, config, strategy, report)
+    _refine_files(pending, targets, fmt, config, strategy, report, bar.event)
     bar.update(len(files), report.clips, report.frames, report.refine_seconds)
     bar.close()
     final = report.write(finished=True)
@@ -289,7 +326,7 @@ class BatchReport:
         return data
 
 
-def _refine_files(pending, targets, fmt, config, strategy, report: BatchReport) -> None:
+def _refine_files(pending, targets, fmt, config, strategy, report: BatchReport, progress=None) -> None:
     """Refine the clips of `pending` files in one `refine_batch` call; write each file's output."""
     from .. import write
     from .._batch import BatchFailure, refine_batch
@@ -299,7 +336,7 @@ def _refine_files(pending, targets, fmt, config, strategy, report: BatchReport) 
     clips = [c for _, cs in pending for c in cs]
     t = time.perf_counter()
     try:
-        results = refine_batch(clips, config, strategy=strategy)
+        results = refine_batch(clips, config, strategy=strategy, progress=progress)
     except Exception as e:  # refine_batch isolates clips; this is a last resort
         results = [BatchFailure(i, c, "error", f"{type(e).__name__}: {e}") for i, c in enumerate(clips)]
     report.refine_seconds += time.perf_counter() - t
