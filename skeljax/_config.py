@@ -95,11 +95,18 @@ WEIGHT_ALIASES: dict[str, tuple[str, ...]] = {
 _ADDABLE = {"acceleration": E.AccelerationTerm, "velocity": E.VelocityTerm, "damping": E.DampingTerm}
 
 
-def default_terms(lambda1=0.2, lambda2=1.0, lambda_accel=0.2, damping=1e-6) -> tuple[AbstractTerm, ...]:
-    """The default composition: eq. 10–11 plus an acceleration penalty and damping. λ2 = 1 and
-    λ_accel = 0.2 were measured best against ground truth (benchmarks/results/accuracy.md)."""
+def default_terms(
+    lambda1=0.2, lambda2=1.0, lambda_accel=0.2, damping=1e-6, observation_scale: float | None = 0.03
+) -> tuple[AbstractTerm, ...]:
+    """The default composition: eq. 10–11 with a Huber loss (δ = `observation_scale`, metres) on
+    the observation part, plus an acceleration penalty and damping; `observation_scale=None` gives
+    the plain sum of squares (the default of skeljax 0.1). λ2 = 1, λ_accel = 0.2 and the Huber
+    loss were measured best against ground truth (benchmarks/results/accuracy*.md)."""
+    observation = E.ObservationTerm(lambda1)
+    if observation_scale is not None:
+        observation = E.Huber(observation, scale=observation_scale)
     return (
-        E.ObservationTerm(lambda1),
+        observation,
         E.PredictionTerm(lambda1),
         E.SymmetricBoneLengthTerm(lambda2),
         E.AccelerationTerm(lambda_accel),
@@ -117,8 +124,9 @@ class RefineConfig(eqx.Module):
 
     **Fields:**
 
-    - `terms`: the energy, a tuple of `AbstractTerm`s (default `default_terms()`: observation and
-      prediction at λ1 = 0.2, symmetric bone lengths at λ2 = 1, acceleration at 0.2, damping).
+    - `terms`: the energy, a tuple of `AbstractTerm`s (default `default_terms()`: observation
+      (Huber, δ = 3 cm) and prediction at λ1 = 0.2, symmetric bone lengths at λ2 = 1,
+      acceleration at 0.2, damping).
     - `weighting`: an `AbstractWeighting` (default `TrustedWeighting()`; `PaperWeighting()`).
     - `reference`: `ReferenceLengthOptions` (eq. 1–5); `trust`: `TrustOptions` (Sec. 4.3).
     - `solver`: an optimistix minimiser (default `optx.LBFGS(rtol=1e-6, atol=1e-6)`; tolerances

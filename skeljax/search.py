@@ -406,14 +406,11 @@ def grid(
 
     **Returns:** a `GridResult` with `values` of shape `[len(lambda1s), len(lambda2s)]`.
     """
-    start = time.perf_counter()
-    a1, a2 = _positive("lambda1s", lambda1s), _positive("lambda2s", lambda2s)
-    l1, l2 = np.meshgrid(a1, a2, indexing="ij")
-    evaluated = _evaluate(
-        clips, {"lambda1": l1.ravel(), "lambda2": l2.ravel()}, criterion, references, config, holdout_fraction=holdout_fraction,
-        seed=seed, bucket_sizes=bucket_sizes, chunk=chunk, devices=devices, strategy=strategy,
+    return weight_grid(
+        clips, {"lambda1": lambda1s, "lambda2": lambda2s}, criterion, references, config,
+        holdout_fraction=holdout_fraction, seed=seed, bucket_sizes=bucket_sizes, chunk=chunk, devices=devices,
+        strategy=strategy,
     )
-    return _grid_result(criterion, l1, l2, l1.shape, evaluated, len(clips), time.perf_counter() - start)
 
 
 def ratio_grid(

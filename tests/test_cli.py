@@ -145,3 +145,11 @@ def test_info_into_a_closed_pipe_has_no_traceback(npz):
     proc = subprocess.run(f"{sys.executable} -m skeljax info {npz} | head -1", shell=True,
                           capture_output=True, text=True)
     assert proc.stdout.strip() and "Traceback" not in proc.stderr and "BrokenPipe" not in proc.stderr
+
+
+def test_a_misspelt_flag_shows_the_subcommand_usage_and_the_near_name(npz, tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["refine", str(npz), "-o", str(tmp_path / "o.npz"), "--lamda2", "3"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "usage: skeljax refine" in err and "did you mean --lambda2?" in err

@@ -113,8 +113,10 @@ def test_presets_reproduce_the_closed_energy(preset):
     # Golden outputs of skeljax 0.1.0 (the energy before it was split into terms).
     golden = np.load(GOLDEN)
     _, noisy = synth.kinect_like_demo(seed=3, severity="moderate", seconds=2)
-    make = RefineConfig.paper if preset == "paper" else RefineConfig
-    r = skeljax.refine(noisy.clip, make(rtol=1e-10, atol=1e-10))
+    # The default of 0.1 is today's default without the Huber loss on the observations.
+    closed = RefineConfig(terms=skeljax.default_terms(observation_scale=None))
+    config = RefineConfig.paper() if preset == "paper" else closed
+    r = skeljax.refine(noisy.clip, config.replace(rtol=1e-10, atol=1e-10))
     assert np.abs(r.positions - golden[preset]).max() < 1e-5  # 0.01 mm
     np.testing.assert_allclose(r.bone_lengths, golden[preset + "_lengths"], atol=1e-5)
 
@@ -139,9 +141,9 @@ def test_huber_data_term_resists_gross_outliers():
     pos = clip.positions.copy()
     pos[20:23, 4] += np.array([0.25, 0.0, 0.0])  # a tracked outlier burst
     clip = clip.replace(positions=pos)
-    plain = skeljax.refine(clip, RefineConfig(rtol=1e-9, atol=1e-9))
-    terms = tuple(skeljax.Huber(t, scale=0.02) if t.name == "observation" else t for t in RefineConfig().terms)
-    robust = skeljax.refine(clip, RefineConfig(terms=terms, rtol=1e-9, atol=1e-9))
+    plain = skeljax.refine(clip, RefineConfig(terms=skeljax.default_terms(observation_scale=None), rtol=1e-9, atol=1e-9))
+    robust = skeljax.refine(clip, RefineConfig(rtol=1e-9, atol=1e-9))  # the default: Huber, δ = 3 cm
+    assert isinstance(RefineConfig().terms[0], skeljax.Huber)
     e_plain = np.linalg.norm(plain.positions[20:23, 4] - clean[20:23, 4], axis=-1).mean()
     e_robust = np.linalg.norm(robust.positions[20:23, 4] - clean[20:23, 4], axis=-1).mean()
     assert e_robust <= e_plain + 1e-6

@@ -51,14 +51,30 @@ def build_parser() -> argparse.ArgumentParser:
 
     for command in (info, convert, refine, demo, batch, search, report):
         command.register_parser(sub)
+    parser.set_defaults(commands=sub.choices)
     return parser
+
+
+def _reject_unknown(args, extras) -> None:
+    """An unknown flag: the subcommand's usage and the nearest flag it has (argparse would print
+    the top-level usage)."""
+    import difflib
+
+    command = args.commands[args.command]
+    flags = [o for a in command._actions for o in a.option_strings]
+    first = next((e for e in extras if e.startswith("-")), extras[0])
+    near = difflib.get_close_matches(first.split("=", 1)[0], flags, n=1, cutoff=0.6)
+    hint = f" (did you mean {near[0]}?)" if near else ""
+    command.error(f"unrecognized arguments: {' '.join(extras)}{hint}")
 
 
 def main(argv=None) -> int:
     from .._errors import SkeljaxError
 
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, extras = parser.parse_known_args(argv)
+    if extras:
+        _reject_unknown(args, extras)
     _setup_jax(args)
     try:
         return int(args.func(args) or 0)
