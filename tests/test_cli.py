@@ -49,6 +49,11 @@ def test_refine_writes_npz_with_contract_keys(npz, tmp_path, capsys):
     # The stored configuration is one `--config` reads, and it describes the run.
     assert skeljax.RefineConfig.from_dict(config).to_dict() == skeljax.RefineConfig().to_dict()
     assert skeljax.read(out)[0].n_frames == 40  # readers ignore the provenance keys
+    capsys.readouterr()
+    assert main(["info", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert f"refined by skeljax {skeljax.__version__}" in printed and "Huber" in printed
+    assert "refined: reliable joint-frames" in printed and "converged in" in printed
 
 
 def test_refine_mcap_has_raw_and_refined(npz, tmp_path):

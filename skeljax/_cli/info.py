@@ -7,18 +7,53 @@ from pathlib import Path
 
 from ._common import EXIT_OK, add_io_args, read_clips
 
+
+def provenance(path: Path) -> dict | None:
+    """What a refined skeljax NPZ says of its making (`skeljax_version`, `config`, `solver`), or
+    None for any other file."""
+    import numpy as np
+
+    if path.suffix.lower() != ".npz":
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            if "config" not in f.files:
+                return None
+            out = {"skeljax_version": str(f["skeljax_version"]) if "skeljax_version" in f.files else None,
+                   "config": json.loads(str(f["config"]))}
+            out["solver"] = json.loads(str(f["solver"])) if "solver" in f.files else None
+            return out
+    except (OSError, ValueError):
+        return None
+
+
+def _config_line(config: dict) -> str:
+    terms = ", ".join(t.get("type", "?") for t in config.get("terms", []))
+    weights = ", ".join(f"{k} {config[k]:g}" for k in ("lambda1", "lambda2", "lambda_accel") if k in config)
+    return f"{weights}; terms: {terms}"
+
+
 def run(args) -> int:
     from .._metrics import clip_summary
 
     clips = read_clips(args.input, args.format, args.topology)
     summaries = [clip_summary(c) for c in clips]
+    made = provenance(Path(args.input))
     if args.json:
-        print(json.dumps({"file": str(args.input), "bodies": summaries}, indent=2))
+        print(json.dumps({"file": str(args.input), "bodies": summaries, "refined": made}, indent=2))
         return EXIT_OK
     print(f"{args.input}: {len(clips)} body track(s)")
-    for c, s in zip(clips, summaries):
+    if made is not None:
+        print(f"refined by skeljax {made['skeljax_version']}: {_config_line(made['config'])}")
+    for k, (c, s) in enumerate(zip(clips, summaries)):
         print(f"\nbody {c.body_id if c.body_id is not None else 0}: topology {c.topology.name}, "
               f"{c.n_joints} joints, {c.n_frames} frames, {c.fps:g} fps, {s['duration_s']:.2f} s")
+        if c.reliable is not None:
+            solver = (made or {}).get("solver") or []
+            outcome = ""
+            if k < len(solver):
+                outcome = f"; solver {'converged' if solver[k]['converged'] else 'NOT converged'} in {solver[k]['steps']} steps"
+            print(f"  refined: reliable joint-frames {c.reliable.mean():.1%}{outcome}")
         print(f"  states: tracked {s['tracked']:.1%}, inferred {s['inferred']:.1%}, "
               f"not tracked {s['not_tracked']:.1%}")
         print(f"  {'bone':<30} {'mean (m)':>9} {'CV':>7}")
