@@ -84,4 +84,4 @@ from ._topology import (
     load_topology as load_topology,
 )
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
