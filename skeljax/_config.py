@@ -19,6 +19,7 @@ term = { type = "ObservationTerm", weight = 0.2 }
 from __future__ import annotations
 
 import dataclasses
+import functools
 import importlib
 import inspect
 import json
@@ -409,6 +410,7 @@ def _replace(config: RefineConfig, changes: Mapping[str, Any]) -> RefineConfig:
 # Generic (de)serialisation of the parts
 
 
+@functools.cache
 def _builtin_classes() -> dict[str, type]:
     from . import _weighting as W
 

@@ -33,7 +33,7 @@ def run(args) -> int:
     from .._io._registry import check_writable
 
     config = config_from_args(args)
-    check_writable(args.output, args.output_format)  # before any work: `-o out.parquet` fails now
+    fmt = check_writable(args.output, args.output_format)  # before any work: `-o out.parquet` fails now
     clips = read_clips(args.input, args.format, args.topology)
     for clip in clips:
         if not np.isfinite(np.asarray(clip.positions)).all(axis=-1).any():
@@ -56,7 +56,6 @@ def run(args) -> int:
         for name, before, after in refine_summary_rows(clip, r):
             print(f"  {name:<22} {before:>8} → {after:>8}")
     out = [r.clip for r in results]
-    fmt = check_writable(args.output, args.output_format)
     options = {"raw": clips} if fmt.name == "mcap" else {}
     if fmt.name == "npz":  # provenance (the NPZ contract only grows)
         from .. import __version__
