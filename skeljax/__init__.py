@@ -59,6 +59,12 @@ from ._refine import (
     refine as refine,
     refine_arrays as refine_arrays,
 )
+from ._timegrid import (
+    TimeGrid as TimeGrid,
+    TimestampWarning as TimestampWarning,
+    grid_period as grid_period,
+    to_time_grid as to_time_grid,
+)
 from ._solve import Solution as Solution, initial_unknowns as initial_unknowns, solve as solve
 from ._weighting import (
     AbstractWeighting as AbstractWeighting,

@@ -39,7 +39,8 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from ._cache import enable_compilation_cache
 from ._clip import Clip
 from ._config import RefineConfig
-from ._refine import ClipArrays, Refined, RefinedArrays, pad_clips, refine_arrays, unpack
+from ._refine import ClipArrays, Refined, RefinedArrays, at_input_frames, pad_clips, refine_arrays, unpack
+from ._timegrid import TimeGrid, to_time_grid
 from ._topology import Topology
 
 STRATEGIES = ("auto", "threads", "loop", "vmap")
@@ -382,21 +383,42 @@ def refine_batch(
         raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
     results = _Results(len(clips), progress)
     buckets: dict[tuple[Topology, int], list[tuple[int, Clip]]] = {}
+    grids: dict[int, TimeGrid] = {}
     for index, clip in enumerate(clips):
         bad = _pre_check(clip)
         if bad is not None:
             results[index] = BatchFailure(index, clip, *bad)
             continue
+        if config.time_grid:
+            try:
+                grid = to_time_grid(clip)
+            except ValueError as e:
+                results[index] = BatchFailure(index, clip, "error", str(e))
+                continue
+            if not grid.regular:
+                grids[index], clip = grid, grid.clip
         key = (clip.topology, bucket_length(clip.n_frames, bucket_sizes))
         buckets.setdefault(key, []).append((index, clip))
     _notify(progress, event="start", clips=len(clips), buckets=len(buckets))
     if strategy == "threads":
         _run_threads(buckets, config, results, cpu_workers() if workers is None else workers, progress)
-        return results.items  # type: ignore[return-value]
+        return _at_input_frames(results.items, clips, grids)
     for (topology, length), items in buckets.items():
         _notify(progress, event="bucket", topology=topology.name, length=length, clips=len(items))
         if strategy == "vmap":
             _run_vmap(items, length, config, topology, results, chunk, devices)
         else:
             _run_loop(items, length, config, topology, results)
-    return results.items  # type: ignore[return-value]
+    return _at_input_frames(results.items, clips, grids)
+
+
+def _at_input_frames(items: list, clips: Sequence[Clip], grids: dict[int, TimeGrid]) -> list:
+    """Results of time-gridded clips taken back to their input's frames (and input clip)."""
+    for index, grid in grids.items():
+        item, clip = items[index], clips[index]
+        if isinstance(item, BatchFailure):
+            result = None if item.result is None else at_input_frames(item.result, clip, grid)
+            items[index] = dataclasses.replace(item, clip=clip, result=result)
+        elif item is not None:
+            items[index] = at_input_frames(item, clip, grid)
+    return items

@@ -133,6 +133,9 @@ class RefineConfig(eqx.Module):
     - `solver`: an optimistix minimiser (default `optx.LBFGS(rtol=1e-6, atol=1e-6)`; tolerances
       on the preconditioned problem).
     - `max_steps`: the solver's step cap (never raises: `Refined.converged` says).
+    - `time_grid`: place frames with timestamps on their regular time grid before refining
+      (`to_time_grid`: dropped frames become not-tracked slots; results are returned at the
+      input's frames). Default `True`; `False` treats rows as evenly spaced, as the paper does.
 
     Flat keywords change the parts by name: `RefineConfig(lambda2=4.0, sigma=2.0, rtol=1e-8)`;
     see `replace`. Continuous parameters are array leaves, so a grid of them can be `vmap`-ed.
@@ -144,6 +147,7 @@ class RefineConfig(eqx.Module):
     trust: TrustOptions
     solver: optx.AbstractMinimiser
     max_steps: int = eqx.field(static=True)
+    time_grid: bool = eqx.field(static=True)
 
     def __init__(
         self,
@@ -153,6 +157,7 @@ class RefineConfig(eqx.Module):
         trust: TrustOptions | None = None,
         solver: optx.AbstractMinimiser | str | None = None,
         max_steps: int = 3000,
+        time_grid: bool = True,
         **changes,
     ):
         if isinstance(solver, str):  # a name, as `replace` takes it
@@ -164,6 +169,7 @@ class RefineConfig(eqx.Module):
         self.trust = TrustOptions() if trust is None else trust
         self.solver = optx.LBFGS(rtol=DEFAULT_TOLERANCE, atol=DEFAULT_TOLERANCE) if solver is None else solver
         self.max_steps = int(max_steps)
+        self.time_grid = bool(time_grid)
         if changes:
             changed = _replace(self, changes)
             for f in dataclasses.fields(self):
@@ -274,6 +280,7 @@ class RefineConfig(eqx.Module):
             "trust": to_dict(self.trust),
             "solver": to_dict(self.solver),
             "max_steps": self.max_steps,
+            "time_grid": self.time_grid,
         }
 
     def to_json(self) -> str:
@@ -344,7 +351,7 @@ def _field_names(obj) -> list[str]:
 
 def _replace(config: RefineConfig, changes: Mapping[str, Any]) -> RefineConfig:
     changes = dict(changes)
-    direct = {k: changes.pop(k) for k in ("terms", "weighting", "reference", "trust", "max_steps") if k in changes}
+    direct = {k: changes.pop(k) for k in ("terms", "weighting", "reference", "trust", "max_steps", "time_grid") if k in changes}
     if isinstance(changes.get("solver"), optx.AbstractMinimiser):
         direct["solver"] = changes.pop("solver")
     if "terms" in direct:
@@ -383,7 +390,7 @@ def _replace(config: RefineConfig, changes: Mapping[str, Any]) -> RefineConfig:
     if unknown:
         valid = sorted(
             set(_field_names(out.weighting) + _field_names(out.reference) + _field_names(out.trust) + out.weight_names())
-            | set(WEIGHT_ALIASES) | set(_ADDABLE) | {"terms", "weighting", "reference", "trust", "solver", "max_steps", "rtol", "atol"}
+            | set(WEIGHT_ALIASES) | set(_ADDABLE) | {"terms", "weighting", "reference", "trust", "solver", "max_steps", "time_grid", "rtol", "atol"}
         )
         raise ValueError(
             f"unknown configuration field(s) {sorted(unknown)} for {type(out.weighting).__name__}; valid: {', '.join(valid)}"

@@ -17,6 +17,7 @@ from ._clip import Clip
 from ._config import RefineConfig
 from ._energy import EnergyArgs
 from ._solve import Solution, initial_unknowns, solve
+from ._timegrid import TimeGrid, to_time_grid
 from ._topology import Topology
 from ._trust import (
     bone_deviation_flags,
@@ -274,5 +275,24 @@ def refine(clip: Clip, config: RefineConfig | None = None) -> Refined:
         raise ValueError("cannot refine an empty clip")
     enable_compilation_cache()
     start = time.perf_counter()
-    out = jax.block_until_ready(refine_arrays(clip_arrays(clip), config, clip.topology))
-    return unpack(clip, out, seconds=time.perf_counter() - start)
+    grid = to_time_grid(clip) if config.time_grid else None
+    work = clip if grid is None or grid.regular else grid.clip
+    out = jax.block_until_ready(refine_arrays(clip_arrays(work), config, clip.topology))
+    refined = unpack(work, out, seconds=time.perf_counter() - start)
+    return refined if work is clip else at_input_frames(refined, clip, grid)
+
+
+def at_input_frames(refined: Refined, clip: Clip, grid: TimeGrid) -> Refined:
+    """A `Refined` of `grid.clip` (the time-gridded `clip`) taken back to `clip`'s own frames."""
+    take = grid.frames
+    positions = take(refined.positions)
+    reliable = take(refined.reliable)
+    return dataclasses.replace(
+        refined,
+        clip=clip.replace(positions=positions, bone_lengths=refined.bone_lengths, reliable=reliable),
+        positions=positions,
+        reliable=reliable,
+        obs_weight=take(refined.obs_weight),
+        pred_weight=take(refined.pred_weight),
+        prediction=take(refined.prediction),
+    )
