@@ -39,7 +39,15 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from ._cache import enable_compilation_cache
 from ._clip import Clip
 from ._config import RefineConfig
-from ._refine import ClipArrays, Refined, RefinedArrays, at_input_frames, pad_clips, refine_arrays, unpack
+from ._refine import (
+    ClipArrays,
+    Refined,
+    RefinedArrays,
+    at_input_frames,
+    pad_clips,
+    refine_arrays,
+    unpack,
+)
 from ._timegrid import TimeGrid, to_time_grid
 from ._topology import Topology
 

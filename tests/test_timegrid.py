@@ -4,11 +4,10 @@ import warnings
 
 import numpy as np
 import pytest
+from helpers import clean_motion
 
 import skeljax
 from skeljax._topology import KINECT_V2_21
-
-from helpers import clean_motion
 
 
 def _clip(pos, times, **kw):
