@@ -350,6 +350,27 @@ def test_csv_round_trip(tmp_path):
     assert row[:3] == ["0", "0.000000", "1"] and row[3] == f"{b.positions[0, 0, 0]:.6f}"
 
 
+def test_csv_reliable_column_round_trip(tmp_path):
+    rng = np.random.default_rng(3)
+    a = _clip(body_id="a").replace(reliable=rng.random((12, 25)) > 0.3)
+    b = _clip(n=4, seed=2, body_id="b")  # no reliable flags: empty fields, read back as None
+    path = skeljax.write(tmp_path / "r.csv", [a, b], format="csv")
+    header = path.read_text().splitlines()[1].split(",")
+    assert header[3:8] == ["SpineBase.x", "SpineBase.y", "SpineBase.z", "SpineBase.state", "SpineBase.reliable"]
+    back = skeljax.read(path)
+    np.testing.assert_array_equal(back[0].reliable, a.reliable)
+    assert back[1].reliable is None
+    _same(a, back[0], atol=5.1e-7)
+    # A bad flag names the line and the joint.
+    lines = path.read_text().splitlines()
+    cells = lines[2].split(",")
+    cells[7] = "2"
+    lines[2] = ",".join(cells)
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(FormatError, match=r"line 3.*joint SpineBase: reliable: expected 0 or 1, got 2"):
+        skeljax.read(path)
+
+
 def test_csv_custom_topology_round_trip(tmp_path):
     t = skeljax.Topology("two arms", ("root joint", "left hand", "right hand"), (-1, 0, 0),
                          symmetric=(("left hand", "right hand"),))

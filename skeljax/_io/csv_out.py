@@ -13,10 +13,13 @@ Layout::
 - Line 2 names the columns; then one row per (body, frame), all rows of one body together.
   `frame` counts from 0 within a body's clip; `time` is seconds (`Clip.times`); `body` is the
   clip's `body_id` (the clip's index when it has none); per joint `x, y, z` in metres with six
-  decimals (micrometres; an empty field is a missing joint) and the `state` 0/1/2.
+  decimals (micrometres; an empty field is a missing joint) and the `state` 0/1/2; a refined
+  clip also has `<joint>.reliable` (1 where skeljax trusted the observation, 0 where it did not:
+  `Clip.reliable`) after each joint's `state`. Files without it read as before.
 - Reading gives one clip per `body` in order of first appearance, `body_id` as a string. Its
   `timestamps` are the `time` column, or `None` when that column is just `frame / fps` (to the
-  printed precision). Bone lengths, `reliable` and `confidence` are not stored: use NPZ for them.
+  printed precision); `reliable` from its column when present. Bone lengths and `confidence`
+  are not stored: use NPZ for them.
 """
 
 from __future__ import annotations
@@ -34,6 +37,13 @@ from .kinect_csv import check_states, float_table, read_text_lines
 
 MAGIC = "# skeljax csv"
 _DECIMALS = 6
+_JOINT_FIELDS = ("x", "y", "z", "state")
+# Per-joint flag columns written after `state` when a clip has them (the `Clip` field of that name).
+_OPTIONAL_FIELDS = ("reliable",)
+
+
+def _columns(topology: Topology, fields: tuple[str, ...]) -> list[str]:
+    return ["frame", "time", "body"] + [f"{j}.{c}" for j in topology.joints for c in fields]
 
 
 def _topology_text(t: Topology) -> str:
@@ -70,20 +80,25 @@ def write_csv(path: Path, clips: list[Clip]) -> None:
     text = _topology_text(topology)
     if "\n" in text or "\r" in text:  # pragma: no cover - json.dumps never emits newlines
         raise InputError("topology text contains a newline", path=path)
-    columns = ["frame", "time", "body"] + [f"{j}.{c}" for j in topology.joints for c in ("x", "y", "z", "state")]
+    flags = tuple(f for f in _OPTIONAL_FIELDS if any(getattr(c, f) is not None for c in clips))
+    fields = _JOINT_FIELDS + flags
+    columns = _columns(topology, fields)
     with open(path, "w", newline="") as fh:
         fh.write(f"{MAGIC} fps={fps!r} topology={text}\n")
         fh.write(",".join(columns) + "\n")
         for clip, body in zip(clips, bodies, strict=True):
-            n, nj = clip.n_frames, clip.n_joints
-            cells = np.empty((n, 3 + 4 * nj), dtype=object)
+            n, nj, nf = clip.n_frames, clip.n_joints, len(fields)
+            cells = np.empty((n, 3 + nf * nj), dtype=object)
             cells[:, 0] = np.arange(n).astype(str)
             cells[:, 1] = _fmt(clip.times)
             cells[:, 2] = body
-            per_joint = np.empty((n, nj, 4), dtype=object)
+            per_joint = np.empty((n, nj, nf), dtype=object)
             per_joint[:, :, :3] = _fmt(clip.positions)
             per_joint[:, :, 3] = clip.states.astype(str)
-            cells[:, 3:] = per_joint.reshape(n, 4 * nj)
+            for k, name in enumerate(flags, start=4):
+                value = getattr(clip, name)
+                per_joint[:, :, k] = "" if value is None else np.asarray(value).astype(np.int8).astype(str)
+            cells[:, 3:] = per_joint.reshape(n, nf * nj)
             fh.writelines(",".join(row) + "\n" for row in cells.tolist())
 
 
@@ -107,13 +122,19 @@ def read_csv(path: Path, topology: Topology | None = None) -> list[Clip]:
         topo = get_topology(topo_text.strip())
     except InputError as e:
         raise FormatError(f"header line: topology: {e.message}", path=path, line=1) from None
-    columns = ["frame", "time", "body"] + [f"{j}.{c}" for j in topo.joints for c in ("x", "y", "z", "state")]
-    if len(lines) < 2 or [c.strip() for c in lines[1].split(",")] != columns:
+    header = [c.strip() for c in lines[1].split(",")] if len(lines) > 1 else []
+    first = f"{topo.joints[0]}."
+    fields = tuple(c[len(first):] for c in header[3:] if c.startswith(first))
+    flags = fields[len(_JOINT_FIELDS):]
+    columns = _columns(topo, fields)
+    if (fields[: len(_JOINT_FIELDS)] != _JOINT_FIELDS or any(f not in _OPTIONAL_FIELDS for f in flags)
+            or len(set(flags)) != len(flags) or header != columns):
         raise FormatError(
-            f"line 2: expected the columns frame,time,body then <joint>.x,.y,.z,.state for the "
-            f"{topo.n_joints} joints of {topo.name!r}",
+            f"line 2: expected the columns frame,time,body then <joint>.x,.y,.z,.state (optionally "
+            f"{', '.join('.' + f for f in _OPTIONAL_FIELDS)}) for the {topo.n_joints} joints of {topo.name!r}",
             path=path, line=2,
         )
+    nf = len(fields)
     rows, numbers, bodies = [], [], []
     for i, line in enumerate(lines[2:], start=3):
         if not line.strip():
@@ -123,7 +144,7 @@ def read_csv(path: Path, topology: Topology | None = None) -> list[Clip]:
         bodies.append(line.split(",", 3)[2].strip())
         rows.append(line)
         numbers.append(i)
-    joints = [None, None, None] + [j for j in topo.joints for _ in range(4)]
+    joints = [None, None, None] + [j for j in topo.joints for _ in range(nf)]
     table = float_table(
         rows, numbers, path=path, columns=columns, delimiter=",", joints=joints, skip=(2,), empty_is_nan=True
     )
@@ -141,10 +162,23 @@ def read_csv(path: Path, topology: Topology | None = None) -> list[Clip]:
                 path=path, line=numbers[r],
             )
         rec = rec[np.argsort(frame)]
-        data = table[rec, 3:].reshape(n, topo.n_joints, 4)
+        data = table[rec, 3:].reshape(n, topo.n_joints, nf)
         states = check_states(
             data[:, :, 3], [numbers[r] for r in rec], path=path, joints=topo.joints, what="state"
         )
+        extra = {}
+        for k, name in enumerate(flags, start=4):
+            value = data[:, :, k]
+            if np.isnan(value).all():  # written for another body of the file only
+                continue
+            bad = np.argwhere(~np.isin(value, (0.0, 1.0)))
+            if bad.size:
+                f, j = bad[0]
+                raise FormatError(
+                    f"joint {topo.joints[j]}: {name}: expected 0 or 1, got {value[f, j]:g}",
+                    path=path, line=numbers[rec[f]],
+                )
+            extra[name] = value == 1.0
         times = table[rec, 1]
         if not np.isfinite(times).all():
             r = int(rec[np.flatnonzero(~np.isfinite(times))[0]])
@@ -154,7 +188,7 @@ def read_csv(path: Path, topology: Topology | None = None) -> list[Clip]:
         clips.append(
             Clip(
                 positions=data[:, :, :3].copy(), states=states, topology=topo, fps=fps,
-                timestamps=timestamps, body_id=body, source=str(path),
+                timestamps=timestamps, body_id=body, source=str(path), **extra,
             )
         )
     return clips
