@@ -10,8 +10,10 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from .._clip import Clip
-from .._errors import InputError
+from .._errors import FormatError, InputError
 from .._topology import Topology, get_topology
 
 # reader(path, topology_or_None) -> list of clips (one per body track)
@@ -124,9 +126,29 @@ def read(
         raise InputError(f"format {fmt.name!r} cannot be read", path=path)
     target = None if topology is None else get_topology(topology)
     clips = fmt.read(path, target)
+    for k, clip in enumerate(clips):
+        check_plausible(clip, path, body=k if len(clips) > 1 else None)
     if target is not None:
         clips = [c if c.topology == target else c.to_topology(target) for c in clips]
     return clips
+
+
+MAX_COORDINATE = 100.0  # metres: a body tracker sees a few metres; more is a unit or parse error
+
+
+def check_plausible(clip: Clip, path: Path, body: int | None = None) -> None:
+    """A `FormatError` naming the frame and joint of the first coordinate beyond
+    `MAX_COORDINATE` metres (millimetres read as metres, an overflowed field)."""
+    pos = np.asarray(clip.positions)
+    far = np.abs(np.nan_to_num(pos, nan=0.0)) > MAX_COORDINATE
+    if far.any():
+        f, j, a = np.argwhere(far)[0]
+        where = "" if body is None else f"body {body}: "
+        raise FormatError(
+            f"{where}coordinate {'xyz'[a]} = {pos[f, j, a]:.6g} m is not a plausible position "
+            f"(|x| ≤ {MAX_COORDINATE:g} m): wrong units (millimetres?) or a corrupt field",
+            path=path, frame=int(f), joint=clip.topology.joints[j],
+        )
 
 
 def current_umask() -> int:

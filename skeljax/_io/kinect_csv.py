@@ -94,9 +94,17 @@ def float_table(
         if values.shape != (n, len(use)):
             raise ValueError
         out[:, use] = values
-        return out
     except ValueError:
         pass
+    else:
+        infinite = np.argwhere(np.isinf(out))
+        if infinite.size:  # "inf" parses, but no tracker writes it: a corrupt field
+            r, j = infinite[0]
+            raise FormatError(
+                f"field {j + 1} ({columns[j]}): expected a finite number, got {lines[r].split(delimiter)[j].strip()!r}",
+                path=path, line=line_numbers[r], joint=None if joints is None else joints[j],
+            )
+        return out
     for line, number in zip(lines, line_numbers, strict=True):
         row = split_fields(line, delimiter)
         if len(row) != width:

@@ -25,6 +25,7 @@ keys see body 0. A file with only `positions` is valid.
 from __future__ import annotations
 
 import zipfile
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -193,7 +194,7 @@ def read_npz(path: Path, topology: Topology | None = None) -> list[Clip]:
                 while f"body{n}/positions" in data.files:
                     n += 1
             return [_read_body(data, k, path) for k in range(n)]
-    except (zipfile.BadZipFile, EOFError, OSError) as e:
+    except (zipfile.BadZipFile, zlib.error, EOFError, OSError) as e:  # a damaged or truncated member
         raise FormatError(f"not a readable NPZ archive ({e})", path=path) from None
     except ValueError as e:  # e.g. an object array that would need pickling
         if isinstance(e, InputError):
