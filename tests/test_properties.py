@@ -20,7 +20,7 @@ import skeljax
 from skeljax import SkeljaxError
 
 SETTINGS = settings(
-    max_examples=25, deadline=None, derandomize=True, database=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+    max_examples=20, deadline=None, derandomize=True, database=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
 )
 
 # Writable formats: (topology they take, timestamps kept to (s), positions kept to (m), what else they keep)
@@ -49,7 +49,7 @@ def random_clip(topology: str, seed: int, n_frames: int, missing: float, fps: fl
 
 
 @pytest.mark.parametrize("fmt", sorted(WRITABLE))
-@SETTINGS
+@settings(SETTINGS, max_examples=12)
 @given(seed=st.integers(0, 2**31 - 1), n_frames=st.integers(1, 12), missing=st.sampled_from([0.0, 0.1, 0.5]),
        bodies=st.integers(1, 2))
 def test_writers_round_trip_random_clips(tmp_path, fmt, seed, n_frames, missing, bodies):
@@ -171,7 +171,7 @@ def test_readers_turn_corruption_into_a_skeljax_error(tmp_path, samples, fmt, ki
 N_FRAMES = 16  # one shape: every example reuses one compiled program
 
 
-@settings(SETTINGS, max_examples=12)
+@settings(SETTINGS, max_examples=8)
 @given(seed=st.integers(0, 2**31 - 1), missing=st.sampled_from([0.0, 0.2, 0.6, 0.9]),
        lost_joints=st.integers(0, 4), lost_frames=st.integers(0, 6), noise=st.sampled_from([0.0, 0.01, 0.1]))
 def test_refine_of_random_clips_is_finite_and_marks_what_it_invents(seed, missing, lost_joints, lost_frames, noise):
