@@ -1,5 +1,5 @@
 """A `skeljax batch` killed with SIGKILL midway reruns to completion without redoing or losing
-finished outputs."""
+finished outputs; a long recording is read in memory proportional to its size."""
 
 import json
 import os
@@ -54,3 +54,30 @@ def test_batch_killed_midway_resumes_without_redoing_finished_files(tmp_path):
     assert report["finished"]
     assert report["files"]["skipped"] == len(finished)
     assert report["files"]["done"] == N_FILES - len(finished) and report["files"]["failed"] == 0
+
+
+MEMORY_SCRIPT = """
+import resource, sys
+import skeljax
+before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+clips = skeljax.read(sys.argv[1])
+after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+print(len(clips), sum(c.n_frames for c in clips), (after - before) * 1024)
+"""
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="ru_maxrss in KiB is Linux's")
+@pytest.mark.parametrize("fmt", ["csv"])
+def test_a_long_recording_reads_in_memory_proportional_to_the_file(tmp_path, fmt):
+    n = 9_000  # 5 minutes at 30 fps, two bodies
+    rng = np.random.default_rng(0)
+    bodies = 1 if fmt == "kinect_v2_csv" else 2
+    clips = [skeljax.Clip(rng.normal(0, 0.3, (n, 25, 3)) + [0, 0, 2.5], body_id=str(b)) for b in range(bodies)]
+    path = skeljax.write(tmp_path / "long.csv", clips, format=fmt)
+    proc = subprocess.run([sys.executable, "-c", MEMORY_SCRIPT, str(path)], capture_output=True, text=True,
+                          timeout=300, env=dict(os.environ, OPENBLAS_NUM_THREADS="1"))
+    assert proc.returncode == 0, proc.stderr
+    n_clips, frames, grown = (int(v) for v in proc.stdout.split())
+    assert (n_clips, frames) == (bodies, bodies * n)
+    # Measured 3-4x the file's size at 30 minutes (the text lines, then the parsed table).
+    assert grown < 6 * path.stat().st_size + 64 * 2**20
