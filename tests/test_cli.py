@@ -134,6 +134,17 @@ def test_refine_rejects_nothing_to_refine_and_unwritable_outputs_before_work(tmp
     assert "o.parquet" in capsys.readouterr().err
 
 
+def test_refine_turns_a_value_error_of_the_library_into_one_line(tmp_path, capsys):
+    # Timestamps going back (readable: the skeljax CSV keeps its time column) cannot be gridded.
+    _, clip = noisy_clip(10)
+    times = np.array([0, 1, 2, 3, 2.5, 5, 6, 7, 8, 9]) / 30.0
+    src = skeljax.write(tmp_path / "back.csv", clip.replace(timestamps=times), format="csv")
+    assert main(["refine", str(src), "-o", str(tmp_path / "o.npz")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"error: {src}: body 0: cannot refine: frame 4: timestamp 0.083333 s is before frame 3's (0.1 s)"
+    assert not (tmp_path / "o.npz").exists()
+
+
 def test_outputs_honour_the_umask(npz, tmp_path):
     import os
 

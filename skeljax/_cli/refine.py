@@ -44,8 +44,9 @@ def run(args) -> int:
         body = clip.body_id if clip.body_id is not None else 0
         try:
             r = refine(clip, config)
-        except ValueError as e:  # e.g. an empty track, or dense BFGS on a long clip
-            raise InputError(f"body {body}: cannot refine: {e}", path=args.input) from None
+        except ValueError as e:  # e.g. an empty track, timestamps going back, dense BFGS on a long clip
+            reason = str(e).removeprefix(f"{clip.source}: ") if clip.source else str(e)
+            raise InputError(f"body {body}: cannot refine: {reason}", path=args.input) from None
         results.append(r)
         status = "converged" if r.converged else "NOT converged (result kept; try --max-steps)"
         failed += not r.converged
