@@ -155,6 +155,7 @@ def run_batch(
     strategy: str = "auto",
     progress: bool = True,
     out=None,
+    dask=None,
 ) -> int:
     """Refine every body track of every input file, writing one output file per input.
 
@@ -169,6 +170,9 @@ def run_batch(
     - `topology`, `input_format`: passed to `skeljax.read`.
     - `config`: a `RefineConfig` (default `RefineConfig()`); `strategy`: as in `refine_batch`.
     - `progress`: print a status line on stderr; `out`: where the summary goes (default stdout).
+    - `dask`: run on a Dask cluster instead (`local:N`, `tcp://HOST:PORT`, a scheduler file, or
+      a `distributed.Client`; see `skeljax._dask`): same outputs, report and exit status; the output folder must be on a
+      file system every worker sees.
 
     **Returns:** 0 when every file has its output (written now or skipped), 1 when any failed;
     failures (file, stage, reason, per-body codes) are in `OUTPUT_DIR/batch_report.json` and the
@@ -205,12 +209,19 @@ def run_batch(
     output_dir.mkdir(parents=True, exist_ok=True)
 
     report = BatchReport(
-        path=output_dir / REPORT_NAME, output_dir=str(output_dir), format=fmt.name, strategy=strategy,
+        path=output_dir / REPORT_NAME, output_dir=str(output_dir), format=fmt.name,
+        strategy=strategy if dask is None else f"dask:{dask if isinstance(dask, str) else 'client'}",
         config=config.summary(), version=__version__, total_files=len(files),
     )
     report.carry_over(targets, overwrite)
     bar = _Progress(len(files), progress)
     bar.update(0, 0, 0, 0.0)  # a first line at once: reading and compiling come next
+    if dask is not None:
+        _run_dask(dask, files, targets, fmt, config, overwrite, input_format, topology, batch_size, report, bar)
+        bar.close()
+        final = report.write(finished=True)
+        _print_summary(final, report.path, out)
+        return EXIT_FAILED if report.failed else EXIT_OK
     pending: list[tuple[Path, list]] = []
     for processed, f in enumerate(files, 1):
         target = targets[f]
@@ -228,6 +239,7 @@ def run_batch(
         pending.append((f, clips))
         if sum(len(cs) for _, cs in pending) >= batch_size:
             _refine_files(pending, targets, fmt, config, strategy, report, bar.event)
+            report.write()
             pending = []
             bar.update(processed, report.clips, report.frames, report.refine_seconds)
     _refine_files(pending, targets, fmt, config, strategy, report, bar.event)
@@ -236,6 +248,42 @@ def run_batch(
     final = report.write(finished=True)
     _print_summary(final, report.path, out)
     return EXIT_FAILED if report.failed else EXIT_OK
+
+
+def _run_dask(spec, files, targets, fmt, config, overwrite, input_format, topology, batch_size, report, bar) -> None:
+    """The batch on a Dask cluster: skip finished outputs here, refine the rest on the workers."""
+    import math
+
+    from .._dask import connect, run_on_cluster
+
+    todo = []
+    for f in files:
+        if targets[f].exists() and not overwrite:
+            report.skipped.append({"file": str(f), "output": str(targets[f])})
+        else:
+            todo.append(f)
+    if not todo:
+        return
+    client, cluster = connect(spec)
+    owned = client is not spec
+    try:
+        workers = max(1, len(client.scheduler_info().get("workers", {})))
+        # About four tasks per worker (balance), each at most --batch-size files.
+        per_task = max(1, min(batch_size, math.ceil(len(todo) / (4 * workers))))
+        if bar.enabled:
+            bar._show(f"Dask: {workers} workers, {math.ceil(len(todo) / per_task)} tasks of ≤ {per_task} files…",
+                      force=True)
+        skipped = len(report.skipped)
+        run_on_cluster(
+            client, todo, targets, fmt.name, config, input_format=input_format, topology=topology,
+            files_per_task=per_task, report=report,
+            on_task=lambda n: bar.update(skipped + n, report.clips, report.frames, report.refine_seconds),
+        )
+    finally:
+        if owned:
+            client.close()
+        if cluster is not None:
+            cluster.close()
 
 
 @dataclasses.dataclass
@@ -285,6 +333,23 @@ class BatchReport:
                 seen.add(entry.get("file"))
                 self.done_earlier.append(entry)
         self.runs = [r for r in old.get("runs", []) if isinstance(r, dict)]
+
+    _PARTIAL = ("done", "failed", "not_converged", "clips", "frames", "refine_seconds", "cv_before", "cv_after")
+
+    @classmethod
+    def scratch(cls) -> BatchReport:
+        """An empty report that is never written (a Dask worker's, see `partial`)."""
+        return cls(path=None, output_dir="", format="", strategy="", config={}, version="", total_files=0)
+
+    def partial(self) -> dict:
+        """What a worker's files added (plain data, sent back to the client)."""
+        return {k: getattr(self, k) for k in self._PARTIAL}
+
+    def absorb(self, partial: dict) -> None:
+        """Merge a worker's `partial` into this report."""
+        for k in self._PARTIAL:
+            value = partial[k]
+            setattr(self, k, getattr(self, k) + value)
 
     def fail(self, file, stage: str, reason: str, **extra) -> None:
         self.failed.append({"file": str(file), "stage": stage, "reason": reason, **extra})
@@ -371,7 +436,6 @@ def _refine_files(pending, targets, fmt, config, strategy, report: BatchReport, 
         for c, r in zip(cs, res):
             report.cv_before.append(mean_cv(c.positions, c.topology))
             report.cv_after.append(mean_cv(r.positions, c.topology))
-    report.write()
 
 
 def _print_summary(rep: dict, report_path: Path, out) -> None:
@@ -401,7 +465,7 @@ def run(args) -> int:
     return run_batch(
         args.inputs, args.output, format=args.output_format, batch_size=args.batch_size,
         overwrite=args.overwrite, topology=args.topology, input_format=args.input_format,
-        config=config_from_args(args), strategy=args.strategy, progress=not args.quiet,
+        config=config_from_args(args), strategy=args.strategy, progress=not args.quiet, dask=args.dask,
     )
 
 
@@ -424,6 +488,9 @@ def register_parser(subparsers) -> None:
     p.add_argument("--batch-size", type=int, default=64, help="clips per refine_batch call (default 64)")
     p.add_argument("--overwrite", action="store_true", help="refine again where an output exists")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress line")
+    p.add_argument("--dask", metavar="CLUSTER",
+                   help="run on Dask: local:N (N worker processes here), tcp://HOST:PORT or a scheduler file; "
+                        "outputs must be on a file system the workers share (extra: skeljax[dask])")
     add_config_args(p)
     add_strategy_arg(p)
     p.set_defaults(func=run)
