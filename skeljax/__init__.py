@@ -60,6 +60,12 @@ from ._refine import (
     refine_arrays as refine_arrays,
 )
 from ._solve import Solution as Solution, initial_unknowns as initial_unknowns, solve as solve
+from ._stream import (
+    MultiStream as MultiStream,
+    Stream as Stream,
+    StreamFrame as StreamFrame,
+    StreamOptions as StreamOptions,
+)
 from ._weighting import (
     AbstractWeighting as AbstractWeighting,
     Evidence as Evidence,

@@ -102,10 +102,16 @@ class Prepared(eqx.Module):
     k: Int[Array, "frames joints"]
 
 
-def prepare(arrays: ClipArrays, config: RefineConfig, topology: Topology) -> Prepared:
+def prepare(
+    arrays: ClipArrays,
+    config: RefineConfig,
+    topology: Topology,
+    reference_lengths: Float[Array, " groups"] | None = None,
+) -> Prepared:
     """Steps 1–3 of Algorithm 1 on one clip's arrays: reference lengths (eq. 1–5), trust
     detection (Sec. 4.3), predictions (eq. 6–8), the weights (eq. 12–13, by `config.weighting`)
-    and the initial guess."""
+    and the initial guess. `reference_lengths` (`[groups]`, metres), when given, replace the
+    eq. 1–5 estimate (the online `Stream` keeps running estimates)."""
     parents = jnp.asarray([p for p, _ in topology.bones], dtype=jnp.int32)
     children = jnp.asarray([c for _, c in topology.bones], dtype=jnp.int32)
     group = jnp.asarray(topology.bone_group, dtype=jnp.int32)
@@ -119,12 +125,15 @@ def prepare(arrays: ClipArrays, config: RefineConfig, topology: Topology) -> Pre
     tracked = joint_tracked(states, trust.inferred_is_tracked) & valid
     t = jnp.arange(n_frames)
     init_mask = frame_mask if ref_opts.init_frames is None else frame_mask & (t < ref_opts.init_frames)
-    ref = reference_bone_lengths(
-        x, valid, tracked, init_mask, parents, children, group, topology.n_groups,
-        half_tracked=ref_opts.half_tracked, max_deviation=ref_opts.max_deviation,
-        literal_eq4=ref_opts.literal_eq4, tracking_in_eq1=ref_opts.tracking_in_eq1,
-        angle_in_eq3=ref_opts.angle_in_eq3,
-    )
+    if reference_lengths is None:
+        ref = reference_bone_lengths(
+            x, valid, tracked, init_mask, parents, children, group, topology.n_groups,
+            half_tracked=ref_opts.half_tracked, max_deviation=ref_opts.max_deviation,
+            literal_eq4=ref_opts.literal_eq4, tracking_in_eq1=ref_opts.tracking_in_eq1,
+            angle_in_eq3=ref_opts.angle_in_eq3,
+        )
+    else:
+        ref = jnp.asarray(reference_lengths)
     ref = jnp.where(jnp.isfinite(ref), ref, 0.0).astype(x.dtype)
 
     # Trust detection on the raw observations (Sec. 4.3).

@@ -7,7 +7,7 @@ import argparse
 import os
 import sys
 
-from . import batch, convert, demo, info, refine, report, search
+from . import batch, convert, demo, info, refine, report, search, stream
 from ._common import EXIT_FAILED, EXIT_OK, EXIT_USAGE
 
 __all__ = ["EXIT_FAILED", "EXIT_OK", "EXIT_USAGE", "build_parser", "main"]
@@ -49,7 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
 
-    for command in (info, convert, refine, demo, batch, search, report):
+    for command in (info, convert, refine, demo, batch, search, report, stream):
         command.register_parser(sub)
     parser.set_defaults(commands=sub.choices)
     return parser

@@ -1,0 +1,458 @@
+"""The paper's live mode: refine frames as they arrive, each output a fixed number of frames late.
+
+The paper predicts every joint from three frames on each side (eq. 6–8) and so outputs frame
+`t − 3` when frame `t` arrives. `Stream` does this with a fixed-lag smoother: it keeps the last
+`window` frames, and on every new frame runs Algorithm 1 on that window — the offline trust
+detection, prediction and weights (`skeljax.prepare`) and the energy of `RefineConfig.terms`,
+minimised by `skeljax.solve` — warm-started from the previous window's solution shifted by one
+frame, and emits the refined frame `t − delay`. Shapes are fixed (frames not yet seen are padding,
+`frame_mask` 0), so one program is compiled per (configuration, topology, window) and reused for
+every frame and every body.
+
+Reference bone lengths (eq. 1–5) are estimated online: over the frames seen so far until
+`init_frames` (the paper's "first N frames") have arrived, then a running robust mean per length
+group with the eq. 3 weights (angle · tracking factor · deviation ramp) against the current
+estimate, forgetting with a time constant of `length_memory` frames (bounded state for endless
+streams).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from collections.abc import Hashable, Mapping
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from ._config import RefineConfig
+from ._refine import ClipArrays, prepare
+from ._solve import solve
+from ._topology import Topology, get_topology
+from ._trust import (
+    angle_weights,
+    bone_tracking_factor,
+    bone_vectors,
+    joint_tracked,
+    reference_bone_lengths,
+)
+
+
+class StreamOptions(eqx.Module):
+    """How the online refinement trades latency, cost and accuracy.
+
+    **Fields:**
+
+    - `delay`: frames between an input frame and its output (paper: 3, the frames its backward
+      prediction needs); 0 outputs each frame as it arrives (forward prediction only).
+    - `window`: frames in each fixed-lag solve (history + `delay`); `None`: `delay + 13`.
+    - `init_frames`: N, the frames after which the reference lengths switch from the estimate over
+      the frames seen so far to the running estimate (paper: the first N frames; 30 = 1 s).
+    - `length_memory`: time constant of the running length estimate, frames (its forgetting
+      factor is `1 − 1/length_memory`).
+    - `max_steps`: solver step cap per frame (bounds the latency; a warm start needs few).
+    - `max_gap`: dropped frames (a timestamp gap) up to this many are filled with empty frames and
+      refined from their neighbours; a longer gap restarts the window (lengths are kept).
+    """
+
+    delay: int = eqx.field(default=3, static=True)
+    window: int | None = eqx.field(default=None, static=True)
+    init_frames: int = eqx.field(default=30, static=True)
+    length_memory: float = eqx.field(default=3000.0, static=True)
+    max_steps: int = eqx.field(default=5, static=True)
+    max_gap: int = eqx.field(default=10, static=True)
+
+    def __check_init__(self):
+        if self.delay < 0:
+            raise ValueError(f"delay must be ≥ 0, got {self.delay}")
+        if self.window is not None and self.window < self.delay + 4:
+            raise ValueError(f"window must be ≥ delay + 4 = {self.delay + 4} frames, got {self.window}")
+        if self.init_frames < 1 or self.max_steps < 1 or self.max_gap < 0 or not self.length_memory >= 1:
+            raise ValueError("init_frames and max_steps must be ≥ 1, max_gap ≥ 0, length_memory ≥ 1")
+
+    @property
+    def frames(self) -> int:
+        """The window length in frames."""
+        return self.delay + 13 if self.window is None else self.window
+
+
+class StreamState(eqx.Module):
+    """Everything a `Stream` carries from one frame to the next (fixed shapes, bounded).
+
+    **Fields:** the window's `positions` `[window, joints, 3]` m (0 where missing), `valid`,
+    `states` `[window, joints]`, `frame_mask` `[window]` (False: not yet seen); the previous
+    `solution` `[window, joints, 3]` and the frames it covers, `solved` `[window]`; the running
+    length sums `length_num`, `length_den` `[groups]` and the current `reference` `[groups]` m;
+    `seen` (frames received since the start).
+    """
+
+    positions: Float[Array, "window joints 3"]
+    valid: Bool[Array, "window joints"]
+    states: Int[Array, "window joints"]
+    frame_mask: Bool[Array, " window"]
+    solution: Float[Array, "window joints 3"]
+    solved: Bool[Array, " window"]
+    reliable: Bool[Array, "window joints"]
+    length_num: Float[Array, " groups"]
+    length_den: Float[Array, " groups"]
+    reference: Float[Array, " groups"]
+    seen: Int[Array, ""]
+
+
+def initial_state(topology: Topology, window: int, dtype=None) -> StreamState:
+    """An empty window (nothing seen) of `window` frames."""
+    dtype = dtype or jnp.result_type(float)
+    j, g = topology.n_joints, topology.n_groups
+    return StreamState(
+        positions=jnp.zeros((window, j, 3), dtype), valid=jnp.zeros((window, j), bool),
+        states=jnp.zeros((window, j), jnp.int8), frame_mask=jnp.zeros((window,), bool),
+        solution=jnp.zeros((window, j, 3), dtype), solved=jnp.zeros((window,), bool),
+        reliable=jnp.zeros((window, j), bool),
+        length_num=jnp.zeros((g,), dtype), length_den=jnp.zeros((g,), dtype), reference=jnp.zeros((g,), dtype),
+        seen=jnp.zeros((), jnp.int32),
+    )
+
+
+def _shift(a: Array, new: Array) -> Array:
+    """Drop the oldest frame of `a` and append `new` (one frame)."""
+    return jnp.concatenate([a[1:], new[None].astype(a.dtype)])
+
+
+def running_length_update(
+    num: Float[Array, " groups"],
+    den: Float[Array, " groups"],
+    reference: Float[Array, " groups"],
+    positions: Float[Array, "joints 3"],
+    valid: Bool[Array, " joints"],
+    tracked: Bool[Array, " joints"],
+    topology: Topology,
+    half_tracked: Float[Array, ""],
+    max_deviation: Float[Array, ""],
+    decay: float,
+) -> tuple[Float[Array, " groups"], Float[Array, " groups"]]:
+    """One frame's contribution to the running reference lengths (eq. 3 online).
+
+    Each observed bone adds its length with the eq. 3 weight `w = angle (eq. 2) · T (eq. 5) ·
+    max(0, 1 − |l − l_ref| / (max_deviation · l_ref))` to its group's sums, which first decay by
+    `decay`. Returns the new `(num, den)`; the estimate is `num / den`.
+    """
+    parents = jnp.asarray([p for p, _ in topology.bones], jnp.int32)
+    children = jnp.asarray([c for _, c in topology.bones], jnp.int32)
+    group = jnp.asarray(topology.bone_group, jnp.int32)
+    x, v, tr = positions[None], valid[None], tracked[None]
+    lengths = jnp.sqrt(jnp.sum(bone_vectors(x, parents, children) ** 2, axis=-1))[0]
+    seen = (v[:, parents] & v[:, children])[0]
+    ref = reference[group]
+    dev = jnp.abs(lengths - ref) / jnp.where(ref > 0, ref, 1.0)
+    ramp = jnp.where(ref > 0, jnp.clip(1.0 - dev / max_deviation, 0.0, 1.0), 1.0)
+    w = angle_weights(x, parents, children)[0] * bone_tracking_factor(tr, parents, children, half_tracked)[0] * ramp
+    w = jnp.where(seen, w, 0.0).astype(num.dtype)
+    add_num = jax.ops.segment_sum(w * jnp.where(seen, lengths, 0.0), group, num_segments=topology.n_groups)
+    add_den = jax.ops.segment_sum(w, group, num_segments=topology.n_groups)
+    return decay * num + add_num, decay * den + add_den
+
+
+class StepOutput(eqx.Module):
+    """What one compiled step returns besides the new state: the emitted frame (`delay` before
+    the newest) and the solve's outcome."""
+
+    positions: Float[Array, "joints 3"]
+    reliable: Bool[Array, " joints"]
+    steps: Int[Array, ""]
+    converged: Bool[Array, ""]
+
+
+def stream_step(
+    state: StreamState,
+    positions: Float[Array | np.ndarray, "joints 3"],
+    valid: Bool[Array | np.ndarray, " joints"],
+    states: Int[Array | np.ndarray, " joints"],
+    fps: Float[Array | np.ndarray, ""],
+    config: RefineConfig,
+    topology: Topology,
+    options: StreamOptions,
+) -> tuple[StreamState, StepOutput]:
+    """Append one frame to the window and refine the window (one compiled program).
+
+    **Arguments:** the `state`; the new frame's `positions` `[joints, 3]` (m; anything where not
+    `valid`), `valid`, `states` `[joints]`; `fps`; the `config`, `topology`, `options`.
+
+    **Returns:** `(new state, StepOutput)`; the window's last frame is the new one.
+    """
+    dtype = state.positions.dtype
+    x_new = jnp.where(valid[:, None], jnp.asarray(positions, dtype), 0.0)
+    pos = _shift(state.positions, x_new)
+    val = _shift(state.valid, valid)
+    sts = _shift(state.states, jnp.where(valid, states, 0))
+    mask = _shift(state.frame_mask, jnp.ones((), bool))
+    seen = state.seen + 1
+
+    # Reference lengths: over the frames seen so far during the first N, then running.
+    ref_opts = config.reference
+    tracked_w = joint_tracked(sts, config.trust.inferred_is_tracked) & val
+    parents = jnp.asarray([p for p, _ in topology.bones], jnp.int32)
+    children = jnp.asarray([c for _, c in topology.bones], jnp.int32)
+    group = jnp.asarray(topology.bone_group, jnp.int32)
+    window_ref = reference_bone_lengths(
+        pos, val, tracked_w, mask, parents, children, group, topology.n_groups,
+        half_tracked=ref_opts.half_tracked, max_deviation=ref_opts.max_deviation,
+        literal_eq4=ref_opts.literal_eq4, tracking_in_eq1=ref_opts.tracking_in_eq1, angle_in_eq3=ref_opts.angle_in_eq3,
+    )
+    window_ref = jnp.where(jnp.isfinite(window_ref), window_ref, 0.0).astype(dtype)
+    n_init = options.init_frames
+    seed = jnp.asarray(0.5 * min(n_init, options.frames), dtype)  # pseudo-count of the initial estimate
+    start_num = jnp.where(window_ref > 0, window_ref * seed, 0.0)
+    start_den = jnp.where(window_ref > 0, seed, 0.0)
+    num, den = running_length_update(
+        state.length_num, state.length_den, state.reference, x_new, valid, tracked_w[-1], topology,
+        ref_opts.half_tracked, ref_opts.max_deviation, 1.0 - 1.0 / options.length_memory,
+    )
+    in_init = seen < n_init
+    at_switch = seen == n_init
+    num = jnp.where(in_init, 0.0, jnp.where(at_switch, start_num, num))
+    den = jnp.where(in_init, 0.0, jnp.where(at_switch, start_den, den))
+    running = jnp.where(den > 0, num / jnp.where(den > 0, den, 1.0), window_ref)
+    reference = jnp.where(in_init | at_switch, window_ref, running)
+
+    arrays = ClipArrays(
+        positions=pos, valid=val, states=sts, frame_mask=mask, fps=jnp.asarray(fps, dtype),
+        speed_limits=jnp.asarray(topology.speed_limits, dtype),
+    )
+    prepared = prepare(arrays, config, topology, reference_lengths=reference)
+    # Warm start: the previous window's solution, one frame older; new frames from prepare.
+    prev = _shift(state.solution, jnp.zeros_like(x_new))
+    solved = _shift(state.solved, jnp.zeros((), bool))
+    joints0 = jnp.where(solved[:, None, None], prev, prepared.y0[0])
+    sol = solve(config.terms, (joints0, prepared.y0[1]), prepared.data, solver=config.solver, max_steps=options.max_steps)
+    joints = jnp.where(mask[:, None, None], sol.y[0], 0.0)
+    new_state = StreamState(
+        positions=pos, valid=val, states=sts, frame_mask=mask, solution=joints, solved=mask,
+        reliable=prepared.reliable, length_num=num, length_den=den, reference=reference, seen=seen,
+    )
+    row = options.frames - 1 - options.delay
+    out = StepOutput(positions=joints[row], reliable=prepared.reliable[row], steps=sol.steps, converged=sol.converged)
+    return new_state, out
+
+
+@functools.partial(jax.jit, static_argnames=("static", "topology", "options"))
+def _compiled_step(state, positions, valid, states, fps, dynamic, static, topology, options):
+    # `jax.jit` over the configuration's array leaves (its static part hashed): less dispatch
+    # overhead per frame than `eqx.filter_jit` (measured ≈ 0.3 ms less).
+    return stream_step(state, positions, valid, states, fps, eqx.combine(dynamic, static), topology, options)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class StreamFrame:
+    """One refined frame out of a `Stream`.
+
+    **Fields:** `index` (frame number since the stream's first frame, on the `fps` grid; dropped
+    frames count), `timestamp` (s: the input's, or the grid time of a dropped frame), `positions`
+    `[joints, 3]` m, `reliable` `[joints]` (trust flags of the window that emitted it), `received`
+    (False for a dropped frame filled in), `steps`, `converged` (the emitting solve's), `lag`
+    (frames between this frame and the newest one when it was emitted: `delay`, less at a flush).
+    """
+
+    index: int
+    timestamp: float
+    positions: np.ndarray
+    reliable: np.ndarray
+    received: bool
+    steps: int
+    converged: bool
+    lag: int
+
+
+class Stream:
+    """Online refinement of one body: push frames as they arrive, get refined frames `delay` late.
+
+    ```python
+    stream = skeljax.Stream("kinect_v2", fps=30)           # RefineConfig(), StreamOptions(delay=3)
+    for positions, states, t in sensor:                    # [joints, 3] m, [joints] 0/1/2, seconds
+        for frame in stream.push(positions, states, t):    # zero frames while filling, else one
+            use(frame.positions)                           # (several after dropped frames)
+    rest = stream.flush()                                  # the last `delay` frames at the end
+    ```
+
+    **Arguments:** `topology` (a `Topology` or preset name), `config` (a `RefineConfig`; the
+    offline default), `options` (`StreamOptions`; keywords such as `delay=1` change it), `fps`
+    (nominal frame rate: timestamps are placed on its grid; gaps are dropped frames), `dtype`.
+
+    One compiled program serves every `Stream` with the same configuration, topology, window and
+    dtype; after the first frame nothing recompiles. The state is a fixed-size window.
+    """
+
+    def __init__(
+        self,
+        topology: Topology | str,
+        config: RefineConfig | None = None,
+        options: StreamOptions | None = None,
+        *,
+        fps: float = 30.0,
+        dtype=None,
+        **option_changes,
+    ):
+        self.topology = get_topology(topology)
+        self.config = RefineConfig() if config is None else config
+        options = StreamOptions() if options is None else options
+        if option_changes:
+            options = dataclasses.replace(options, **option_changes)
+        self.options = options
+        if not (math.isfinite(fps) and fps > 0):
+            raise ValueError(f"fps must be positive, got {fps}")
+        self.fps = float(fps)
+        self._dtype = np.dtype(dtype or jnp.result_type(float))
+        self._dynamic, self._static = eqx.partition(self.config, eqx.is_array)
+        self._fps = np.asarray(self.fps, self._dtype)
+        self.reset(keep_lengths=False)
+
+    # -- state -------------------------------------------------------------------------
+    def reset(self, keep_lengths: bool = True) -> None:
+        """Empty the window (the next frame starts a new track); `keep_lengths` keeps the running
+        reference lengths (the same person)."""
+        old = getattr(self, "_state", None)
+        state = initial_state(self.topology, self.options.frames, self._dtype)
+        if keep_lengths and old is not None:
+            state = dataclasses.replace(
+                state, length_num=old.length_num, length_den=old.length_den, reference=old.reference, seen=old.seen
+            )
+        self._state = state
+        self._times: list[tuple[int, float, bool]] = []  # (index, timestamp, received) per window frame
+        self._last: tuple[int, float] | None = None if not keep_lengths else getattr(self, "_last", None)
+        self._pending = 0  # frames in the window not yet emitted
+
+    @property
+    def reference_lengths(self) -> np.ndarray:
+        """The current reference length of every length group `[groups]` (m)."""
+        return np.asarray(self._state.reference, dtype=np.float64)
+
+    @property
+    def frames_seen(self) -> int:
+        return int(self._state.seen)
+
+    # -- pushing -----------------------------------------------------------------------
+    def push(self, positions, states=None, timestamp: float | None = None) -> list[StreamFrame]:
+        """Add one frame; return the refined frames that became final (usually one).
+
+        **Arguments:** `positions` `[joints, 3]` m (NaN where missing), `states` `[joints]`
+        (0/1/2; default tracked), `timestamp` s (default: one frame after the previous). A
+        timestamp gap of k > 1 frames inserts k − 1 empty frames (up to `max_gap`; beyond, the
+        window restarts); a timestamp not after the previous frame's is ignored (returns []).
+        """
+        pos = np.asarray(positions, dtype=self._dtype)
+        j = self.topology.n_joints
+        if pos.shape != (j, 3):
+            raise ValueError(f"positions must be [{j}, 3] for topology {self.topology.name!r}, got {pos.shape}")
+        st = np.full(j, 2, np.int8) if states is None else np.asarray(states, dtype=np.int8)
+        if st.shape != (j,):
+            raise ValueError(f"states must be [{j}], got {st.shape}")
+        out: list[StreamFrame] = []
+        if self._last is None:
+            index, t = 0, 0.0 if timestamp is None else float(timestamp)
+        else:
+            last_index, last_t = self._last
+            t = last_t + 1.0 / self.fps if timestamp is None else float(timestamp)
+            step = round((t - last_t) * self.fps)
+            if not t > last_t:
+                return out
+            step = max(step, 1)
+            if step - 1 > self.options.max_gap:
+                out += self.flush()
+                self.reset(keep_lengths=True)
+            else:
+                for k in range(1, step):
+                    out += self._advance(np.zeros((j, 3), self._dtype), np.zeros(j, bool), np.zeros(j, np.int8),
+                                         last_index + k, last_t + k / self.fps, received=False)
+            index = last_index + step
+        ok = np.isfinite(pos).all(axis=-1)
+        out += self._advance(np.where(ok[:, None], pos, 0.0), ok, st, index, t, received=True)
+        self._last = (index, t)
+        return out
+
+    def _advance(self, pos, valid, states, index, t, received) -> list[StreamFrame]:
+        self._state, result = _compiled_step(
+            self._state, pos, valid, states, self._fps, self._dynamic, self._static, self.topology, self.options
+        )
+        w = self.options.frames
+        self._times = (self._times + [(index, t, received)])[-w:]
+        self._pending = min(self._pending + 1, w)
+        self._result = result
+        d = self.options.delay
+        if self._pending <= d:
+            return []
+        self._pending -= 1
+        positions, reliable, steps, converged = jax.device_get(
+            (result.positions, result.reliable, result.steps, result.converged)
+        )
+        return [self._frame(w - 1 - d, d, positions, reliable, steps, converged)]
+
+    def _frame(self, row, lag, positions, reliable, steps, converged) -> StreamFrame:
+        index, t, received = self._times[row - (self.options.frames - len(self._times))]
+        return StreamFrame(
+            index=index, timestamp=t, positions=np.asarray(positions, dtype=np.float64),
+            reliable=np.asarray(reliable), received=received, steps=int(steps), converged=bool(converged), lag=lag,
+        )
+
+    def flush(self) -> list[StreamFrame]:
+        """The frames not yet emitted (the last `delay`), from the latest window; the stream can
+        go on afterwards (those frames are not emitted again)."""
+        if self._pending == 0:
+            return []
+        w = self.options.frames
+        solution, reliable, steps, converged = jax.device_get(
+            (self._state.solution, self._state.reliable, self._result.steps, self._result.converged)
+        )
+        frames = [self._frame(w - k, k - 1, solution[w - k], reliable[w - k], steps, converged)
+                  for k in range(self._pending, 0, -1)]
+        self._pending = 0
+        return frames
+
+
+class MultiStream:
+    """One `Stream` per body: bodies appear (a new stream) and leave (flushed and dropped after
+    `forget_after` seconds unseen). All streams share one compiled program.
+
+    `push({body_id: (positions, states), ...}, timestamp)` returns `[(body_id, StreamFrame), ...]`.
+    """
+
+    def __init__(
+        self,
+        topology: Topology | str,
+        config: RefineConfig | None = None,
+        options: StreamOptions | None = None,
+        *,
+        fps: float = 30.0,
+        forget_after: float = 1.0,
+        dtype=None,
+        **option_changes,
+    ):
+        self.topology = get_topology(topology)
+        self.config = RefineConfig() if config is None else config
+        options = StreamOptions() if options is None else options
+        self.options = dataclasses.replace(options, **option_changes) if option_changes else options
+        self.fps, self.forget_after, self._dtype = float(fps), float(forget_after), dtype
+        self.streams: dict[Hashable, Stream] = {}
+        self._last_seen: dict[Hashable, float] = {}
+
+    def push(self, bodies: Mapping[Hashable, Any], timestamp: float) -> list[tuple[Hashable, StreamFrame]]:
+        """Add one frame of every body seen in it (`{body_id: positions or (positions, states)}`)."""
+        out: list[tuple[Hashable, StreamFrame]] = []
+        for body, value in bodies.items():
+            positions, states = value if isinstance(value, tuple) else (value, None)
+            stream = self.streams.get(body)
+            if stream is None:
+                stream = self.streams[body] = Stream(self.topology, self.config, self.options, fps=self.fps, dtype=self._dtype)
+            out += [(body, f) for f in stream.push(positions, states, timestamp)]
+            self._last_seen[body] = float(timestamp)
+        for body in [b for b, t in self._last_seen.items() if timestamp - t > self.forget_after]:
+            out += [(body, f) for f in self.streams.pop(body).flush()]
+            del self._last_seen[body]
+        return out
+
+    def flush(self) -> list[tuple[Hashable, StreamFrame]]:
+        """Every body's frames not yet emitted (the streams stay open)."""
+        return [(b, f) for b, s in self.streams.items() for f in s.flush()]

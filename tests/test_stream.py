@@ -1,0 +1,188 @@
+"""The online refinement (`skeljax.Stream`): causality, one compilation, bounded state, dropped
+frames, several bodies, the CLI. Every test uses the same stream options, so the file compiles
+the per-frame program once."""
+
+
+import jax
+import numpy as np
+import pytest
+
+import skeljax
+from skeljax import synth
+from skeljax._cli import main
+from skeljax._stream import MultiStream, Stream, StreamOptions
+
+OPTIONS = StreamOptions(delay=3)
+N_FRAMES = 72
+
+
+@pytest.fixture(scope="module")
+def clips():
+    clean = synth.demo_motion(N_FRAMES / 30, 30, seed=3)
+    noisy = synth.corrupt(clean, "moderate", seed=4).clip
+    return clean, noisy
+
+
+def run_stream(clip, n=None, stream=None, timestamps=None):
+    stream = Stream(clip.topology, options=OPTIONS, fps=clip.fps) if stream is None else stream
+    times = clip.times if timestamps is None else timestamps
+    out = []
+    for i in range(clip.n_frames if n is None else n):
+        out += stream.push(clip.positions[i], clip.states[i], times[i])
+    return stream, out
+
+
+def test_causality_output_depends_only_on_frames_up_to_t_plus_delay(clips):
+    _, noisy = clips
+    d, t = OPTIONS.delay, 30
+    _, cut = run_stream(noisy, n=t + d + 1)          # the input stops at t + delay
+    _, full = run_stream(noisy)                      # the input continues
+    assert [f.index for f in cut] == list(range(t + 1))
+    for a, b in zip(cut, full[: t + 1]):
+        np.testing.assert_array_equal(a.positions, b.positions)
+        np.testing.assert_array_equal(a.reliable, b.reliable)
+    # ... and the frame after it does depend on the frame after t + delay (the test can fail).
+    changed = noisy.positions.copy()
+    changed[t + d + 1] += 0.05
+    _, other = run_stream(noisy.replace(positions=changed))
+    np.testing.assert_array_equal(other[t].positions, full[t].positions)
+    assert np.abs(other[t + 1].positions - full[t + 1].positions).max() > 1e-4
+
+
+def test_every_frame_out_once_in_order_and_better_than_raw(clips):
+    clean, noisy = clips
+    stream, out = run_stream(noisy)
+    assert len(out) == noisy.n_frames - OPTIONS.delay
+    out += stream.flush()
+    assert [f.index for f in out] == list(range(noisy.n_frames))
+    assert [f.lag for f in out[-4:]] == [3, 2, 1, 0]
+    np.testing.assert_allclose([f.timestamp for f in out], noisy.times)
+    refined = np.stack([f.positions for f in out])
+    err = skeljax.mean_joint_error(refined, clean.positions)
+    raw = skeljax.mean_joint_error(noisy.positions, clean.positions)
+    assert err < 0.9 * raw
+    # Reference lengths estimated online, close to the true lengths of the motion.
+    true = np.nanmean(skeljax.bone_lengths(clean.positions, clean.topology), axis=0)
+    est = stream.reference_lengths[np.asarray(clean.topology.bone_group)]
+    assert np.median(np.abs(est - true) / true) < 0.05
+
+
+def _compile_events():
+    events = []
+
+    def listener(name, *args, **kwargs):
+        if "compile" in name and "backend" in name:
+            events.append(name)
+
+    return events, listener
+
+
+def test_no_recompilation_after_the_first_frame_and_bounded_state(clips):
+    _, noisy = clips
+    stream = Stream(noisy.topology, options=OPTIONS, fps=noisy.fps)
+    stream.push(noisy.positions[0], noisy.states[0], 0.0)
+    shapes = jax.tree.map(np.shape, stream._state)
+    events, listener = _compile_events()
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        for i in range(1, noisy.n_frames):
+            stream.push(noisy.positions[i], noisy.states[i], noisy.times[i])
+        stream.push(np.full((noisy.n_joints, 3), np.nan), None, noisy.times[-1] + 2 / 30)  # a dropped frame, a NaN frame
+        # A second body (another Stream) shares the compiled program.
+        other = Stream(noisy.topology, options=OPTIONS, fps=noisy.fps)
+        for i in range(5):
+            other.push(noisy.positions[i], noisy.states[i], noisy.times[i])
+    finally:
+        jax.monitoring.clear_event_listeners()
+    assert events == []
+    # The state is the fixed-size window, whatever the stream's length.
+    assert jax.tree.map(np.shape, stream._state) == shapes
+    assert len(stream._times) == OPTIONS.frames
+    assert stream.frames_seen == noisy.n_frames + 2
+
+
+def test_dropped_frames_are_filled_and_long_gaps_restart(clips):
+    clean, noisy = clips
+    keep = np.ones(noisy.n_frames, bool)
+    keep[[20, 21, 40]] = False          # three dropped frames
+    keep[50:50 + OPTIONS.max_gap + 2] = False   # a gap longer than max_gap
+    stream = Stream(noisy.topology, options=OPTIONS, fps=noisy.fps)
+    out = []
+    for i in np.flatnonzero(keep):
+        jitter = 0.004 * np.sin(i)      # irregular timing (±4 ms) on the 30 Hz grid
+        out += stream.push(noisy.positions[i], noisy.states[i], noisy.times[i] + jitter)
+    out += stream.flush()
+    idx = [f.index for f in out]
+    assert idx == sorted(set(idx))
+    missing = set(range(noisy.n_frames)) - set(idx)
+    assert missing == set(range(50, 50 + OPTIONS.max_gap + 2))   # only the long gap is not output
+    by_index = {f.index: f for f in out}
+    for i in (20, 21, 40):
+        f = by_index[i]
+        assert not f.received and not f.reliable.any()
+        # Filled from the neighbours: near the truth (raw noise is a centimetre or so).
+        assert np.linalg.norm(f.positions - clean.positions[i], axis=-1).mean() < 0.05
+    assert all(by_index[i].received for i in np.flatnonzero(keep))
+    assert stream.frames_seen > OPTIONS.init_frames  # lengths kept across the restart
+
+
+def test_several_bodies_match_one_stream_each(clips):
+    _, noisy = clips
+    second = noisy.replace(positions=noisy.positions + np.array([0.8, 0.0, 0.3]))
+    multi = MultiStream(noisy.topology, options=OPTIONS, fps=noisy.fps, forget_after=0.2)
+    got: dict = {"a": [], "b": []}
+    for i in range(noisy.n_frames):
+        bodies = {"a": (noisy.positions[i], noisy.states[i])}
+        if 10 <= i < 40:                 # body b appears at frame 10 and leaves after frame 39
+            bodies["b"] = (second.positions[i], second.states[i])
+        for body, frame in multi.push(bodies, noisy.times[i]):
+            got[body].append(frame)
+        if i == 50:
+            assert set(multi.streams) == {"a"}   # b forgotten (and flushed) 0.2 s after it left
+    got["a"] += [f for b, f in multi.flush() if b == "a"]
+    assert len(got["b"]) == 30
+    stream_a, alone_a = run_stream(noisy)
+    alone_a += stream_a.flush()
+    _, alone_b = run_stream(second.frames(slice(10, 40)), timestamps=noisy.times[10:40])
+    for a, b in zip(got["a"], alone_a, strict=True):
+        np.testing.assert_array_equal(a.positions, b.positions)
+    for a, b in zip(got["b"][:-OPTIONS.delay], alone_b, strict=True):
+        np.testing.assert_array_equal(a.positions, b.positions)
+
+
+def test_options_are_checked_and_serialise():
+    from skeljax._config import from_dict, to_dict
+
+    assert StreamOptions(delay=0).frames == 13
+    with pytest.raises(ValueError, match="window"):
+        StreamOptions(delay=3, window=5)
+    with pytest.raises(ValueError, match="delay"):
+        StreamOptions(delay=-1)
+    opts = StreamOptions(delay=1, window=12, max_steps=3)
+    assert from_dict(to_dict(opts)) == opts
+    assert skeljax.Stream is Stream and skeljax.StreamOptions is StreamOptions
+
+
+def test_cli_stream_replays_a_recording(clips, tmp_path, capsys):
+    _, noisy = clips
+    src, dst = tmp_path / "in.npz", tmp_path / "out.npz"
+    skeljax.write(src, noisy)
+    assert main(["stream", str(src), "-o", str(dst), "--delay", "3"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[-1].startswith("latency per frame after a 16-frame warm-up: p50 ")
+    assert lines[-1].endswith(f"{noisy.n_frames} frames processed (1 bodies)")
+    out, = skeljax.read(dst)
+    assert out.n_frames == noisy.n_frames and np.isfinite(out.positions).all()
+    _, direct = run_stream(noisy)
+    np.testing.assert_allclose(out.positions[: len(direct)], np.stack([f.positions for f in direct]))
+    assert main(["stream", str(src), "-o", str(tmp_path / "x.parquet")]) == 2
+    assert "x.parquet" in capsys.readouterr().err
+
+
+def test_cli_stream_rejects_bad_options(clips, tmp_path, capsys):
+    _, noisy = clips
+    src = tmp_path / "in.npz"
+    skeljax.write(src, noisy)
+    assert main(["stream", str(src), "-o", str(tmp_path / "o.npz"), "--delay", "3", "--window", "4"]) == 2
+    assert "window" in capsys.readouterr().err
+
