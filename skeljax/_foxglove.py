@@ -36,7 +36,8 @@ class LiveView:
         self._server = foxglove.start_server(name="skeljax stream", host=host or "127.0.0.1", port=port_number)
         self._raw = channels.SceneUpdateChannel("/skeleton/raw/scene")
         self._refined = channels.SceneUpdateChannel("/skeleton/scene")
-        print(f"serving on ws://{host or '127.0.0.1'}:{port_number} (Foxglove: open a WebSocket connection; "
+        self.port = int(self._server.port)
+        print(f"serving on ws://{host or '127.0.0.1'}:{self.port} (Foxglove: open a WebSocket connection; "
               "3D panel topics /skeleton/raw/scene and /skeleton/scene)", flush=True)
 
     def _entity(self, body, t: float, positions: np.ndarray, colour, width: float):

@@ -9,11 +9,11 @@ frame, and emits the refined frame `t − delay`. Shapes are fixed (frames not y
 `frame_mask` 0), so one program is compiled per (configuration, topology, window) and reused for
 every frame and every body.
 
-Reference bone lengths (eq. 1–5) are estimated online: over the frames seen so far until
-`init_frames` (the paper's "first N frames") have arrived, then a running robust mean per length
-group with the eq. 3 weights (angle · tracking factor · deviation ramp) against the current
-estimate, forgetting with a time constant of `length_memory` frames (bounded state for endless
-streams).
+Reference bone lengths (eq. 1–5) are estimated online: until `init_frames` (the paper's "first
+N frames") have arrived, eq. 1–5 over the frames in the window; from then on a running robust mean
+per length group of every frame so far, each weighted by eq. 3 (angle · tracking factor ·
+deviation ramp) against the estimate when it arrived, forgetting (after the first N) with a time
+constant of `length_memory` frames (bounded state for endless streams).
 """
 
 from __future__ import annotations
@@ -31,8 +31,14 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ._config import RefineConfig
+from ._energy import (
+    AbstractTerm,
+    KnownBoneLengthTerm,
+    PerBoneLengthTerm,
+    SymmetricBoneLengthTerm,
+)
 from ._refine import ClipArrays, prepare
-from ._solve import solve
+from ._solve import initial_unknowns, solve
 from ._topology import Topology, get_topology
 from ._trust import (
     angle_weights,
@@ -58,14 +64,18 @@ class StreamOptions(eqx.Module):
     - `max_steps`: solver step cap per frame (bounds the latency; a warm start needs few).
     - `max_gap`: dropped frames (a timestamp gap) up to this many are filled with empty frames and
       refined from their neighbours; a longer gap restarts the window (lengths are kept).
+    - `hold_lengths`: the bone-length term (`SymmetricBoneLengthTerm`, `PerBoneLengthTerm`) pulls
+      towards the online reference lengths, as a `KnownBoneLengthTerm` of the same weight, instead
+      of re-estimating the lengths from each short window (which lets them drift window to window).
     """
 
     delay: int = eqx.field(default=3, static=True)
     window: int | None = eqx.field(default=None, static=True)
     init_frames: int = eqx.field(default=30, static=True)
     length_memory: float = eqx.field(default=3000.0, static=True)
-    max_steps: int = eqx.field(default=5, static=True)
+    max_steps: int = eqx.field(default=15, static=True)
     max_gap: int = eqx.field(default=10, static=True)
+    hold_lengths: bool = eqx.field(default=True, static=True)
 
     def __check_init__(self):
         if self.delay < 0:
@@ -133,7 +143,7 @@ def running_length_update(
     topology: Topology,
     half_tracked: Float[Array, ""],
     max_deviation: Float[Array, ""],
-    decay: float,
+    decay: Float[Array, ""] | float,
 ) -> tuple[Float[Array, " groups"], Float[Array, " groups"]]:
     """One frame's contribution to the running reference lengths (eq. 3 online).
 
@@ -167,6 +177,18 @@ class StepOutput(eqx.Module):
     converged: Bool[Array, ""]
 
 
+def _window_terms(terms: tuple[AbstractTerm, ...], reference: Float[Array, " groups"], topology: Topology):
+    """`terms` with an estimating bone-length term replaced by a `KnownBoneLengthTerm` at the
+    online reference lengths (`StreamOptions.hold_lengths`)."""
+    group = jnp.asarray(topology.bone_group, jnp.int32)
+    out = []
+    for t in terms:
+        if isinstance(t, (SymmetricBoneLengthTerm, PerBoneLengthTerm)):
+            t = KnownBoneLengthTerm(lengths=reference[group], weight=t.weight, name=t.name)
+        out.append(t)
+    return tuple(out)
+
+
 def stream_step(
     state: StreamState,
     positions: Float[Array | np.ndarray, "joints 3"],
@@ -198,26 +220,29 @@ def stream_step(
     parents = jnp.asarray([p for p, _ in topology.bones], jnp.int32)
     children = jnp.asarray([c for _, c in topology.bones], jnp.int32)
     group = jnp.asarray(topology.bone_group, jnp.int32)
-    window_ref = reference_bone_lengths(
-        pos, val, tracked_w, mask, parents, children, group, topology.n_groups,
-        half_tracked=ref_opts.half_tracked, max_deviation=ref_opts.max_deviation,
-        literal_eq4=ref_opts.literal_eq4, tracking_in_eq1=ref_opts.tracking_in_eq1, angle_in_eq3=ref_opts.angle_in_eq3,
-    )
-    window_ref = jnp.where(jnp.isfinite(window_ref), window_ref, 0.0).astype(dtype)
     n_init = options.init_frames
-    seed = jnp.asarray(0.5 * min(n_init, options.frames), dtype)  # pseudo-count of the initial estimate
-    start_num = jnp.where(window_ref > 0, window_ref * seed, 0.0)
-    start_den = jnp.where(window_ref > 0, seed, 0.0)
+
+    def estimate_in_window(_):
+        ref = reference_bone_lengths(
+            pos, val, tracked_w, mask, parents, children, group, topology.n_groups,
+            half_tracked=ref_opts.half_tracked, max_deviation=ref_opts.max_deviation,
+            literal_eq4=ref_opts.literal_eq4, tracking_in_eq1=ref_opts.tracking_in_eq1,
+            angle_in_eq3=ref_opts.angle_in_eq3,
+        )
+        return jnp.where(jnp.isfinite(ref), ref, 0.0).astype(dtype)
+
+    # Only the first N frames need the window estimate (a cond: later frames skip its cost).
+    in_init = seen <= n_init
+    weigh_against = jax.lax.cond(in_init, estimate_in_window, lambda _: state.reference, None)
+    # Every frame adds to the running sums (eq. 3 weights against the estimate at its arrival);
+    # forgetting starts after the first N frames.
+    decay = jnp.where(in_init, 1.0, 1.0 - 1.0 / options.length_memory).astype(dtype)
     num, den = running_length_update(
-        state.length_num, state.length_den, state.reference, x_new, valid, tracked_w[-1], topology,
-        ref_opts.half_tracked, ref_opts.max_deviation, 1.0 - 1.0 / options.length_memory,
+        state.length_num, state.length_den, weigh_against, x_new, valid, tracked_w[-1], topology,
+        ref_opts.half_tracked, ref_opts.max_deviation, decay,
     )
-    in_init = seen < n_init
-    at_switch = seen == n_init
-    num = jnp.where(in_init, 0.0, jnp.where(at_switch, start_num, num))
-    den = jnp.where(in_init, 0.0, jnp.where(at_switch, start_den, den))
-    running = jnp.where(den > 0, num / jnp.where(den > 0, den, 1.0), window_ref)
-    reference = jnp.where(in_init | at_switch, window_ref, running)
+    running = jnp.where(den > 0, num / jnp.where(den > 0, den, 1.0), weigh_against)
+    reference = jnp.where(seen < n_init, weigh_against, running)
 
     arrays = ClipArrays(
         positions=pos, valid=val, states=sts, frame_mask=mask, fps=jnp.asarray(fps, dtype),
@@ -228,7 +253,9 @@ def stream_step(
     prev = _shift(state.solution, jnp.zeros_like(x_new))
     solved = _shift(state.solved, jnp.zeros((), bool))
     joints0 = jnp.where(solved[:, None, None], prev, prepared.y0[0])
-    sol = solve(config.terms, (joints0, prepared.y0[1]), prepared.data, solver=config.solver, max_steps=options.max_steps)
+    terms = _window_terms(config.terms, reference, topology) if options.hold_lengths else config.terms
+    y0 = initial_unknowns(terms, joints0, prepared.data)
+    sol = solve(terms, y0, prepared.data, solver=config.solver, max_steps=options.max_steps)
     joints = jnp.where(mask[:, None, None], sol.y[0], 0.0)
     new_state = StreamState(
         positions=pos, valid=val, states=sts, frame_mask=mask, solution=joints, solved=mask,

@@ -153,7 +153,7 @@ def test_several_bodies_match_one_stream_each(clips):
 def test_options_are_checked_and_serialise():
     from skeljax._config import from_dict, to_dict
 
-    assert StreamOptions(delay=0).frames == 13
+    assert StreamOptions(delay=0).frames == StreamOptions(delay=3).frames - 3
     with pytest.raises(ValueError, match="window"):
         StreamOptions(delay=3, window=5)
     with pytest.raises(ValueError, match="delay"):
@@ -169,7 +169,7 @@ def test_cli_stream_replays_a_recording(clips, tmp_path, capsys):
     skeljax.write(src, noisy)
     assert main(["stream", str(src), "-o", str(dst), "--delay", "3"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
-    assert lines[-1].startswith("latency per frame after a 16-frame warm-up: p50 ")
+    assert lines[-1].startswith(f"latency per frame after a {OPTIONS.frames}-frame warm-up: p50 ")
     assert lines[-1].endswith(f"{noisy.n_frames} frames processed (1 bodies)")
     out, = skeljax.read(dst)
     assert out.n_frames == noisy.n_frames and np.isfinite(out.positions).all()
@@ -186,3 +186,19 @@ def test_cli_stream_rejects_bad_options(clips, tmp_path, capsys):
     assert main(["stream", str(src), "-o", str(tmp_path / "o.npz"), "--delay", "3", "--window", "4"]) == 2
     assert "window" in capsys.readouterr().err
 
+
+
+def test_live_view_publishes_raw_and_refined(clips, capsys):
+    pytest.importorskip("foxglove")
+    from skeljax._foxglove import LiveView
+
+    _, noisy = clips
+    view = LiveView(noisy.topology, "127.0.0.1:0")
+    try:
+        assert view.port > 0 and f"ws://127.0.0.1:{view.port}" in capsys.readouterr().out
+        view.raw(0, 0.0, noisy.positions[0])
+        frame = skeljax.StreamFrame(index=0, timestamp=0.0, positions=noisy.positions[0], reliable=np.ones(noisy.n_joints, bool),
+                                    received=True, steps=1, converged=True, lag=3)
+        view.refined(0, frame)
+    finally:
+        view.close()

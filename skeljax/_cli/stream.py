@@ -126,7 +126,9 @@ def register_parser(sub) -> None:
     p.add_argument("--output-format", help="output format (default: from the output extension)")
     p.add_argument("--delay", type=int, default=3, help="frames between input and output (default 3, as the paper; 0 allowed)")
     p.add_argument("--window", type=int, default=None, help="frames per fixed-lag solve (default delay + 13)")
-    p.add_argument("--steps", type=int, default=5, help="solver steps per frame, warm-started (default 5)")
+    p.add_argument("--steps", type=int, default=15,
+                   help="solver steps per frame, warm-started (default 15; fewer: faster, less accurate; "
+                        "--max-steps is the offline cap and is not used here)")
     p.add_argument("--max-gap", dest="max_gap", type=int, default=10,
                    help="dropped frames up to this many are filled in; a longer gap restarts the window (default 10)")
     p.add_argument("--forget-after", dest="forget_after", type=float, default=1.0,

@@ -1,0 +1,218 @@
+"""The online refinement (`skeljax.Stream`): per-frame latency, and accuracy beside the offline one.
+
+**Latency** (each case in its own subprocess, float32 as the CLI, or `--dtype float64`): a real
+25-joint Kinect v2 recording (`../shared/data/kinect_v2/ntu/S001C001P001R001A011.skeleton`, body
+0), replayed as fast as possible through one `Stream` (default configuration, `StreamOptions(delay=d)`)
+`--repeats` times back to back (timestamps continued, so it is one long stream). `latency` is the
+wall time of each `Stream.push` (host → compiled fixed-lag solve → host, the emitted frame
+included), after the first `window` frames (the first push compiles); `cpu` the process CPU time of
+the same calls (the machine is shared: wall-clock tails include time spent waiting for a core).
+`load` is the 1-minute load average when the case started (this machine has 2 cores).
+
+**Accuracy** (float64, as `benchmarks/accuracy.py`): the same ground-truth segments, placement,
+corruption and seeds as `benchmarks/accuracy.py` (its `load_segments`, `synth.corrupt(seg,
+severity, 1000·s + i)`), the offline default (`refine`, whole segment at once, padded to the same
+buckets) and the online result (`Stream` at delay 0, 1, 3, 10: every frame as emitted, the last
+`delay` frames from the final flush) on the same corrupted clips. Metrics: mean per-joint error
+(MPJPE) over all joint-frames and over the grossly corrupted ones, limb bone-length CV, as there;
+ratios to raw and to offline.
+
+Run: `python benchmarks/stream.py [--quick] [--delays 0 1 3 10] [--repeats 3] [--out benchmarks/results]`
+(`--quick`: three 120-frame segments, one severity, one repeat).
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+DEFAULT_DATA = HERE.parents[1] / "shared" / "data"
+NTU = "kinect_v2/ntu/S001C001P001R001A011.skeleton"
+
+
+def latency_case(delay: int, dtype: str, repeats: int, data: Path, steps: int | None = None) -> dict:
+    """One latency case (run in a subprocess: its own dtype)."""
+    import jax
+
+    if dtype == "float64":
+        jax.config.update("jax_enable_x64", True)
+    import numpy as np
+
+    import skeljax
+
+    clip = skeljax.read(data / NTU)[0]
+    options = skeljax.StreamOptions(delay=delay)
+    options = options if steps is None else skeljax.StreamOptions(delay=delay, max_steps=steps)
+    stream = skeljax.Stream(clip.topology, options=options, fps=clip.fps, dtype=dtype)
+    load = os.getloadavg()[0]
+    wall, cpu, steps = [], [], []
+    period = clip.n_frames / clip.fps
+    for r in range(repeats):
+        for i in range(clip.n_frames):
+            w0, c0 = time.perf_counter(), time.process_time()
+            out = stream.push(clip.positions[i], clip.states[i], r * period + clip.times[i])
+            wall.append(time.perf_counter() - w0)
+            cpu.append(time.process_time() - c0)
+            steps += [f.steps for f in out]
+    warm = stream.options.frames
+    lat, cp = 1e3 * np.asarray(wall[warm:]), 1e3 * np.asarray(cpu[warm:])
+    return {
+        "delay": delay, "dtype": dtype, "window": stream.options.frames, "max_steps": stream.options.max_steps,
+        "joints": clip.n_joints, "frames": len(wall), "first_push_s": wall[0], "load_avg_1min": load,
+        "latency_ms": {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)), "max": float(lat.max())},
+        "cpu_ms": {"p50": float(np.percentile(cp, 50)), "p99": float(np.percentile(cp, 99)), "max": float(cp.max())},
+        "mean_steps": float(np.mean(steps)),
+    }
+
+
+def accuracy(delays: list[int], quick: bool, data: Path, severities: list[str] | None = None, log=print,
+             partial=None) -> dict:
+    """Offline vs online on `benchmarks/accuracy.py`'s ground-truth benchmark (float64)."""
+    sys.path.insert(0, str(HERE))
+    import accuracy as acc  # sets jax_enable_x64, as for the offline benchmark
+    import numpy as np
+
+    import skeljax
+    from skeljax import synth
+
+    segments = acc.load_segments(data, quick)
+    all_severities = list(synth.SEVERITIES)
+    severities = severities or (["moderate"] if quick else all_severities)
+    config = skeljax.RefineConfig()
+    methods = ["raw", "offline", *(f"online delay {d}" for d in delays)]
+    results, pools_all = {}, {m: [] for m in methods}
+    seconds = {m: 0.0 for m in methods}
+    for severity in severities:
+        s_idx = all_severities.index(severity)  # the seeds of benchmarks/accuracy.py
+        pools = {m: acc.Pool() for m in methods}
+        for i, seg in enumerate(segments):
+            cor = synth.corrupt(seg.clean, severity, 1000 * s_idx + i)
+            noisy, clean, gross = cor.clip, seg.clean, cor.gross
+            pools["raw"].add(noisy.positions, clean, gross)
+            r = acc.refine_padded(noisy, config)
+            pools["offline"].add(r.positions, clean, gross, r.seconds)
+            for d in delays:
+                stream = skeljax.Stream(noisy.topology, config, skeljax.StreamOptions(delay=d), fps=noisy.fps)
+                t0 = time.perf_counter()
+                frames = []
+                for k in range(noisy.n_frames):
+                    frames += stream.push(noisy.positions[k], noisy.states[k], noisy.times[k])
+                frames += stream.flush()
+                assert [f.index for f in frames] == list(range(noisy.n_frames))
+                online = np.stack([f.positions for f in frames])
+                pools[f"online delay {d}"].add(online, clean, gross, time.perf_counter() - t0)
+        results[severity] = {m: p.summary() for m, p in pools.items()}
+        for m in methods:
+            pools_all[m].append(pools[m])
+        log(format_accuracy(results[severity], severity))
+        if partial is not None:  # results so far, written after each severity
+            partial({"segments": [{"name": s.name, "frames": s.clean.n_frames} for s in segments],
+                     "severities": list(results), "results": dict(results), "seconds": {}, "partial": True})
+    results["overall"] = {m: acc.Pool.merge(pools_all[m]).summary() for m in methods}
+    for table in results.values():
+        for row in table.values():
+            row["mpjpe_vs_raw"] = row["mpjpe_mm"] / table["raw"]["mpjpe_mm"]
+            row["mpjpe_vs_offline"] = row["mpjpe_mm"] / table["offline"]["mpjpe_mm"]
+            row["gross_vs_raw"] = row["mpjpe_corrupted_mm"] / table["raw"]["mpjpe_corrupted_mm"]
+    for m in methods:
+        seconds[m] = results["overall"][m]["seconds"]
+    return {"segments": [{"name": s.name, "frames": s.clean.n_frames} for s in segments], "severities": severities,
+            "results": results, "seconds": seconds}
+
+
+def format_accuracy(table: dict, title: str, markdown: bool = False) -> str:
+    raw, off = table["raw"], table["offline"]
+    rows = []
+    for m, r in table.items():
+        rows.append((m, r["mpjpe_mm"], r["mpjpe_corrupted_mm"], r["limb_cv_pct"], r["mpjpe_mm"] / raw["mpjpe_mm"],
+                     r["mpjpe_mm"] / off["mpjpe_mm"], r["mpjpe_corrupted_mm"] / raw["mpjpe_corrupted_mm"]))
+    heads = ("MPJPE mm", "gross mm", "limb CV %", "MPJPE/raw", "MPJPE/offline", "gross/raw")
+    if markdown:
+        out = [f"### {title}", "", "| method | " + " | ".join(heads) + " |", "|---|" + "---:|" * len(heads)]
+        out += [f"| {m} | {a:.2f} | {b:.2f} | {c:.2f} | {d:.3f} | {e:.3f} | {f:.3f} |" for m, a, b, c, d, e, f in rows]
+    else:
+        out = [title, f"{'method':<18}" + "".join(f"{h:>14}" for h in heads)]
+        out += [f"{m:<18}{a:14.2f}{b:14.2f}{c:14.2f}{d:14.3f}{e:14.3f}{f:14.3f}" for m, a, b, c, d, e, f in rows]
+    return "\n".join(out) + "\n"
+
+
+def format_latency(cases: list[dict], markdown: bool = False) -> str:
+    heads = ("delay", "window", "steps cap", "dtype", "p50 ms", "p99 ms", "max ms", "CPU p50 ms", "CPU p99 ms", "steps", "first push s", "load")
+    rows = [(c["delay"], c["window"], c["max_steps"], c["dtype"], c["latency_ms"]["p50"], c["latency_ms"]["p99"], c["latency_ms"]["max"],
+             c["cpu_ms"]["p50"], c["cpu_ms"]["p99"], c["mean_steps"], c["first_push_s"], c["load_avg_1min"]) for c in cases]
+    if markdown:
+        out = ["| " + " | ".join(heads) + " |", "|" + "---:|" * len(heads)]
+        out += ["| " + " | ".join([str(r[0]), str(r[1]), str(r[2]), r[3]] + [f"{v:.2f}" for v in r[4:9]]
+                                  + [f"{r[9]:.1f}", f"{r[10]:.1f}", f"{r[11]:.1f}"]) + " |" for r in rows]
+    else:
+        out = ["".join(f"{h:>13}" for h in heads)]
+        out += ["".join([f"{r[0]:>13}", f"{r[1]:>13}", f"{r[2]:>13}", f"{r[3]:>13}"] + [f"{v:13.2f}" for v in r[4:9]]
+                        + [f"{r[9]:13.1f}", f"{r[10]:13.1f}", f"{r[11]:13.1f}"]) for r in rows]
+    return "\n".join(out) + "\n"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--delays", type=int, nargs="*", default=[0, 1, 3, 10])
+    p.add_argument("--repeats", type=int, default=3, help="replays of the recording per latency case")
+    p.add_argument("--dtype", default="float32", choices=("float32", "float64"))
+    p.add_argument("--data", type=Path, default=DEFAULT_DATA)
+    p.add_argument("--out", type=Path, default=HERE / "results")
+    p.add_argument("--skip-accuracy", action="store_true")
+    p.add_argument("--severities", nargs="*", default=None, help="subset of synth.SEVERITIES (default all; --quick: moderate)")
+    p.add_argument("--case", type=int, default=None, help=argparse.SUPPRESS)  # internal: one latency case
+    p.add_argument("--steps", type=int, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--fast-steps", type=int, default=5, help="also time delay 3 with this step cap (0: skip)")
+    args = p.parse_args(argv)
+    if args.case is not None:
+        print(json.dumps(latency_case(args.case, args.dtype, args.repeats, args.data, args.steps)))
+        return 0
+    t_start = time.perf_counter()
+    repeats = 1 if args.quick else args.repeats
+    cases = []
+    runs = [(d, None) for d in args.delays] + ([(3, args.fast_steps)] if args.fast_steps else [])
+    for d, steps in runs:
+        cmd = [sys.executable, __file__, "--case", str(d), "--dtype", args.dtype, "--repeats", str(repeats), "--data", str(args.data)]
+        cmd += [] if steps is None else ["--steps", str(steps)]
+        res = subprocess.run(cmd, capture_output=True, text=True, check=True)
+        cases.append(json.loads(res.stdout.strip().splitlines()[-1]))
+        print(format_latency(cases[-1:]), flush=True)
+    print(format_latency(cases))
+    command = "python benchmarks/stream.py " + " ".join(argv if argv is not None else sys.argv[1:])
+
+    def write(acc_result):
+        result = {"quick": args.quick, "latency": cases, "accuracy": acc_result,
+                  "wall_seconds": time.perf_counter() - t_start, "command": command}
+        args.out.mkdir(parents=True, exist_ok=True)
+        stem = "stream_quick" if args.quick else "stream"
+        (args.out / f"{stem}.json").write_text(json.dumps(result, indent=1))
+        md = ["# Online refinement (`skeljax.Stream`)", "", f"Command: `{command}`  ",
+              (f"Wall time {result['wall_seconds']:.0f} s on {os.cpu_count()} CPU cores (shared). See the docstring "
+               "of `benchmarks/stream.py` for every choice."), "", "## Latency per frame (25 joints, NTU recording)", "",
+              format_latency(cases, markdown=True)]
+        if acc_result:
+            md += ["## Accuracy against ground truth (float64; benchmarks/accuracy.py's segments and seeds)", ""]
+            md += [format_accuracy(t, title, markdown=True) for title, t in acc_result["results"].items()]
+        (args.out / f"{stem}.md").write_text("\n".join(md) + "\n")
+        print(f"wrote {args.out / (stem + '.md')} and .json ({result['wall_seconds']:.0f} s)", flush=True)
+
+    write(None)
+    if not args.skip_accuracy:
+        acc_result = accuracy(args.delays, args.quick, args.data, args.severities, partial=write)
+        print(format_accuracy(acc_result["results"]["overall"], "overall"))
+        write(acc_result)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
