@@ -57,8 +57,9 @@ class StreamOptions(eqx.Module):
     - `delay`: frames between an input frame and its output (paper: 3, the frames its backward
       prediction needs); 0 outputs each frame as it arrives (forward prediction only).
     - `window`: frames in each fixed-lag solve (history + `delay`); `None`: `delay + 13`.
-    - `init_frames`: N, the frames after which the reference lengths switch from the estimate over
-      the frames seen so far to the running estimate (paper: the first N frames; 30 = 1 s).
+    - `init_frames`: N, the frames after which the reference lengths switch from eq. 1–5 over the
+      window to the running estimate (paper: the first N frames; 30 = 1 s at 30 Hz). The offline
+      `RefineConfig.reference.init_frames` is not used by a stream.
     - `length_memory`: time constant of the running length estimate, frames (its forgetting
       factor is `1 − 1/length_memory`).
     - `max_steps`: solver step cap per frame (bounds the latency; a warm start needs few).
