@@ -66,6 +66,12 @@ from ._timegrid import (
     to_time_grid as to_time_grid,
 )
 from ._solve import Solution as Solution, initial_unknowns as initial_unknowns, solve as solve
+from ._stream import (
+    MultiStream as MultiStream,
+    Stream as Stream,
+    StreamFrame as StreamFrame,
+    StreamOptions as StreamOptions,
+)
 from ._weighting import (
     AbstractWeighting as AbstractWeighting,
     Evidence as Evidence,
