@@ -1,44 +1,49 @@
-"""Choosing λ1, λ2: batched grid search and gradient-based tuning through the solve.
+"""Choosing the weights (λ2/λ1, λ_accel/λ1, any term's): batched grid search and gradient-based
+tuning through the solve, with or without ground truth.
 
 Both energy terms of eq. 9 are sums of squared lengths, so (with the acceleration penalty and
-the damping held relative to λ1) the minimiser depends only on the ratio λ2/λ1: scaling λ1
-and λ2 together only rescales the energy. `ratio_grid` (the default search) therefore scans
-log-spaced ratios at the config's λ1; `grid` keeps the paper's 2-D grid (λ1 = 0.2, λ2 = 8.25 was
-its outcome) for fidelity.
+the damping held relative to λ1) the minimiser depends only on the weights relative to λ1:
+scaling all of them together only rescales the energy. `ratio_grid` scans log-spaced λ2/λ1 at
+the config's λ1, `weight_grid` any weights by name (`{"lambda2": …, "lambda_accel": …}`), `grid`
+keeps the paper's 2-D (λ1, λ2) grid (λ1 = 0.2, λ2 = 8.25 was its outcome).
 
-**Criteria** (all "lower is better"):
+**Criteria** are classes (`AbstractCriterion`; lower is better); the string names are accepted too:
 
-- `"mpjpe"`: mean per-joint position error (metres) against ground truth `references` (e.g.
-  motion capture corrupted with a sensor noise model, `skeljax.synth`). Use it whenever ground
-  truth exists: it is the quantity one wants small.
-- `"holdout"`: self-supervised, for real recordings without ground truth. A seeded random subset
-  (`holdout_fraction`) of the *tracked* joint observations is hidden (made missing, state 0), the
-  clip is refined, and the criterion is the mean distance (metres) between the refined joints and
-  the hidden observations. It measures how well the model predicts what it did not see; its
-  floor is the sensor noise of the hidden observations, so compare its values across λ, not to
-  MPJPE.
-- `"bone_variance"`: the paper's Fig. 11 number: the sum over bones of the variance over frames
-  of the refined bone length (m²), averaged over clips. It falls monotonically as λ2/λ1 grows
-  (rigid bones), so on its own it always picks the largest ratio: report it, do not select with it.
-- `"energy"`: the final value of eq. 9 per frame (m², at the grid point's own λ). It scales
-  with λ and is not comparable across grid points as a measure of quality: for reference only.
+- `GroundTruthError` (`"mpjpe"`): mean per-joint position error (m) against ground-truth
+  `references`. Use it whenever ground truth exists.
+- `BlockHoldout` (`"block_holdout"`, the default of `skeljax search` without references): hide
+  blocks of 10 frames of single joints, score the refinement's distance to them; `PointHoldout`
+  (`"holdout"`) hides single joint-frames instead (it rewards the least smoothing).
+- `GCV` (`"gcv"`): generalised cross-validation, the residual to the trusted observations
+  divided by `(1 − tr A / n)²`, with the trace of the influence matrix `A = ∂x̂/∂y` estimated by
+  Hutchinson probes through the differentiable solve; `SURE` (`"sure"`): Stein's unbiased risk
+  estimate with the same trace and a noise level estimated from the observations
+  (`noise_variance`) or given. Both assume white noise.
+- `BoneVariance` (`"bone_variance"`), `EnergyPerFrame` (`"energy"`): report only (`selects` is
+  False): the first always falls with λ2/λ1, the second scales with the weights.
+
+How far each ground-truth-free criterion's pick lands from the ground-truth best, per severity:
+`benchmarks/lambda_selection.py` (results in `benchmarks/results/lambda_selection.md`).
 
 Everything a grid point needs is computed by one vmapped program per (topology, length bucket):
-each lane is one (grid point, clip) pair, the config's array leaves (λ1, λ2) batched with
-`eqx.tree_at`, so a grid compiles once, not once per point.
+each lane is one (grid point, clip) pair, the config's array leaves batched with `with_weight`,
+so a grid compiles once, not once per point (or one compiled solve per lane on CPU threads).
 
-`tune` differentiates the MPJPE (or holdout) criterion with respect to log λ through the solve
-(optimistix's implicit adjoint with matrix-free CG, `skeljax._solve.implicit_adjoint`) and takes
-Adam steps on log λ.
+`tune` differentiates a distance criterion (`"mpjpe"`, `"holdout"`, `"block_holdout"`) with respect
+to log weights through the solve (optimistix's implicit adjoint with matrix-free CG,
+`skeljax._solve.implicit_adjoint`) and takes Adam steps on them; with `"block_holdout"` it needs no
+ground truth.
 """
 
 from __future__ import annotations
 
+import abc
 import dataclasses
 import math
 import time
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
+from typing import Any, ClassVar
 
 import equinox as eqx
 import jax
@@ -54,23 +59,48 @@ from ._trust import safe_norm
 
 __all__ = [
     "CRITERIA",
+    "DEFAULT_ACCEL_RATIOS",
+    "DEFAULT_CRITERION",
     "DEFAULT_RATIOS",
+    "DEFAULT_SEARCH_RATIOS",
+    "GCV",
+    "SURE",
+    "AbstractCriterion",
+    "AbstractDistanceCriterion",
+    "AbstractInfluenceCriterion",
+    "BlockHoldout",
+    "BoneVariance",
+    "EnergyPerFrame",
     "GridResult",
+    "GroundTruthError",
+    "Lanes",
+    "PointHoldout",
+    "Scored",
     "TuneResult",
+    "as_criterion",
     "criterion_and_grad",
     "grid",
+    "hide_blocks",
     "hide_observations",
+    "noise_variance",
     "ratio_grid",
     "tune",
     "weight_gradient",
     "weight_grid",
+    "widened",
 ]
 
-CRITERIA = ("mpjpe", "holdout", "bone_variance", "energy")
 # Default λ2/λ1 ratios of `ratio_grid`: 13 log-spaced values from 1 to 1000 (the paper's 8.25/0.2 = 41.25
 # lies inside).
 DEFAULT_RATIOS = tuple(float(r) for r in np.geomspace(1.0, 1000.0, 13))
+# Default λ2/λ1 ratios of `skeljax search` (with the λ_accel axis): 7 log-spaced values from 1 to 1000.
+DEFAULT_SEARCH_RATIOS = tuple(float(r) for r in np.geomspace(1.0, 1000.0, 7))
+# Default λ_accel/λ1 ratios of `skeljax search` (the default config has 1).
+DEFAULT_ACCEL_RATIOS = tuple(float(r) for r in np.geomspace(0.25, 4.0, 5))
 DEFAULT_HOLDOUT_FRACTION = 0.1
+# The criterion `skeljax search` selects with when no ground truth is given
+# (benchmarks/results/lambda_selection.md).
+DEFAULT_CRITERION = "block_holdout"
 
 
 # ---------------------------------------------------------------------------------------
@@ -96,12 +126,68 @@ def hide_observations(clip: Clip, fraction: float = DEFAULT_HOLDOUT_FRACTION, se
     mask = np.zeros(clip.states.shape, bool)
     if candidates.size:
         rng = np.random.default_rng(seed)
-        k = max(1, int(round(fraction * candidates.size)))
+        k = max(1, round(fraction * candidates.size))
         mask.ravel()[rng.choice(candidates, size=k, replace=False)] = True
     positions = pos.copy()
     positions[mask] = np.nan
     states = np.where(mask, np.int8(NOT_TRACKED), clip.states)
     return clip.replace(positions=positions, states=states), mask
+
+
+def hide_blocks(clip: Clip, fraction: float = DEFAULT_HOLDOUT_FRACTION, block: int = 10,
+                seed: int = 0) -> tuple[Clip, np.ndarray]:
+    """Hide seeded random blocks of `block` consecutive frames of single joints (for `BlockHoldout`).
+
+    **Arguments:**
+
+    - `clip`: the clip.
+    - `fraction`: about this share of the tracked (state 2, finite) joint-frames is hidden, in (0, 1).
+    - `block`: frames per block (a block near the clip's end is cut there).
+    - `seed`: seeds `numpy.random.default_rng`.
+
+    **Returns:** `(hidden_clip, mask)` as `hide_observations`: only tracked joint-frames are hidden
+    (at least one when any is tracked).
+    """
+    if not 0.0 < fraction < 1.0:
+        raise ValueError(f"holdout fraction must be in (0, 1), got {fraction}")
+    if block < 1:
+        raise ValueError(f"holdout block must be ≥ 1 frame, got {block}")
+    pos = np.asarray(clip.positions)
+    tracked = (clip.states == TRACKED) & np.isfinite(pos).all(axis=-1)
+    n_frames, n_joints = tracked.shape
+    mask = np.zeros(tracked.shape, bool)
+    goal = max(1, round(fraction * tracked.sum()))
+    rng = np.random.default_rng(seed)
+    starts = rng.permutation(n_frames * n_joints)  # every (start frame, joint) at most once
+    for s in starts:
+        if mask.sum() >= goal:
+            break
+        t, j = divmod(int(s), n_joints)
+        mask[t : t + block, j] |= tracked[t : t + block, j]
+    positions = pos.copy()
+    positions[mask] = np.nan
+    states = np.where(mask, np.int8(NOT_TRACKED), clip.states)
+    return clip.replace(positions=positions, states=states), mask
+
+
+def noise_variance(observed: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Robust estimate of the observation noise variance per coordinate (m²) of each lane, from the
+    second differences over time of the masked observations: for white noise of variance σ²,
+    `y(t+1) − 2y(t) + y(t−1)` has variance 6σ², and the median of its square is 0.455 of that
+    (χ² with one degree of freedom); the median ignores motion bursts and outliers.
+
+    **Arguments:** `observed` `[lanes, frames, joints, 3]` (m), `mask` bool `[lanes, frames, joints]`.
+
+    **Returns:** `[lanes]` σ² (m²); NaN where fewer than three consecutive masked frames exist.
+    """
+    d2 = observed[:, 2:] - 2.0 * observed[:, 1:-1] + observed[:, :-2]
+    ok = mask[:, 2:] & mask[:, 1:-1] & mask[:, :-2]
+    out = np.full(observed.shape[0], np.nan)
+    for k in range(observed.shape[0]):
+        v = d2[k][ok[k]]
+        if v.size:
+            out[k] = float(np.median(v**2)) / (0.4549 * 6.0)
+    return out
 
 
 def _reference_positions(ref, clip: Clip, i: int) -> np.ndarray:
@@ -111,37 +197,6 @@ def _reference_positions(ref, clip: Clip, i: int) -> np.ndarray:
             f"reference {i} has shape {pos.shape} but clip {i} has positions of shape {clip.positions.shape}"
         )
     return pos
-
-
-def _targets(
-    clips: Sequence[Clip], criterion: str, references, holdout_fraction: float, seed: int
-) -> tuple[list[Clip], list[np.ndarray | None], list[np.ndarray | None]]:
-    """The clips to refine, and per clip the target positions and mask the position criteria score."""
-    if criterion not in CRITERIA:
-        raise ValueError(f"criterion must be one of {CRITERIA}, got {criterion!r}")
-    if criterion == "mpjpe" and references is None:
-        raise ValueError("criterion 'mpjpe' needs references (ground-truth positions per clip)")
-    if references is not None and len(references) != len(clips):
-        raise ValueError(f"{len(references)} references for {len(clips)} clips")
-    if not clips:
-        raise ValueError("no clips")
-    inputs, targets, masks = [], [], []
-    for i, clip in enumerate(clips):
-        if criterion == "holdout":
-            hidden, mask = hide_observations(clip, holdout_fraction, seed + i)
-            inputs.append(hidden)
-            targets.append(np.asarray(clip.positions, dtype=np.float64))
-            masks.append(mask)
-        elif references is not None:
-            ref = _reference_positions(references[i], clip, i)
-            inputs.append(clip)
-            targets.append(ref)
-            masks.append(np.isfinite(ref).all(axis=-1))
-        else:
-            inputs.append(clip)
-            targets.append(None)
-            masks.append(None)
-    return inputs, targets, masks
 
 
 def _pad_target(target: np.ndarray | None, mask: np.ndarray | None, length: int, n_joints: int):
@@ -155,27 +210,327 @@ def _pad_target(target: np.ndarray | None, mask: np.ndarray | None, length: int,
 
 
 # ---------------------------------------------------------------------------------------
+# Criteria
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Scored:
+    """What a criterion refines for one clip and what it scores the refined joints against.
+
+    **Fields:** `input` (the clip to refine; a holdout hides some of its observations), `target`
+    (`[frames, joints, 3]` metres, or None) and `mask` (bool `[frames, joints]`: the joint-frames
+    scored, or None).
+    """
+
+    input: Clip
+    target: np.ndarray | None = None
+    mask: np.ndarray | None = None
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Lanes:
+    """Solved lanes (one per (grid point, clip) pair), numpy, padded frames, leading lane axis `L`.
+
+    **Fields:** `positions` (refined joints `[L, frames, joints, 3]`, m), `observed` (the input
+    observations, 0 where missing), `valid` (finite observation on a real frame), `reliable`
+    (`prepare`'s trusted joint-frames, `[L, frames, joints]`), `frame_mask` (`[L, frames]`),
+    `energy` (`[L]`, eq. 9 at the solution), `divergence` (`[L, frames, joints]`: the Hutchinson
+    estimate `mean_probes Σ_xyz z ⊙ (∂x̂/∂y) z` of each joint-frame's diagonal block of the influence
+    matrix, or None when no criterion asked for probes), `target`, `mask` (the criterion's,
+    padded with zeros / False), `topology`.
+    """
+
+    positions: np.ndarray
+    observed: np.ndarray
+    valid: np.ndarray
+    reliable: np.ndarray
+    frame_mask: np.ndarray
+    energy: np.ndarray
+    divergence: np.ndarray | None
+    target: np.ndarray
+    mask: np.ndarray
+    topology: Topology
+
+
+class AbstractCriterion(eqx.Module):
+    """A score of a refinement, lower is better, computed per clip and pooled over clips.
+
+    A criterion says what to refine (`scored`: a holdout hides observations), which statistics of
+    the solved lanes it needs (`statistics`: additive over clips, so pooling sums them) and how they
+    make its value (`value`). Criteria with equal `share_key()` reuse each other's solves.
+    `selects` is False for criteria that are monotone in the weights (report-only: no `best`).
+    """
+
+    name: ClassVar[str]
+    selects: ClassVar[bool] = True
+    needs_references: ClassVar[bool] = False
+    # Display: values in metres are printed in mm.
+    unit: ClassVar[str] = "m"
+
+    def scored(self, clip: Clip, reference: np.ndarray | None, index: int, seed: int) -> Scored:
+        """What to refine for clip `index` and what to score it against (default: the clip itself)."""
+        return Scored(clip)
+
+    def share_key(self) -> tuple:
+        """Criteria with equal keys refine the same inputs."""
+        return ("observed",)
+
+    def probes(self) -> int:
+        """Hutchinson probes of the influence matrix the criterion needs (0: none)."""
+        return 0
+
+    @abc.abstractmethod
+    def statistics(self, lanes: Lanes) -> np.ndarray:
+        """Per-lane statistics `[L, k]`, additive over clips."""
+
+    @abc.abstractmethod
+    def value(self, stats: np.ndarray) -> Any:
+        """The criterion from statistics `[..., k]` (one clip's, or summed over clips): `[...]`."""
+
+    def baseline(self, scored: Sequence[Scored]) -> float | None:
+        """The raw input's value (no refinement), where it is defined; None otherwise."""
+        return None
+
+
+class AbstractDistanceCriterion(AbstractCriterion):
+    """Mean distance (m) between the refined joints and a target on a mask of joint-frames.
+    Differentiable through the solve: `tune` and `criterion_and_grad` take these."""
+
+    def statistics(self, lanes: Lanes) -> np.ndarray:
+        d = np.linalg.norm(lanes.positions - lanes.target, axis=-1)
+        return np.stack([np.where(lanes.mask, d, 0.0).sum(axis=(1, 2)), lanes.mask.sum(axis=(1, 2))], axis=-1)
+
+    def value(self, stats: np.ndarray) -> Any:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return stats[..., 0] / stats[..., 1]
+
+
+class GroundTruthError(AbstractDistanceCriterion):
+    """`"mpjpe"`: mean per-joint position error (m) against ground-truth references (NaN where
+    unknown). The quantity one wants small; use it whenever ground truth exists."""
+
+    name: ClassVar[str] = "mpjpe"
+    needs_references: ClassVar[bool] = True
+
+    def scored(self, clip, reference, index, seed):
+        if reference is None:
+            raise ValueError("criterion 'mpjpe' needs references (ground-truth positions per clip)")
+        return Scored(clip, reference, np.isfinite(reference).all(axis=-1))
+
+    def baseline(self, scored):
+        d = [np.linalg.norm(np.asarray(s.input.positions, np.float64) - s.target, axis=-1)[s.mask] for s in scored]
+        d = np.concatenate(d)
+        d = d[np.isfinite(d)]
+        return float(d.mean()) if d.size else None
+
+
+class PointHoldout(AbstractDistanceCriterion):
+    """`"holdout"`: hide a seeded random `fraction` of the tracked joint-frames (single joints in
+    single frames), refine, and score the mean distance (m) to the hidden observations. Measures how
+    well one missing frame is interpolated, which favours the least smoothing: kept for
+    comparison, not the default (benchmarks/results/lambda_selection.md)."""
+
+    fraction: float = DEFAULT_HOLDOUT_FRACTION
+    name: ClassVar[str] = "holdout"
+
+    def __check_init__(self):
+        if not 0.0 < self.fraction < 1.0:
+            raise ValueError(f"holdout fraction must be in (0, 1), got {self.fraction}")
+
+    def scored(self, clip, reference, index, seed):
+        hidden, mask = hide_observations(clip, self.fraction, seed + index)
+        return Scored(hidden, np.asarray(clip.positions, dtype=np.float64), mask)
+
+    def share_key(self):
+        return ("holdout", self.fraction)
+
+
+class BlockHoldout(AbstractDistanceCriterion):
+    """`"block_holdout"`: hide seeded random blocks of `block` consecutive frames of one joint (in
+    all, about `fraction` of the tracked joint-frames), refine, and score the mean distance (m) to
+    the hidden observations. Blocks longer than the sensor noise's correlation time (≈ 3 frames
+    for Kinect) keep the hidden noise independent of what the refinement saw."""
+
+    fraction: float = DEFAULT_HOLDOUT_FRACTION
+    block: int = 10
+    name: ClassVar[str] = "block_holdout"
+
+    def __check_init__(self):
+        if not 0.0 < self.fraction < 1.0:
+            raise ValueError(f"holdout fraction must be in (0, 1), got {self.fraction}")
+        if not self.block >= 1:
+            raise ValueError(f"holdout block must be ≥ 1 frame, got {self.block}")
+
+    def scored(self, clip, reference, index, seed):
+        hidden, mask = hide_blocks(clip, self.fraction, self.block, seed + index)
+        return Scored(hidden, np.asarray(clip.positions, dtype=np.float64), mask)
+
+    def share_key(self):
+        return ("block_holdout", self.fraction, self.block)
+
+
+class AbstractInfluenceCriterion(AbstractCriterion):
+    """A risk estimate from the residual to the observations and the trace of the influence matrix
+    `A = ∂x̂/∂y` (the refinement's effective degrees of freedom), estimated with `probes`
+    Rademacher probes through the differentiable solve (forward mode, implicit function theorem):
+    `tr A ≈ mean_k z_kᵀ A z_k`. Scored on the trusted observations (`prepare`'s `reliable`), so
+    detected outliers and occlusions do not enter the residual."""
+
+    probes_: eqx.AbstractVar[int]
+
+    def probes(self) -> int:
+        return self.probes_
+
+    def statistics(self, lanes: Lanes) -> np.ndarray:
+        m = lanes.reliable & lanes.valid
+        r2 = ((lanes.positions - lanes.observed) ** 2).sum(axis=-1)
+        rss = np.where(m, r2, 0.0).sum(axis=(1, 2))
+        n = 3.0 * m.sum(axis=(1, 2))
+        div = np.where(m, lanes.divergence, 0.0).sum(axis=(1, 2))
+        return np.stack([rss, n, div, n * self.noise_variance(lanes)], axis=-1)
+
+    def noise_variance(self, lanes: Lanes) -> np.ndarray:
+        """Per-lane noise variance per coordinate (m²) that the criterion assumes."""
+        return noise_variance(lanes.observed, lanes.reliable & lanes.valid)
+
+
+class GCV(AbstractInfluenceCriterion):
+    """`"gcv"`: generalised cross-validation, `(RSS/n) / (1 − tr A/n)²`, reported as the RMS joint
+    distance `sqrt(3·GCV)` (m) (its floor is the noise level, not 0). Needs no noise level."""
+
+    probes_: int = 2
+    name: ClassVar[str] = "gcv"
+
+    def value(self, stats):
+        rss, n, div = stats[..., 0], stats[..., 1], stats[..., 2]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.sqrt(3.0 * (rss / n) / (1.0 - div / n) ** 2)
+
+
+class SURE(AbstractInfluenceCriterion):
+    """`"sure"`: Stein's unbiased risk estimate of the mean squared error to the truth,
+    `(RSS − nσ² + 2σ² tr A)/n`, reported as the RMS joint error `sqrt(3·max(SURE, 0))` (m); σ is
+    `sigma` (m, per coordinate) or estimated from the observations (`noise_variance`)."""
+
+    probes_: int = 2
+    sigma: float | None = None
+    name: ClassVar[str] = "sure"
+
+    def noise_variance(self, lanes):
+        if self.sigma is not None:
+            return np.full(lanes.positions.shape[0], float(self.sigma) ** 2)
+        return noise_variance(lanes.observed, lanes.reliable & lanes.valid)
+
+    def value(self, stats):
+        rss, n, div, ns2 = stats[..., 0], stats[..., 1], stats[..., 2], stats[..., 3]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            s2 = ns2 / n
+            return np.sqrt(3.0 * np.maximum(rss / n - s2 + 2.0 * s2 * div / n, 0.0))
+
+    def baseline(self, scored):
+        return None
+
+
+class BoneVariance(AbstractCriterion):
+    """`"bone_variance"` (report only): the paper's Fig. 11 number, the sum over bones of the
+    variance over frames of the refined bone length (m²), averaged over clips. It falls as λ2/λ1
+    grows (rigid bones), so minimising it always picks the largest ratio."""
+
+    name: ClassVar[str] = "bone_variance"
+    selects: ClassVar[bool] = False
+    unit: ClassVar[str] = "m²"
+
+    def statistics(self, lanes):
+        return np.stack([_bone_variance(lanes.positions, lanes.frame_mask, lanes.topology),
+                         np.ones(lanes.positions.shape[0])], axis=-1)
+
+    def value(self, stats):
+        return stats[..., 0] / stats[..., 1]
+
+
+class EnergyPerFrame(AbstractCriterion):
+    """`"energy"` (report only): eq. 9 at the solution per frame, at the point's own weights. It
+    scales with the weights: not comparable across grid points as a measure of quality."""
+
+    name: ClassVar[str] = "energy"
+    selects: ClassVar[bool] = False
+    unit: ClassVar[str] = ""
+
+    def statistics(self, lanes):
+        return np.stack([lanes.energy / lanes.frame_mask.sum(axis=1), np.ones(lanes.positions.shape[0])], axis=-1)
+
+    def value(self, stats):
+        return stats[..., 0] / stats[..., 1]
+
+
+CRITERION_TYPES: dict[str, type[AbstractCriterion]] = {
+    c.name: c for c in (GroundTruthError, GCV, SURE, BlockHoldout, PointHoldout, BoneVariance, EnergyPerFrame)
+}
+# Names the functions below accept in place of a criterion object.
+CRITERIA = tuple(CRITERION_TYPES)
+
+
+def as_criterion(criterion: AbstractCriterion | str, holdout_fraction: float = DEFAULT_HOLDOUT_FRACTION) -> AbstractCriterion:
+    """A criterion object from itself or its name (`CRITERIA`); the holdout criteria get `holdout_fraction`."""
+    if isinstance(criterion, AbstractCriterion):
+        return criterion
+    if criterion not in CRITERION_TYPES:
+        raise ValueError(f"criterion must be one of {CRITERIA} or an AbstractCriterion, got {criterion!r}")
+    cls = CRITERION_TYPES[criterion]
+    return cls(fraction=holdout_fraction) if cls in (PointHoldout, BlockHoldout) else cls()
+
+
+@eqx.filter_jit
+def _probed(arrays: ClipArrays, config: RefineConfig, topology: Topology, probes):
+    """`refine_arrays` and the influence of the observations on the refined joints along `probes`
+    `[P, frames, joints, 3]`: `Σ_xyz z ⊙ (∂x̂/∂y) z` averaged over the probes, `[frames, joints]`
+    (forward mode through the solve: optimistix's implicit function theorem)."""
+
+    def refined(p):
+        out = refine_arrays(eqx.tree_at(lambda a: a.positions, arrays, p), config, topology)
+        return out.solution.y[0], out
+
+    _, lin, out = jax.linearize(refined, jnp.asarray(arrays.positions), has_aux=True)
+    div = jnp.mean(jnp.sum(probes * jax.vmap(lin)(probes), axis=-1), axis=0)
+    return out, div
+
+
+@eqx.filter_jit
+def _probed_lanes(arrays: ClipArrays, configs: RefineConfig, topology: Topology, probes):
+    return eqx.filter_vmap(lambda a, c, z: _probed(a, c, topology, z))(arrays, configs, probes)
+
+
+def _rademacher(shape, valid: np.ndarray, seed: int) -> np.ndarray:
+    z = np.random.default_rng(seed).choice(np.asarray([-1.0, 1.0]), size=shape)
+    return z * valid[None, :, :, None]
+
+
+# ---------------------------------------------------------------------------------------
 # Grid search
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class GridResult:
-    """What `grid` / `ratio_grid` return.
+    """What `grid` / `ratio_grid` / `weight_grid` return.
 
     **Fields:**
 
-    - `criterion`: the criterion used to pick `best`.
+    - `criterion`: the name of the criterion used to pick `best`.
     - `lambda1`, `lambda2`: the grid, `[n1, n2]` for `grid`, `[ratios]` for `ratio_grid`.
     - `ratios`: `lambda2 / lambda1` (same shape).
-    - `values`: the criterion at each grid point (pooled over clips: the position criteria are
-      means over every scored joint-frame of every clip; `bone_variance` and `energy` are means
-      over clips).
+    - `values`: the criterion at each grid point (pooled over clips: the statistics of every clip
+      summed, e.g. the distance criteria are means over every scored joint-frame of every clip).
     - `per_clip`: `[*grid, clips]` each clip's own value of the criterion.
-    - `all_values`: every criterion that could be computed (`mpjpe` only with references,
-      `holdout` only with that criterion), same shape as `values`.
+    - `all_values`: every criterion that was computed (`mpjpe` with references, the report-only
+      `bone_variance` and `energy` always), same shape as `values`; `all_per_clip` per clip.
     - `converged`: `[*grid]` share of the clips whose solve converged.
     - `best_index`, `best_lambda1`, `best_lambda2`, `best_ratio`, `best_value`: the minimum.
-    - `solves`: refinements run (grid points × clips); `seconds`: wall time (with compilation).
+    - `solves`: refinements run (grid points × clips, per set of inputs); `seconds`: wall time.
+    - `weights`: name → `[*grid]` the weights at each point.
+    - `selects`: whether the criterion can select (False: report only, `best` is meaningless).
+    - `baseline`: every criterion's value for the raw input, where defined (`mpjpe`).
+    - `at_config`: every criterion's value at the config's own weights (the starting point).
+    - `unit`: the criterion's unit (`"m"`: shown in mm).
     """
 
     criterion: str
@@ -194,13 +549,69 @@ class GridResult:
     solves: int
     seconds: float
     weights: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
+    selects: bool = True
+    baseline: dict[str, float | None] = dataclasses.field(default_factory=dict)
+    at_config: dict[str, float] = dataclasses.field(default_factory=dict)
+    all_per_clip: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
+    unit: str = "m"
+
+    def near_best(self, tolerance: float = 0.01) -> np.ndarray:
+        """Bool `[*grid]`: the points whose value is within `tolerance` (relative) of the best."""
+        return np.isfinite(self.values) & (self.values <= self.best_value + tolerance * abs(self.best_value))
+
+    def near_best_range(self, tolerance: float = 0.01) -> dict[str, tuple[float, float]]:
+        """Per weight, the smallest and largest value among the points within `tolerance` of the best:
+        how sharply the criterion pins each weight down."""
+        near = self.near_best(tolerance)
+        return {k: (float(v[near].min()), float(v[near].max())) for k, v in self.weights.items() if near.any()}
+
+    def edges(self) -> dict[str, str]:
+        """Weights whose best value sits on the edge of the grid: name → `"low"` or `"high"` (axes of
+        one value are not edges). The optimum may lie beyond: widen the grid (`widened`)."""
+        out = {}
+        names = list(self.weights)
+        for axis, n in enumerate(self.values.shape):
+            if n < 2 or axis >= len(names):
+                continue
+            if self.best_index[axis] == 0:
+                out[names[axis]] = "low"
+            elif self.best_index[axis] == n - 1:
+                out[names[axis]] = "high"
+        return out
+
+    def per_clip_best(self) -> list[dict]:
+        """Each clip's own best point: `index`, `value` and `weights` (name → value)."""
+        out = []
+        for c in range(self.per_clip.shape[-1]):
+            v = self.per_clip[..., c]
+            finite = np.where(np.isfinite(v), v, np.inf)
+            if not np.isfinite(finite).any():
+                out.append({"index": None, "value": None, "weights": None})
+                continue
+            idx = np.unravel_index(int(np.argmin(finite)), v.shape)
+            out.append({"index": [int(i) for i in idx], "value": float(v[idx]),
+                        "weights": {k: float(w[idx]) for k, w in self.weights.items()}})
+        return out
 
     def to_json(self) -> dict:
-        """A JSON-serialisable dict (lists of floats; NaN as null)."""
+        """A JSON-serialisable dict (lists of floats; NaN as null); `best` is null for a criterion
+        that cannot select."""
         def clean(a):
             return [None if not np.isfinite(v) else float(v) for v in np.ravel(a)]
+
+        def num(v):
+            return None if v is None or not np.isfinite(v) else float(v)
+
+        per_best = self.per_clip_best()
+        spread = {}
+        for k in self.weights:
+            vals = [b["weights"][k] for b in per_best if b["weights"]]
+            if vals:
+                spread[k] = {"min": min(vals), "max": max(vals), "log10_std": float(np.std(np.log10(vals)))}
         return {
             "criterion": self.criterion,
+            "selects": self.selects,
+            "unit": self.unit,
             "shape": list(self.values.shape),
             "lambda1": clean(self.lambda1),
             "lambda2": clean(self.lambda2),
@@ -214,11 +625,19 @@ class GridResult:
                 "lambda2": self.best_lambda2,
                 "ratio": self.best_ratio,
                 "value": self.best_value,
-            },
+                "weights": {k: float(v[self.best_index]) for k, v in self.weights.items()},
+            } if self.selects else None,
+            "within_1pct": {k: list(v) for k, v in self.near_best_range(0.01).items()} if self.selects else None,
+            "edges": self.edges() if self.selects else None,
+            "baseline_raw": {k: num(v) for k, v in self.baseline.items()},
+            "at_config": {k: num(v) for k, v in self.at_config.items()},
             "solves": self.solves,
             "seconds": self.seconds,
             "weights": {k: clean(v) for k, v in self.weights.items()},
             "per_clip": [clean(v) for v in np.moveaxis(self.per_clip, -1, 0)],
+            "per_clip_best": per_best,
+            "per_clip_spread": spread,
+            "all_per_clip": {k: [clean(v) for v in np.moveaxis(a, -1, 0)] for k, a in self.all_per_clip.items()},
         }
 
 
@@ -233,132 +652,183 @@ def _bone_variance(positions: np.ndarray, frame_mask: np.ndarray, topology: Topo
     return var.sum(axis=-1)
 
 
+def _criteria(criterion, references, holdout_fraction, report=()) -> list[AbstractCriterion]:
+    """The selecting criterion, then what is reported beside it."""
+    out = [as_criterion(criterion, holdout_fraction)]
+    extra = [GroundTruthError()] if references is not None else []
+    for c in (*extra, *(as_criterion(r, holdout_fraction) for r in report), BoneVariance(), EnergyPerFrame()):
+        if all(c.name != o.name for o in out):
+            out.append(c)
+    return out
+
+
+def _solve_chunk(lane_arrays, configs, lane_probes, sl: slice, topology, devices, strategy):
+    """Solve lanes `sl`: `(RefinedArrays, divergence or None)`, numpy, leading lane axis."""
+    if strategy == "vmap":
+        def cut(x):
+            return x[sl] if eqx.is_array(x) else x
+
+        a, c = jax.tree.map(cut, lane_arrays), jax.tree.map(cut, configs)
+        if lane_probes is None:
+            return solve_lanes(a, c, topology, devices), None
+        return jax.device_get(jax.block_until_ready(_probed_lanes(a, c, topology, lane_probes[sl])))
+
+    def solve(k):  # one compiled solve per lane, the program `refine` uses
+        a, c = take_lane((lane_arrays, configs), k)
+        if lane_probes is None:
+            return jax.device_get(refine_arrays(a, c, topology)), None
+        return jax.device_get(_probed(a, c, topology, lane_probes[k]))
+
+    ks = range(sl.start, sl.stop)
+    if strategy == "threads" and len(ks) > 1:
+        first = solve(ks[0])  # compiles once, then the rest in parallel
+        with ThreadPoolExecutor(max_workers=cpu_workers()) as pool:
+            outs = [first, *pool.map(solve, ks[1:])]
+    else:
+        outs = [solve(k) for k in ks]
+    out = jax.tree.map(lambda *xs: np.stack(xs), *[o for o, _ in outs])
+    return out, (None if lane_probes is None else np.stack([d for _, d in outs]))
+
+
 def _evaluate(
     clips: Sequence[Clip],
     weights: dict[str, np.ndarray],
-    criterion: str,
+    criteria: Sequence[AbstractCriterion],
     references,
     config: RefineConfig | None,
     *,
-    holdout_fraction: float,
     seed: int,
     bucket_sizes: Sequence[int] | None,
     chunk: int | None,
     devices,
     strategy: str = "vmap",
-) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """Criteria at the points `{name: values[p]}` (weights by name, as `RefineConfig.with_weight`
-    takes them), `[points]` pooled and `[points, clips]` per clip."""
+) -> dict:
+    """Every criterion at the points `{name: values[p]}` (weights by name, as `with_weight` takes
+    them): `{"values": {name: [points]}, "per_clip": {name: [points, clips]}, "baseline": {name:
+    float | None}, "converged": [points, clips]}` (convergence of the first criterion's solves)."""
     config = RefineConfig() if config is None else config
     if strategy not in ("vmap", "loop", "threads"):
         raise ValueError(f"strategy must be 'vmap', 'loop' or 'threads', got {strategy!r}")
-    inputs, targets, masks = _targets(clips, criterion, references, holdout_fraction, seed)
-    if criterion == "holdout" and references is not None:  # report the MPJPE alongside
-        _, ref_targets, ref_masks = _targets(clips, "mpjpe", references, holdout_fraction, seed)
-    else:
-        ref_targets, ref_masks = targets, masks
-    n_points, n_clips = next(iter(weights.values())).size, len(inputs)
-    err_sum = np.zeros((n_points, n_clips))
-    err_count = np.zeros((n_points, n_clips))
-    ref_sum = np.zeros((n_points, n_clips))
-    ref_count = np.zeros((n_points, n_clips))
-    bone_var = np.zeros((n_points, n_clips))
-    energy = np.zeros((n_points, n_clips))
-    converged = np.zeros((n_points, n_clips), bool)
-    groups: dict[tuple[Topology, int], list[int]] = {}
-    for i, clip in enumerate(inputs):
+    if not clips:
+        raise ValueError("no clips")
+    if references is not None and len(references) != len(clips):
+        raise ValueError(f"{len(references)} references for {len(clips)} clips")
+    for c in criteria:
+        if c.needs_references and references is None:
+            raise ValueError(f"criterion {c.name!r} needs references (ground-truth positions per clip)")
+    refs = [None] * len(clips) if references is None else [
+        _reference_positions(r, clip, i) for i, (r, clip) in enumerate(zip(references, clips))
+    ]
+    for i, clip in enumerate(clips):
         if clip.n_frames == 0:
             raise ValueError(f"clip {i} has no frames")
-        groups.setdefault((clip.topology, bucket_length(clip.n_frames, bucket_sizes)), []).append(i)
-    for (topology, length), members in groups.items():
-        b = len(members)
-        arrays = pad_clips([inputs[i] for i in members], length)
-        padded = [_pad_target(targets[i], masks[i], length, topology.n_joints) for i in members]
-        tgt = np.stack([t for t, _ in padded])
-        tmask = np.stack([m for _, m in padded])
-        padded = [_pad_target(ref_targets[i], ref_masks[i], length, topology.n_joints) for i in members]
-        rtgt = np.stack([t for t, _ in padded])
-        rmask = np.stack([m for _, m in padded])
-        # Lane k is grid point k // b, clip k % b.
-        lanes = n_points * b
-        lane_arrays = jax.tree.map(lambda x: np.concatenate([x] * n_points), arrays)
-        configs = config_lanes(config, lanes)
-        for name, values in weights.items():
-            configs = configs.with_weight(name, np.repeat(values, b).astype(arrays.fps.dtype))
-        step = lanes if chunk is None else max(int(chunk), 1)
-        for lo in range(0, lanes, step):
-            sl = slice(lo, min(lo + step, lanes))
-            if strategy == "vmap":
-                cut = (lambda x: x[sl] if eqx.is_array(x) else x)
-                out = solve_lanes(jax.tree.map(cut, lane_arrays), jax.tree.map(cut, configs), topology, devices)
-            else:  # one compiled solve per lane, the program `refine` uses
-
-                def solve(k):
-                    a, c = take_lane((lane_arrays, configs), k)
-                    return jax.device_get(refine_arrays(a, c, topology))
-
-                ks = range(sl.start, sl.stop)
-                if strategy == "threads" and len(ks) > 1:
-                    first = solve(ks[0])  # compiles once, then the rest in parallel
-                    with ThreadPoolExecutor(max_workers=cpu_workers()) as pool:
-                        outs = [first, *pool.map(solve, ks[1:])]
-                else:
-                    outs = [solve(k) for k in ks]
-                out = jax.tree.map(lambda *xs: np.stack(xs), *outs)
-            idx = np.arange(lanes)[sl]
-            point, member = idx // b, idx % b
-            col = np.asarray(members)[member]
-            pos = np.asarray(out.solution.y[0], dtype=np.float64)
-            frame_mask = lane_arrays.frame_mask[sl]
-            d = np.linalg.norm(pos - tgt[member], axis=-1)
-            m = tmask[member]
-            err_sum[point, col] = np.where(m, d, 0.0).sum(axis=(1, 2))
-            err_count[point, col] = m.sum(axis=(1, 2))
-            d = np.linalg.norm(pos - rtgt[member], axis=-1)
-            m = rmask[member]
-            ref_sum[point, col] = np.where(m, d, 0.0).sum(axis=(1, 2))
-            ref_count[point, col] = m.sum(axis=(1, 2))
-            bone_var[point, col] = _bone_variance(pos, frame_mask, topology)
-            energy[point, col] = np.asarray(out.solution.energy_final) / frame_mask.sum(axis=1)
-            converged[point, col] = np.asarray(out.solution.converged)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        hold = (err_sum.sum(axis=1) / err_count.sum(axis=1), err_sum / err_count)
-        mpjpe = (ref_sum.sum(axis=1) / ref_count.sum(axis=1), ref_sum / ref_count)
-    result = {
-        "bone_variance": (bone_var.mean(axis=1), bone_var),
-        "energy": (energy.mean(axis=1), energy),
+    n_points, n_clips = next(iter(weights.values())).size, len(clips)
+    groups: dict[tuple, list[AbstractCriterion]] = {}
+    for c in criteria:
+        groups.setdefault(c.share_key(), []).append(c)
+    stats: dict[str, np.ndarray] = {}
+    baseline: dict[str, float | None] = {}
+    converged = None
+    for members_c in groups.values():
+        scored = {c.name: [c.scored(clip, refs[i], i, seed) for i, clip in enumerate(clips)] for c in members_c}
+        inputs = [s.input for s in scored[members_c[0].name]]
+        for c in members_c:
+            baseline[c.name] = c.baseline(scored[c.name])
+        n_probes = max(c.probes() for c in members_c)
+        ok = np.zeros((n_points, n_clips), bool)
+        buckets: dict[tuple[Topology, int], list[int]] = {}
+        for i, clip in enumerate(inputs):
+            buckets.setdefault((clip.topology, bucket_length(clip.n_frames, bucket_sizes)), []).append(i)
+        for (topology, length), members in buckets.items():
+            b = len(members)
+            arrays = pad_clips([inputs[i] for i in members], length)
+            padded = {}
+            for c in members_c:
+                tm = [_pad_target(scored[c.name][i].target, scored[c.name][i].mask, length, topology.n_joints)
+                      for i in members]
+                padded[c.name] = (np.stack([t for t, _ in tm]), np.stack([m for _, m in tm]))
+            probes = None
+            if n_probes:
+                probes = np.stack([
+                    _rademacher((n_probes, length, topology.n_joints, 3), np.asarray(arrays.valid[k]), 7919 * seed + i)
+                    for k, i in enumerate(members)
+                ]).astype(arrays.positions.dtype)
+            # Lane k is grid point k // b, clip k % b.
+            lanes = n_points * b
+            lane_arrays = jax.tree.map(lambda x: np.concatenate([x] * n_points), arrays)
+            lane_probes = None if probes is None else np.concatenate([probes] * n_points)
+            configs = config_lanes(config, lanes)
+            for name, values in weights.items():
+                configs = configs.with_weight(name, np.repeat(values, b).astype(arrays.fps.dtype))
+            step = lanes if chunk is None else max(int(chunk), 1)
+            for lo in range(0, lanes, step):
+                sl = slice(lo, min(lo + step, lanes))
+                out, div = _solve_chunk(lane_arrays, configs, lane_probes, sl, topology, devices, strategy)
+                idx = np.arange(lanes)[sl]
+                point, member = idx // b, idx % b
+                col = np.asarray(members)[member]
+                base = Lanes(
+                    positions=np.asarray(out.solution.y[0], dtype=np.float64),
+                    observed=np.asarray(out.prepared.data.observed, dtype=np.float64),
+                    valid=np.asarray(out.prepared.data.valid),
+                    reliable=np.asarray(out.prepared.reliable),
+                    frame_mask=np.asarray(lane_arrays.frame_mask[sl]),
+                    energy=np.asarray(out.solution.energy_final, dtype=np.float64),
+                    divergence=None if div is None else np.asarray(div, dtype=np.float64),
+                    target=np.zeros(()), mask=np.zeros((), bool), topology=topology,
+                )
+                for c in members_c:
+                    t, m = padded[c.name]
+                    st = c.statistics(dataclasses.replace(base, target=t[member], mask=m[member]))
+                    if c.name not in stats:
+                        stats[c.name] = np.zeros((n_points, n_clips, st.shape[-1]))
+                    stats[c.name][point, col] = st
+                ok[point, col] = np.asarray(out.solution.converged)
+        if converged is None:
+            converged = ok
+    by_name = {c.name: c for c in criteria}
+    return {
+        "values": {k: by_name[k].value(s.sum(axis=1)) for k, s in stats.items()},
+        "per_clip": {k: by_name[k].value(s) for k, s in stats.items()},
+        "baseline": baseline,
+        "converged": converged,
+        "solves": n_points * n_clips * len(groups),
     }
-    if criterion == "holdout":
-        result["holdout"] = hold
-    if references is not None:
-        result["mpjpe"] = mpjpe
-    result["_converged"] = (converged.mean(axis=1), converged)
-    return result
 
 
-def _grid_result(criterion, l1, l2, shape, evaluated, n_clips, seconds, weights=None) -> GridResult:
-    values, per_clip = evaluated[criterion]
-    values = values.reshape(shape)
+def _grid_result(criterion: AbstractCriterion, l1, l2, shape, evaluated, n_clips, seconds, weights,
+                 extra_point: bool) -> GridResult:
+    """`evaluated` over the grid's points, plus (`extra_point`) the config's own point last."""
+    name = criterion.name
+    n = int(np.prod(shape))
+    values = evaluated["values"][name][:n].reshape(shape)
     finite = np.where(np.isfinite(values), values, np.inf)
     best = np.unravel_index(int(np.argmin(finite)), shape)
-    l1, l2 = l1.reshape(shape), l2.reshape(shape)
+    l1, l2 = np.asarray(l1)[:n].reshape(shape), np.asarray(l2)[:n].reshape(shape)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratios = l2 / l1
     return GridResult(
-        criterion=criterion,
+        criterion=name,
         lambda1=l1,
         lambda2=l2,
-        ratios=l2 / l1,
+        ratios=ratios,
         values=values,
-        per_clip=per_clip.reshape(*shape, n_clips),
-        all_values={k: v[0].reshape(shape) for k, v in evaluated.items() if not k.startswith("_")},
-        converged=evaluated["_converged"][0].reshape(shape),
+        per_clip=evaluated["per_clip"][name][:n].reshape(*shape, n_clips),
+        all_values={k: v[:n].reshape(shape) for k, v in evaluated["values"].items()},
+        converged=evaluated["converged"][:n].mean(axis=1).reshape(shape),
         best_index=tuple(int(i) for i in best),
         best_lambda1=float(l1[best]),
         best_lambda2=float(l2[best]),
-        best_ratio=float(l2[best] / l1[best]),
+        best_ratio=float(ratios[best]),
         best_value=float(values[best]),
-        solves=int(values.size * n_clips),
+        solves=int(evaluated["solves"]),
         seconds=seconds,
-        weights={k: np.asarray(v).reshape(shape) for k, v in (weights or {"lambda1": l1, "lambda2": l2}).items()},
+        weights={k: np.asarray(v)[:n].reshape(shape) for k, v in weights.items()},
+        selects=criterion.selects,
+        baseline=dict(evaluated["baseline"]),
+        at_config={k: float(v[n]) for k, v in evaluated["values"].items()} if extra_point else {},
+        all_per_clip={k: v[:n].reshape(*shape, n_clips) for k, v in evaluated["per_clip"].items()},
+        unit=criterion.unit,
     )
 
 
@@ -369,11 +839,13 @@ def _positive(name: str, values) -> np.ndarray:
     return a
 
 
+
+
 def grid(
     clips: Sequence[Clip],
     lambda1s: Sequence[float],
     lambda2s: Sequence[float],
-    criterion: str = "mpjpe",
+    criterion: AbstractCriterion | str = "mpjpe",
     references=None,
     config: RefineConfig | None = None,
     *,
@@ -390,12 +862,13 @@ def grid(
 
     - `clips`: the clips (any lengths and topologies).
     - `lambda1s`, `lambda2s`: the axes of the grid (positive).
-    - `criterion`: one of `CRITERIA` (see the module docstring for which to use when).
+    - `criterion`: an `AbstractCriterion` or its name in `CRITERIA` (module docstring: which to use when).
     - `references`: ground-truth positions per clip (`Clip`s or `[frames, joints, 3]` arrays in
       metres, NaN where unknown); needed by `"mpjpe"`, reported alongside otherwise.
-    - `config`: the other settings (default `RefineConfig()`); its λ1, λ2 are replaced.
-    - `holdout_fraction`, `seed`: the `"holdout"` criterion's hidden share and seed (clip `i` uses
-      `seed + i`).
+    - `config`: the other settings (default `RefineConfig()`); its weights on the axes are replaced
+      (and also evaluated as they are: `GridResult.at_config`).
+    - `holdout_fraction`: the share a holdout criterion given by name hides; `seed`: seeds the
+      holdouts (clip `i` uses `seed + i`) and the probes.
     - `bucket_sizes`: padded lengths, as in `refine_batch`.
     - `chunk`: most lanes (grid points × clips) per compiled call; default all of a bucket.
     - `devices`: devices to shard the lanes over (default all).
@@ -416,7 +889,7 @@ def grid(
 def ratio_grid(
     clips: Sequence[Clip],
     ratios: Sequence[float] | None = None,
-    criterion: str = "mpjpe",
+    criterion: AbstractCriterion | str = "mpjpe",
     references=None,
     config: RefineConfig | None = None,
     *,
@@ -427,7 +900,7 @@ def ratio_grid(
     devices=None,
     strategy: str = "vmap",
 ) -> GridResult:
-    """The 1-D search over λ2/λ1 (the default search): λ1 stays at `config.lambda1`, λ2 = ratio · λ1.
+    """The 1-D search over λ2/λ1: λ1 stays at `config.lambda1`, λ2 = ratio · λ1.
 
     Because E1 and E2 are both squared lengths, only λ2/λ1 moves the minimiser (with the
     acceleration weight and the damping fixed relative to λ1, as they are here). Arguments as in
@@ -435,22 +908,20 @@ def ratio_grid(
 
     **Returns:** a `GridResult` with `values` of shape `[len(ratios)]`.
     """
-    start = time.perf_counter()
     config = RefineConfig() if config is None else config
     r = _positive("ratios", DEFAULT_RATIOS if ratios is None else ratios)
-    l1 = np.full_like(r, float(config.lambda1))
-    l2 = r * l1
-    evaluated = _evaluate(
-        clips, {"lambda1": l1, "lambda2": l2}, criterion, references, config, holdout_fraction=holdout_fraction, seed=seed,
-        bucket_sizes=bucket_sizes, chunk=chunk, devices=devices, strategy=strategy,
+    result = weight_grid(
+        clips, {"lambda2": list(r * float(config.lambda1))}, criterion, references, config,
+        holdout_fraction=holdout_fraction, seed=seed, bucket_sizes=bucket_sizes, chunk=chunk, devices=devices,
+        strategy=strategy,
     )
-    return _grid_result(criterion, l1, l2, r.shape, evaluated, len(clips), time.perf_counter() - start)
+    return dataclasses.replace(result, weights={"lambda1": result.lambda1, "lambda2": result.lambda2})
 
 
 def weight_grid(
     clips: Sequence[Clip],
     axes: dict[str, Sequence[float]],
-    criterion: str = "mpjpe",
+    criterion: AbstractCriterion | str = "mpjpe",
     references=None,
     config: RefineConfig | None = None,
     *,
@@ -460,10 +931,13 @@ def weight_grid(
     chunk: int | None = None,
     devices=None,
     strategy: str = "vmap",
+    report: Sequence[AbstractCriterion | str] = (),
 ) -> GridResult:
     """A grid over any weights by name (the Cartesian product of `axes`), e.g.
     `{"lambda2": [0.5, 1, 2], "lambda_accel": [0.1, 0.2, 0.4]}` or a user term's own name.
-    Arguments as in `grid`; one compiled program per bucket whatever the number of points.
+    Arguments as in `grid`; one compiled program per bucket whatever the number of points;
+    `report`: more criteria computed at every point (`GridResult.all_values`), sharing solves with
+    the others where they refine the same inputs.
 
     **Returns:** a `GridResult` with `values` of shape `[len(v) for v in axes.values()]` and the
     points in `weights`; `lambda1`, `lambda2` hold the config's values at each point.
@@ -474,18 +948,38 @@ def weight_grid(
         raise ValueError("weight_grid needs at least one axis")
     names = list(axes)
     mesh = np.meshgrid(*[_positive(n, axes[n]) for n in names], indexing="ij")
-    points = {n: m.ravel() for n, m in zip(names, mesh)}
     for n in names:
         config.with_weight(n, 1.0)  # an unknown name fails here, before any work
-    l1 = points.get("lambda1", np.full(mesh[0].size, float(config.weight("lambda1", 0.0))))
-    l2 = points.get("lambda2", np.full(mesh[0].size, float(config.weight("lambda2", 0.0))))
+    # The grid's points, then the config's own point (GridResult.at_config).
+    points = {n: np.append(m.ravel(), float(config.weight(n))) for n, m in zip(names, mesh)}
+    size = mesh[0].size + 1
+    l1 = points.get("lambda1", np.full(size, float(config.weight("lambda1", 0.0))))
+    l2 = points.get("lambda2", np.full(size, float(config.weight("lambda2", 0.0))))
+    crit = _criteria(criterion, references, holdout_fraction, report)
     evaluated = _evaluate(
-        clips, points, criterion, references, config, holdout_fraction=holdout_fraction, seed=seed,
-        bucket_sizes=bucket_sizes, chunk=chunk, devices=devices, strategy=strategy,
+        clips, points, crit, references, config, seed=seed, bucket_sizes=bucket_sizes, chunk=chunk,
+        devices=devices, strategy=strategy,
     )
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return _grid_result(criterion, l1, l2, mesh[0].shape, evaluated, len(clips), time.perf_counter() - start,
-                            weights=points)
+    return _grid_result(crit[0], l1, l2, mesh[0].shape, evaluated, len(clips), time.perf_counter() - start,
+                        points, extra_point=True)
+
+
+def widened(result: GridResult, axes: dict[str, Sequence[float]], steps: int = 2) -> dict[str, list[float]] | None:
+    """The axes extended past the edges where `result`'s best sits (`GridResult.edges`) by `steps`
+    more values at the axis's own log spacing (a factor 10 for an axis of one value); None when the
+    best is inside the grid."""
+    edges = result.edges()
+    if not edges:
+        return None
+    out = {k: sorted(float(x) for x in v) for k, v in axes.items()}
+    for name, side in edges.items():
+        v = out[name]
+        factor = (v[-1] / v[0]) ** (1.0 / (len(v) - 1)) if len(v) > 1 else 10.0
+        if side == "low":
+            out[name] = [v[0] / factor**k for k in range(steps, 0, -1)] + v
+        else:
+            out[name] = v + [v[-1] * factor**k for k in range(1, steps + 1)]
+    return out
 
 
 # ---------------------------------------------------------------------------------------
@@ -510,38 +1004,64 @@ def criterion_and_grad(
     clips: Sequence[Clip],
     config: RefineConfig | None = None,
     references=None,
-    criterion: str = "mpjpe",
+    criterion: AbstractDistanceCriterion | str = "mpjpe",
     *,
     holdout_fraction: float = DEFAULT_HOLDOUT_FRACTION,
     seed: int = 0,
     bucket_sizes: Sequence[int] | None = None,
+    strategy: str = "threads",
 ) -> tuple[float, RefineConfig, bool]:
-    """The `"mpjpe"` or `"holdout"` criterion at `config`, and its gradient w.r.t. the config.
+    """A distance criterion (`"mpjpe"`, `"holdout"`, `"block_holdout"` or any
+    `AbstractDistanceCriterion`) at `config`, and its gradient w.r.t. the config.
 
     The gradient flows through the solve by the implicit function theorem (optimistix
     `ImplicitAdjoint`, matrix-free CG), so it is exact up to the solver and CG tolerances: use
     tight solver tolerances (`RefineConfig(rtol=1e-10, atol=1e-10)`, float64) when it matters.
+    `strategy`: `"threads"` (default: the clips' solves on one thread per CPU core, as in
+    `refine_batch`) or `"loop"`.
 
     **Returns:** `(value, grads, all_converged)`: the pooled mean error (metres), a `RefineConfig`
     whose array leaves hold d value / d leaf (`weight_gradient(grads, "lambda2")` for a weight by
-    name), and whether every solve converged. One solve (plus one adjoint solve) per clip, each clip padded to its bucket.
+    name), and whether every solve converged. One solve (plus one adjoint solve) per clip, each clip
+    padded to its bucket.
     """
-    if criterion not in ("mpjpe", "holdout"):
-        raise ValueError(f"only 'mpjpe' and 'holdout' are differentiable criteria, got {criterion!r}")
+    crit = as_criterion(criterion, holdout_fraction)
+    if not isinstance(crit, AbstractDistanceCriterion):
+        raise ValueError(  # noqa: TRY004  (a wrong value of the `criterion` argument, as elsewhere)
+            f"only distance criteria (mpjpe, holdout, block_holdout) are differentiable here, got {crit.name!r}"
+        )
+    if strategy not in ("threads", "loop"):
+        raise ValueError(f"strategy must be 'threads' or 'loop', got {strategy!r}")
     config = RefineConfig() if config is None else config
-    inputs, targets, masks = _targets(clips, criterion, references, holdout_fraction, seed)
-    total, count, grad_total, all_ok = 0.0, 0, None, True
-    for clip, target, mask in zip(inputs, targets, masks):
-        length = bucket_length(clip.n_frames, bucket_sizes)
-        arrays = ClipArrays.from_clip(clip, length)
-        t, m = _pad_target(target, mask, length, clip.topology.n_joints)
-        value, grads, ok = _error_value_and_grad(config, arrays, t.astype(arrays.positions.dtype), m, clip.topology)
-        total += float(value)
-        count += int(m.sum())
-        all_ok &= bool(ok)
-        grads = jax.device_get(grads)
-        grad_total = grads if grad_total is None else jax.tree.map(np.add, grad_total, grads)
+    if not clips:
+        raise ValueError("no clips")
+    if crit.needs_references and references is None:
+        raise ValueError(f"criterion {crit.name!r} needs references (ground-truth positions per clip)")
+    if references is not None and len(references) != len(clips):
+        raise ValueError(f"{len(references)} references for {len(clips)} clips")
+    refs = [None] * len(clips) if references is None else [
+        _reference_positions(r, c, i) for i, (r, c) in enumerate(zip(references, clips))
+    ]
+    scored = [crit.scored(clip, refs[i], i, seed) for i, clip in enumerate(clips)]
+
+    def one(s: Scored):
+        length = bucket_length(s.input.n_frames, bucket_sizes)
+        arrays = ClipArrays.from_clip(s.input, length)
+        t, m = _pad_target(s.target, s.mask, length, s.input.topology.n_joints)
+        value, grads, ok = _error_value_and_grad(config, arrays, t.astype(arrays.positions.dtype), m, s.input.topology)
+        return float(value), int(m.sum()), bool(ok), jax.device_get(grads)
+
+    if strategy == "threads" and len(scored) > 1:
+        first = one(scored[0])  # compiles once, then the rest in parallel
+        with ThreadPoolExecutor(max_workers=cpu_workers()) as pool:
+            outs = [first, *pool.map(one, scored[1:])]
+    else:
+        outs = [one(s) for s in scored]
+    total = sum(o[0] for o in outs)
+    count = sum(o[1] for o in outs)
+    all_ok = all(o[2] for o in outs)
     # (the gradient tree has None at non-array leaves, which tree.map skips)
+    grad_total = jax.tree.map(lambda *gs: np.sum(np.stack(gs), axis=0), *[o[3] for o in outs])
     if count == 0:
         raise ValueError("nothing to score: no finite reference / no hidden observation")
     grads = jax.tree.map(lambda g: np.asarray(g) / count, grad_total)
@@ -602,11 +1122,12 @@ def tune(
     lr: float = 0.4,
     *,
     params: Sequence[str] = ("lambda1", "lambda2"),
-    criterion: str = "mpjpe",
+    criterion: AbstractDistanceCriterion | str = "mpjpe",
     config: RefineConfig | None = None,
     holdout_fraction: float = DEFAULT_HOLDOUT_FRACTION,
     seed: int = 0,
     bucket_sizes: Sequence[int] | None = None,
+    strategy: str = "threads",
 ) -> TuneResult:
     """Tune continuous weights by gradient steps on their logarithms, differentiating the criterion
     through the solve.
@@ -620,8 +1141,10 @@ def tune(
     - `lr`: Adam step size in log space (0.4 ≈ a factor 1.5 per step at first).
     - `params`: names of weights to tune (as `RefineConfig.weight` takes them: `"lambda1"`,
       `"lambda2"`, `"lambda_accel"`, or any term's name, a user's own included).
-    - `criterion`: `"mpjpe"` (default) or `"holdout"`.
+    - `criterion`: a distance criterion: `"mpjpe"` (default, needs `references`), or without
+      ground truth `"block_holdout"` / `BlockHoldout(...)` (or `"holdout"`).
     - `config`: the other settings; default `RefineConfig()`.
+    - `strategy`: `"threads"` (default: clips solved on one thread per CPU core) or `"loop"`.
 
     **Returns:** a `TuneResult` holding the best point seen.
     """
@@ -644,7 +1167,7 @@ def tune(
         cfg = _with_weights(config, params, values)
         value, grads, ok = criterion_and_grad(
             clips, cfg, references, criterion, holdout_fraction=holdout_fraction, seed=seed,
-            bucket_sizes=bucket_sizes,
+            bucket_sizes=bucket_sizes, strategy=strategy,
         )
         g = np.asarray([weight_gradient(grads, p) for p in params]) * values  # d/d log p
         history.append({
