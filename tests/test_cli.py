@@ -92,7 +92,7 @@ def test_demo_runs_end_to_end(tmp_path):
     )
     assert proc.returncode == 0, proc.stderr
     assert "mean joint error" in proc.stdout
-    for name in ("demo.npz", "demo_raw.npz", "demo.mcap"):
+    for name in ("demo.npz", "demo_raw.npz", "demo_clean.npz", "demo.mcap"):
         assert (out / name).stat().st_size > 0
     raw = float(proc.stdout.split("raw input")[1].split("mm")[0])
     default = float(proc.stdout.split("skeljax default")[1].split("mm")[0])

@@ -7,12 +7,13 @@ from pathlib import Path
 
 from ._common import EXIT_OK
 
+
 def run(args) -> int:
     import numpy as np
 
     from .. import synth, write
-    from .._metrics import bone_length_cv, mean_joint_error
     from .._config import RefineConfig
+    from .._metrics import bone_length_cv, mean_joint_error
     from .._refine import refine
 
     out = Path(args.output)
@@ -36,6 +37,7 @@ def run(args) -> int:
     refined = rows[0][1]
     write(out / "demo.npz", refined.clip)
     write(out / "demo_raw.npz", noisy)
+    write(out / "demo_clean.npz", clean)  # the ground truth: `skeljax search demo_raw.npz --reference demo_clean.npz`
     write(out / "demo.mcap", refined.clip, raw=[noisy])
     try:
         from .. import plot
@@ -44,8 +46,9 @@ def run(args) -> int:
         png = ", demo.png"
     except ImportError:
         png = ""
-    print(f"\nwrote {out}/demo.npz, demo_raw.npz, demo.mcap (open in Foxglove){png} "
-          f"in {time.perf_counter() - start:.1f} s")
+    print(f"\nwrote {out}/demo.npz, demo_raw.npz, demo_clean.npz (ground truth), demo.mcap (open in Foxglove)"
+          f"{png} in {time.perf_counter() - start:.1f} s")
+    print(f"try: skeljax search {out}/demo_raw.npz --reference {out}/demo_clean.npz   (and without --reference)")
     return EXIT_OK
 
 
