@@ -4,8 +4,10 @@ Uses 48-frame clips and the static config `TIGHT` of tests/test_batch.py, so com
 are shared between the two files (a 4-lane grid is the 4-lane vmapped batch of test_batch).
 """
 
+import dataclasses
 import json
 
+import equinox as eqx
 import numpy as np
 import pytest
 
@@ -59,7 +61,7 @@ def test_ratio_grid_is_one_program_and_matches_single_solves(pair):
     with count_compilations() as c:
         g = search.ratio_grid([clip], ratios, "mpjpe", [clean], TIGHT)
     assert sum("_solve_lanes" in n for n in c.names) <= 1, c.names  # one program for 4 points
-    assert g.values.shape == (4,) and g.solves == 4 and (g.converged == 1).all()
+    assert g.values.shape == (4,) and g.solves == 5 and (g.converged == 1).all()  # + the config's point
     np.testing.assert_allclose(g.ratios, ratios)
     np.testing.assert_allclose(g.lambda1, float(TIGHT.lambda1))
     for k, r in enumerate(ratios):
@@ -137,7 +139,7 @@ def test_tune_reaches_the_grid_optimum_in_fewer_solves(pair):
     clean, clip = pair
     g = search.grid([clip], [0.05, 0.2, 0.8], [1.0, 8.25, 30.0], "mpjpe", [clean], TIGHT, strategy="loop")
     t = search.tune([clip], [clean], init=(0.2, 8.25), steps=5, config=GRAD)
-    assert t.solves == 5 < g.solves == 9
+    assert t.solves == 5 < g.solves == 10  # 9 grid points + the config's own
     assert t.value <= 1.02 * g.best_value, (t.value, g.best_value)
     assert t.value < t.history[0]["value"]  # it moved downhill from the paper's λ
     assert len(t.history) == 5 and t.params["lambda1"] == pytest.approx(t.lambda1)
@@ -152,20 +154,178 @@ def test_search_command(tmp_path, pair):
     log = tmp_path / "log.txt"
     with open(log, "w") as fh:
         rc = run_search([tmp_path / "take.npz"], references=[tmp_path / "truth.npz"], ratios=[0.5, 2.0, 8.0, 41.25],
-                        output=tmp_path / "res" / "search.json", config=TIGHT, out=fh)
+                        accel_ratios=[1.0], widen=0, pair_by_position=True, output=tmp_path / "res" / "search.json",
+                        config=TIGHT, out=fh)
     assert rc == 0
     text = log.read_text().splitlines()
-    rows = [line for line in text if line[:1] in ("*", " ") and "%" in line]
+    rows = [line for line in text if line[:1] in ("*", "~", " ") and line.endswith("%")]
     assert len(rows) == 4 and sum(r.startswith("*") for r in rows) == 1
     data = json.loads((tmp_path / "res" / "search.json").read_text())
     assert data["criterion"] == "mpjpe" and data["ratio"] == pytest.approx([0.5, 2.0, 8.0, 41.25])
     best = int(np.argmin(data["values"]))
     assert data["best"]["ratio"] == pytest.approx(data["ratio"][best]) and data["clips"] == 1
+    assert data["pairing"] == "position" and data["baseline_raw"]["mpjpe"] > max(data["values"])
     assert (tmp_path / "res" / "search.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert any(line.startswith("raw input: mpjpe") for line in text)
+    assert any(line.startswith("flags: --lambda2 ") for line in text)
     with pytest.raises(skeljax.InputError, match="needs --reference"):
         run_search([tmp_path / "take.npz"], criterion="mpjpe", output=None)
     with pytest.raises(skeljax.InputError, match="one per input"):
-        run_search([tmp_path / "take.npz"], references=[tmp_path / "truth.npz"] * 2, output=None)
+        run_search([tmp_path / "take.npz"], references=[tmp_path / "truth.npz"] * 2, pair_by_position=True,
+                   output=None)
+    with pytest.raises(skeljax.InputError, match="no --reference file with the stem 'take'"):
+        run_search([tmp_path / "take.npz"], references=[tmp_path / "truth.npz"], output=None)
     assert parse_ratios(["1:100:3", "7"]) == pytest.approx([1.0, 10.0, 100.0, 7.0])
     with pytest.raises(skeljax.InputError, match="bad --ratios"):
         parse_ratios(["a:b"])
+
+
+def test_hide_blocks_hides_runs_of_one_joint(pair):
+    _, clip = pair
+    hidden, mask = search.hide_blocks(clip, 0.1, block=6, seed=3)
+    tracked = (clip.states == skeljax.TRACKED) & np.isfinite(clip.positions).all(-1)
+    assert not (mask & ~tracked).any() and abs(mask.sum() - 0.1 * tracked.sum()) <= 6
+    assert np.isnan(hidden.positions[mask]).all() and (hidden.states[mask] == 0).all()
+    np.testing.assert_array_equal(hidden.positions[~mask], clip.positions[~mask])
+    # Hidden runs: in time, most hidden joint-frames have a hidden neighbour (single frames would not).
+    runs = mask[1:] & mask[:-1]
+    assert runs.sum() >= 0.7 * mask.sum()
+    assert (search.hide_blocks(clip, 0.1, 6, seed=3)[1] == mask).all()
+    assert (search.hide_blocks(clip, 0.1, 6, seed=4)[1] != mask).any()
+    with pytest.raises(ValueError, match="block"):
+        search.BlockHoldout(block=0)
+
+
+def _lanes(positions, observed, divergence, reliable):
+    f, j = positions.shape[1:3]
+    return search.Lanes(
+        positions=positions, observed=observed, valid=np.ones((1, f, j), bool), reliable=reliable,
+        frame_mask=np.ones((1, f), bool), energy=np.zeros(1), divergence=divergence,
+        target=np.zeros((1, f, j, 3)), mask=np.zeros((1, f, j), bool), topology=skeljax.get_topology("kinect_v2_21"),
+    )
+
+
+def test_gcv_and_sure_formulas_on_known_statistics():
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(1, 40, 21, 3)) * 0.01
+    fit = 0.5 * obs  # a linear smoother x = A y with A = I/2: tr A = n/2
+    div = np.full((1, 40, 21), 3 * 0.5)
+    reliable = np.ones((1, 40, 21), bool)
+    reliable[0, :5] = False  # unscored joint-frames
+    lanes = _lanes(fit, obs, div, reliable)
+    n = 3 * reliable.sum()
+    rss = ((fit - obs) ** 2).sum(-1)[reliable].sum()
+    gcv = search.GCV().value(search.GCV().statistics(lanes))
+    assert gcv[0] == pytest.approx(np.sqrt(3 * (rss / n) / (1 - 0.5) ** 2))
+    sure = search.SURE(sigma=0.01)
+    s2 = 1e-4
+    assert sure.value(sure.statistics(lanes))[0] == pytest.approx(np.sqrt(3 * (rss / n - s2 + 2 * s2 * 0.5)))
+    # Pooling sums the statistics: two identical clips give the same value as one.
+    st = search.GCV().statistics(lanes)
+    assert search.GCV().value(np.concatenate([st, st]).sum(0)) == pytest.approx(gcv[0])
+    # The noise estimate recovers white noise on a smooth motion.
+    t = np.linspace(0, 1, 200)[None, :, None, None]
+    motion = np.sin(2 * np.pi * t) * np.ones((1, 200, 21, 3))
+    noisy = motion + 0.004 * rng.normal(size=motion.shape)
+    est = search.noise_variance(noisy, np.ones((1, 200, 21), bool))
+    assert np.sqrt(est[0]) == pytest.approx(0.004, rel=0.1)
+
+
+def test_criteria_by_name_and_report_only():
+    assert set(search.CRITERIA) >= {"mpjpe", "holdout", "block_holdout", "gcv", "sure", "bone_variance", "energy"}
+    assert isinstance(search.as_criterion("block_holdout", 0.2), search.BlockHoldout)
+    assert search.as_criterion("block_holdout", 0.2).fraction == 0.2
+    assert not search.BoneVariance.selects and not search.EnergyPerFrame.selects and search.GCV.selects
+    with pytest.raises(ValueError, match="criterion must be one of"):
+        search.as_criterion("bogus")
+
+
+def test_influence_trace_through_the_solve_matches_finite_differences(pair):
+    _, clip = pair
+    arrays = skeljax.ClipArrays.from_clip(clip)
+    z = search._rademacher((1, *arrays.positions.shape), np.asarray(arrays.valid), 0)
+    out, div = search._probed(arrays, GRAD, clip.topology, z)
+    eps = 1e-5
+    def at(p):
+        return skeljax.refine_arrays(eqx.tree_at(lambda a: a.positions, arrays, p), GRAD, clip.topology)
+
+    up, down = at(arrays.positions + eps * z[0]), at(arrays.positions - eps * z[0])
+    fd = (z[0] * (np.asarray(up.solution.y[0]) - np.asarray(down.solution.y[0])) / (2 * eps)).sum(-1)
+    reliable = np.asarray(out.prepared.reliable)
+    d = np.asarray(div)[reliable].sum()
+    assert 0 < d < 3 * reliable.sum()  # a smoother: 0 < tr A < n
+    assert d == pytest.approx(fd[reliable].sum(), rel=1e-3)
+
+
+def test_search_without_reference_picks_and_writes_a_config(tmp_path, pair):
+    clean, clip = pair
+    skeljax.write(tmp_path / "take_raw.npz", clip)
+    skeljax.write(tmp_path / "take_clean.npz", clean)
+    log = tmp_path / "log.txt"
+    with open(log, "w") as fh:
+        rc = run_search([tmp_path / "take_raw.npz"], ratios=[2.0, 8.0], accel_ratios=[0.5, 2.0], widen=1,
+                        output=tmp_path / "s.json", config=TIGHT, write_config_to=tmp_path / "picked.toml", out=fh,
+                        strategy="loop")
+    assert rc == 0
+    text = log.read_text()
+    data = json.loads((tmp_path / "s.json").read_text())
+    assert data["criterion"] == search.DEFAULT_CRITERION and data["selects"]
+    assert data["per_clip_best"][0]["weights"] and "lambda_accel" in data["weights"]
+    assert set(data["within_1pct"]) == {"lambda2", "lambda_accel"}
+    picked = skeljax.RefineConfig.load(tmp_path / "picked.toml")
+    assert float(picked.lambda2) == pytest.approx(data["best"]["weights"]["lambda2"])
+    assert float(picked.lambda_accel) == pytest.approx(data["best"]["weights"]["lambda_accel"])
+    assert picked.solver.rtol == pytest.approx(1e-9)  # the rest of the configuration is kept
+    assert f"flags: --lambda2 {data['best']['weights']['lambda2']:.6g}" in text
+    # The edge warning / widening: a grid whose best is on an edge was widened (rounds), or says so.
+    if data["rounds"][0]["edges"]:
+        assert len(data["rounds"]) == 2
+    # References are paired by stem (a role word like _raw / _clean is ignored).
+    with open(log, "w") as fh:
+        run_search([tmp_path / "take_raw.npz"], references=[tmp_path / "take_clean.npz"], ratios=[2.0, 8.0],
+                   accel_ratios=[1.0], widen=0, output=None, config=TIGHT, out=fh, strategy="loop")
+    assert "criterion mpjpe" in log.read_text()
+    # A report-only criterion prints no best and writes no configuration.
+    with open(log, "w") as fh:
+        run_search([tmp_path / "take_raw.npz"], criterion="bone_variance", ratios=[2.0, 8.0], accel_ratios=[1.0],
+                   output=tmp_path / "bv.json", config=TIGHT, out=fh, strategy="loop")
+    text = log.read_text()
+    assert "best:" not in text and "flags:" not in text and "report only" in text
+    assert json.loads((tmp_path / "bv.json").read_text())["best"] is None
+    with pytest.raises(skeljax.InputError, match="report-only"):
+        run_search([tmp_path / "take_raw.npz"], criterion="energy", write_config_to=tmp_path / "x.toml", output=None)
+
+
+def test_pairing_by_stem(tmp_path):
+    from skeljax._cli.search import pair_key, pair_references
+
+    assert pair_key("a/S001_raw.npz") == pair_key("b/S001_clean.npz") == pair_key("S001.npz") == "S001"
+    got = pair_references(["in/b.npz", "in/a.npz"], ["gt/a.npz", "gt/b_gt.npz"])
+    assert [p.name for p in got] == ["b_gt.npz", "a.npz"]
+    with pytest.raises(skeljax.InputError, match="no --reference file with the stem 'c'"):
+        pair_references(["c.npz"], ["a.npz"])
+    with pytest.raises(skeljax.InputError, match="without an input"):
+        pair_references(["a.npz"], ["a_gt.npz", "b.npz"])
+    assert [p.name for p in pair_references(["c.npz"], ["a.npz"], by_position=True)] == ["a.npz"]
+
+
+def test_tune_without_ground_truth(pair):
+    _, clip = pair
+    t = search.tune([clip], None, init=(0.2, 1.0), steps=2, criterion="block_holdout", config=GRAD)
+    assert len(t.history) == 2 and np.isfinite(t.value)
+    value, _, _ = search.criterion_and_grad([clip], t.config, None, "block_holdout")
+    assert value == pytest.approx(t.value, rel=1e-6)
+    with pytest.raises(ValueError, match="distance criteria"):
+        search.criterion_and_grad([clip], GRAD, None, "gcv")
+
+
+def test_widened_extends_the_edge(pair):
+    clean, clip = pair
+    g = search.ratio_grid([clip], [0.5, 2.0, 8.0, 41.25], "mpjpe", [clean], TIGHT)
+    axes = {"lambda2": list(np.ravel(g.lambda2))}
+    edge = dataclasses.replace(g, best_index=(0,))
+    assert edge.edges() == {"lambda2": "low"}
+    w = search.widened(edge, axes)
+    assert len(w["lambda2"]) == 6 and w["lambda2"][0] < axes["lambda2"][0] and w["lambda2"][2:] == axes["lambda2"]
+    inner = dataclasses.replace(g, best_index=(1,))
+    assert inner.edges() == {} and search.widened(inner, axes) is None
