@@ -569,14 +569,12 @@ class GridResult:
         """Weights whose best value sits on the edge of the grid: name → `"low"` or `"high"` (axes of
         one value are not edges). The optimum may lie beyond: widen the grid (`widened`)."""
         out = {}
-        names = list(self.weights)
         for axis, n in enumerate(self.values.shape):
-            if n < 2 or axis >= len(names):
+            if n < 2 or self.best_index[axis] not in (0, n - 1):
                 continue
-            if self.best_index[axis] == 0:
-                out[names[axis]] = "low"
-            elif self.best_index[axis] == n - 1:
-                out[names[axis]] = "high"
+            for name, w in self.weights.items():  # the weights that vary along this axis
+                if np.shape(w) == self.values.shape and np.ptp(w, axis=axis).max() > 0:
+                    out[name] = "low" if w[self.best_index] <= np.min(w) else "high"
         return out
 
     def per_clip_best(self) -> list[dict]:
@@ -950,8 +948,8 @@ def weight_grid(
     mesh = np.meshgrid(*[_positive(n, axes[n]) for n in names], indexing="ij")
     for n in names:
         config.with_weight(n, 1.0)  # an unknown name fails here, before any work
-    # The grid's points, then the config's own point (GridResult.at_config).
-    points = {n: np.append(m.ravel(), float(config.weight(n))) for n, m in zip(names, mesh)}
+    # The grid's points, then the config's own point (GridResult.at_config; 0 for a weight it lacks).
+    points = {n: np.append(m.ravel(), float(config.weight(n, 0.0))) for n, m in zip(names, mesh)}
     size = mesh[0].size + 1
     l1 = points.get("lambda1", np.full(size, float(config.weight("lambda1", 0.0))))
     l2 = points.get("lambda2", np.full(size, float(config.weight("lambda2", 0.0))))
