@@ -271,8 +271,8 @@ class AbstractCriterion(eqx.Module):
         """What to refine for clip `index` and what to score it against (default: the clip itself)."""
         return Scored(clip)
 
-    def share_key(self) -> tuple:
-        """Criteria with equal keys refine the same inputs."""
+    def share_key(self) -> tuple | None:
+        """Criteria with equal keys refine the same inputs; None: reuse the selecting criterion's."""
         return ("observed",)
 
     def probes(self) -> int:
@@ -440,6 +440,9 @@ class BoneVariance(AbstractCriterion):
     selects: ClassVar[bool] = False
     unit: ClassVar[str] = "m²"
 
+    def share_key(self):
+        return None  # computed on whatever the selecting criterion refines (no solves of its own)
+
     def statistics(self, lanes):
         return np.stack([_bone_variance(lanes.positions, lanes.frame_mask, lanes.topology),
                          np.ones(lanes.positions.shape[0])], axis=-1)
@@ -455,6 +458,9 @@ class EnergyPerFrame(AbstractCriterion):
     name: ClassVar[str] = "energy"
     selects: ClassVar[bool] = False
     unit: ClassVar[str] = ""
+
+    def share_key(self):
+        return None  # computed on whatever the selecting criterion refines (no solves of its own)
 
     def statistics(self, lanes):
         return np.stack([lanes.energy / lanes.frame_mask.sum(axis=1), np.ones(lanes.positions.shape[0])], axis=-1)
@@ -522,7 +528,9 @@ class GridResult:
       summed, e.g. the distance criteria are means over every scored joint-frame of every clip).
     - `per_clip`: `[*grid, clips]` each clip's own value of the criterion.
     - `all_values`: every criterion that was computed (`mpjpe` with references, the report-only
-      `bone_variance` and `energy` always), same shape as `values`; `all_per_clip` per clip.
+      `bone_variance` and `energy` always, on the selecting criterion's solves: with a holdout
+      criterion, of the refinement with the hidden observations), same shape as `values`;
+      `all_per_clip` per clip.
     - `converged`: `[*grid]` share of the clips whose solve converged.
     - `best_index`, `best_lambda1`, `best_lambda2`, `best_ratio`, `best_value`: the minimum.
     - `solves`: refinements run (grid points × clips, per set of inputs); `seconds`: wall time.
@@ -722,8 +730,8 @@ def _evaluate(
             raise ValueError(f"clip {i} has no frames")
     n_points, n_clips = next(iter(weights.values())).size, len(clips)
     groups: dict[tuple, list[AbstractCriterion]] = {}
-    for c in criteria:
-        groups.setdefault(c.share_key(), []).append(c)
+    for c in criteria:  # a criterion without inputs of its own (key None) joins the first criterion's solves
+        groups.setdefault(c.share_key() or criteria[0].share_key() or ("observed",), []).append(c)
     stats: dict[str, np.ndarray] = {}
     baseline: dict[str, float | None] = {}
     converged = None
