@@ -70,7 +70,7 @@ def connect(spec):
         # A task that kills its worker twice is reported (KilledWorker), not retried forever.
         with dask.config.set({"distributed.scheduler.allowed-failures": 1}):
             cluster = distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                               dashboard_address=None)
+                                               dashboard_address=":0")
             return distributed.Client(cluster), cluster
     if "://" in spec:
         return distributed.Client(spec, timeout="30s"), None
