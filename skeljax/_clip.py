@@ -30,6 +30,8 @@ class Clip:
     - `source`: where the clip came from (a path), for messages.
     - `bone_lengths`: optional `[bones]` metres (set on refined clips).
     - `reliable`: optional bool `[frames, joints]` trust flags (set on refined clips).
+    - `swapped`: optional bool `[frames, joints]`, joint-frames whose observation was taken from
+      the left/right mirror partner (a repaired swap; set on refined clips).
     """
 
     positions: np.ndarray
@@ -42,6 +44,7 @@ class Clip:
     source: str | None = None
     bone_lengths: np.ndarray | None = None
     reliable: np.ndarray | None = None
+    swapped: np.ndarray | None = None
 
     def __post_init__(self):
         topology = get_topology(self.topology)
@@ -79,6 +82,7 @@ class Clip:
             ("confidence", pos.shape[:2]),
             ("bone_lengths", (topology.n_bones,)),
             ("reliable", pos.shape[:2]),
+            ("swapped", pos.shape[:2]),
         ):
             value = getattr(self, name)
             if value is not None:
@@ -111,7 +115,7 @@ class Clip:
             return None if a is None else a[sl]
         return self.replace(
             positions=self.positions[sl], states=self.states[sl], timestamps=cut(self.timestamps),
-            confidence=cut(self.confidence), reliable=cut(self.reliable),
+            confidence=cut(self.confidence), reliable=cut(self.reliable), swapped=cut(self.swapped),
         )
 
     def to_topology(self, target: Topology | str) -> Clip:
@@ -122,7 +126,8 @@ class Clip:
             return None if a is None else a[:, idx]
         return self.replace(
             positions=self.positions[:, idx], states=self.states[:, idx], topology=target,
-            confidence=take(self.confidence), reliable=take(self.reliable), bone_lengths=None,
+            confidence=take(self.confidence), reliable=take(self.reliable), swapped=take(self.swapped),
+            bone_lengths=None,
         )
 
     def bone_length_series(self) -> np.ndarray:

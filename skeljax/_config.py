@@ -35,6 +35,7 @@ from jaxtyping import Array, Float
 
 from . import _energy as E
 from ._energy import AbstractTerm, _scalar, length_term
+from ._swaps import AbstractSwapRepair, ViterbiSwaps
 from ._weighting import AbstractWeighting, PaperWeighting, TrustedWeighting
 
 
@@ -133,6 +134,8 @@ class RefineConfig(eqx.Module):
     - `solver`: an optimistix minimiser (default `optx.LBFGS(rtol=1e-6, atol=1e-6)`; tolerances
       on the preconditioned problem).
     - `max_steps`: the solver's step cap (never raises: `Refined.converged` says).
+    - `swaps`: the left/right swap repair run before trust detection (`skeljax._swaps`; default
+      `ViterbiSwaps()`, measured in benchmarks/results/swaps.md), or `None` for none (the paper).
 
     Flat keywords change the parts by name: `RefineConfig(lambda2=4.0, sigma=2.0, rtol=1e-8)`;
     see `replace`. Continuous parameters are array leaves, so a grid of them can be `vmap`-ed.
@@ -144,6 +147,7 @@ class RefineConfig(eqx.Module):
     trust: TrustOptions
     solver: optx.AbstractMinimiser
     max_steps: int = eqx.field(static=True)
+    swaps: AbstractSwapRepair | None
 
     def __init__(
         self,
@@ -153,6 +157,7 @@ class RefineConfig(eqx.Module):
         trust: TrustOptions | None = None,
         solver: optx.AbstractMinimiser | str | None = None,
         max_steps: int = 3000,
+        swaps: AbstractSwapRepair | None | bool = True,
         **changes,
     ):
         if isinstance(solver, str):  # a name, as `replace` takes it
@@ -164,6 +169,7 @@ class RefineConfig(eqx.Module):
         self.trust = TrustOptions() if trust is None else trust
         self.solver = optx.LBFGS(rtol=DEFAULT_TOLERANCE, atol=DEFAULT_TOLERANCE) if solver is None else solver
         self.max_steps = int(max_steps)
+        self.swaps = _swaps_part(swaps)
         if changes:
             changed = _replace(self, changes)
             for f in dataclasses.fields(self):
@@ -184,6 +190,8 @@ class RefineConfig(eqx.Module):
             raise ValueError(f"solver must be an optimistix minimiser, got {type(self.solver).__name__}")
         if self.max_steps < 1:
             raise ValueError(f"max_steps must be ≥ 1, got {self.max_steps}")
+        if self.swaps is not None and not isinstance(self.swaps, AbstractSwapRepair):
+            raise ValueError(f"swaps must be an AbstractSwapRepair or None, got {type(self.swaps).__name__}")
 
     # -- presets ---------------------------------------------------------------------
     @classmethod
@@ -191,12 +199,13 @@ class RefineConfig(eqx.Module):
         """The paper's choices, read literally: λ = 0.2 / 8.25, no acceleration penalty,
         `PaperWeighting` (eq. 12–13 as printed), eq. 4 as printed, the angle weight only in eq. 1
         and T only in eq. 3, N = 30 frames (one second at 30 Hz; the paper leaves N open),
-        θ = 10 % with no floor."""
+        θ = 10 % with no floor, no swap repair."""
         base = cls(
             terms=paper_terms(),
             weighting=PaperWeighting(),
             reference=ReferenceLengthOptions(init_frames=30, literal_eq4=True, tracking_in_eq1=False, angle_in_eq3=False),
             trust=TrustOptions(bone_tolerance=0.10, bone_tolerance_min=0.0),
+            swaps=None,
         )
         return _replace(base, changes) if changes else base
 
@@ -274,6 +283,7 @@ class RefineConfig(eqx.Module):
             "trust": to_dict(self.trust),
             "solver": to_dict(self.solver),
             "max_steps": self.max_steps,
+            "swaps": to_dict(self.swaps) if self.swaps is not None else False,
         }
 
     def to_json(self) -> str:
@@ -316,6 +326,13 @@ class RefineConfig(eqx.Module):
                 if not isinstance(value, Mapping):
                     raise ValueError(f"{key} must be a table of fields")
                 parts[key] = from_dict({"type": kind.__name__, **value}, key)
+        if "swaps" in data:
+            value = data.pop("swaps")
+            if isinstance(value, Mapping):
+                value = from_dict({"type": "ViterbiSwaps", **value}, "swaps")
+            elif value is not None and not isinstance(value, bool):
+                raise ValueError(f"swaps must be true, false or a table of fields, got {value!r}")
+            parts["swaps"] = _swaps_part(value)
         if isinstance(data.get("solver"), Mapping):
             parts["solver"] = from_dict(data.pop("solver"), "solver")
         if parts:
@@ -338,6 +355,15 @@ class RefineConfig(eqx.Module):
         return cls.from_dict(json.loads(text))
 
 
+def _swaps_part(value) -> AbstractSwapRepair | None:
+    """`swaps=` as given: a detector, `None`/`False` (off) or `True` (the default `ViterbiSwaps()`)."""
+    if value is True:
+        return ViterbiSwaps()
+    if value is False or value is None:
+        return None
+    return value
+
+
 def _field_names(obj) -> list[str]:
     return [f.name for f in dataclasses.fields(obj)]
 
@@ -345,6 +371,8 @@ def _field_names(obj) -> list[str]:
 def _replace(config: RefineConfig, changes: Mapping[str, Any]) -> RefineConfig:
     changes = dict(changes)
     direct = {k: changes.pop(k) for k in ("terms", "weighting", "reference", "trust", "max_steps") if k in changes}
+    if "swaps" in changes:
+        direct["swaps"] = _swaps_part(changes.pop("swaps"))
     if isinstance(changes.get("solver"), optx.AbstractMinimiser):
         direct["solver"] = changes.pop("solver")
     if "terms" in direct:
@@ -366,7 +394,8 @@ def _replace(config: RefineConfig, changes: Mapping[str, Any]) -> RefineConfig:
         except AttributeError:
             raise ValueError(f"solver {type(s).__name__} has no rtol/atol") from None
         out = dataclasses.replace(out, solver=s)
-    sub = {"weighting": {}, "reference": {}, "trust": {}}
+    sub = {"weighting": {}, "reference": {}, "trust": {}, "swaps": {}}
+    swap_fields = _field_names(out.swaps) if out.swaps is not None else []
     weights = {}
     unknown = []
     for key, value in changes.items():
@@ -376,6 +405,8 @@ def _replace(config: RefineConfig, changes: Mapping[str, Any]) -> RefineConfig:
             sub["reference"][key] = value
         elif key in _field_names(out.trust):
             sub["trust"][key] = value
+        elif key in swap_fields:
+            sub["swaps"][key] = value
         elif key in WEIGHT_ALIASES or key in _ADDABLE or any(t.name == key for t in out.terms):
             weights[key] = value
         else:
@@ -383,7 +414,8 @@ def _replace(config: RefineConfig, changes: Mapping[str, Any]) -> RefineConfig:
     if unknown:
         valid = sorted(
             set(_field_names(out.weighting) + _field_names(out.reference) + _field_names(out.trust) + out.weight_names())
-            | set(WEIGHT_ALIASES) | set(_ADDABLE) | {"terms", "weighting", "reference", "trust", "solver", "max_steps", "rtol", "atol"}
+            | set(swap_fields) | set(WEIGHT_ALIASES) | set(_ADDABLE)
+            | {"terms", "weighting", "reference", "trust", "solver", "max_steps", "rtol", "atol", "swaps"}
         )
         raise ValueError(
             f"unknown configuration field(s) {sorted(unknown)} for {type(out.weighting).__name__}; valid: {', '.join(valid)}"
@@ -412,10 +444,11 @@ def _replace(config: RefineConfig, changes: Mapping[str, Any]) -> RefineConfig:
 
 @functools.cache
 def _builtin_classes() -> dict[str, type]:
+    from . import _swaps as S
     from . import _weighting as W
 
     classes: dict[str, type] = {}
-    for module in (E, W):
+    for module in (E, W, S):
         for name, obj in vars(module).items():
             if isinstance(obj, type) and issubclass(obj, eqx.Module) and not name.startswith("_"):
                 classes[name] = obj

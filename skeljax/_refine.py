@@ -17,6 +17,7 @@ from ._clip import Clip
 from ._config import RefineConfig
 from ._energy import EnergyArgs
 from ._solve import Solution, initial_unknowns, solve
+from ._swaps import swap_counts
 from ._topology import Topology
 from ._trust import (
     bone_deviation_flags,
@@ -91,7 +92,8 @@ def pad_clips(clips: Sequence[Clip], length: int, dtype=None) -> ClipArrays:
 class Prepared(eqx.Module):
     """What trust detection and prediction produce, before the solve (all `[frames, joints]`-shaped
     unless stated): the initial guess `y0`, the energy's `data`, `reliable`, `reference_lengths`
-    `[groups]`, `prediction` `[frames, joints, 3]`, `adequate`, `k`."""
+    `[groups]`, `prediction` `[frames, joints, 3]`, `adequate`, `k`, `swapped` (joint-frames
+    whose observation the swap repair took from the mirror partner; `None` without the stage)."""
 
     y0: tuple[Float[Array, "frames joints 3"], Float[Array, " lengths"]]
     data: EnergyArgs
@@ -100,12 +102,13 @@ class Prepared(eqx.Module):
     prediction: Float[Array, "frames joints 3"]
     adequate: Bool[Array, "frames joints"]
     k: Int[Array, "frames joints"]
+    swapped: Bool[Array, "frames joints"] | None = None
 
 
 def prepare(arrays: ClipArrays, config: RefineConfig, topology: Topology) -> Prepared:
-    """Steps 1–3 of Algorithm 1 on one clip's arrays: reference lengths (eq. 1–5), trust
-    detection (Sec. 4.3), predictions (eq. 6–8), the weights (eq. 12–13, by `config.weighting`)
-    and the initial guess."""
+    """Steps 1–3 of Algorithm 1 on one clip's arrays: left/right swap repair (`config.swaps`, not
+    in the paper), reference lengths (eq. 1–5), trust detection (Sec. 4.3), predictions (eq. 6–8),
+    the weights (eq. 12–13, by `config.weighting`) and the initial guess."""
     parents = jnp.asarray([p for p, _ in topology.bones], dtype=jnp.int32)
     children = jnp.asarray([c for _, c in topology.bones], dtype=jnp.int32)
     group = jnp.asarray(topology.bone_group, dtype=jnp.int32)
@@ -117,6 +120,11 @@ def prepare(arrays: ClipArrays, config: RefineConfig, topology: Topology) -> Pre
     states = jnp.asarray(arrays.states)
     x = jnp.where(valid[..., None], positions, 0.0)
     tracked = joint_tracked(states, trust.inferred_is_tracked) & valid
+    swapped = None
+    if config.swaps is not None:  # undo left/right swaps before anything reads the observations
+        repair = config.swaps(x, tracked, frame_mask, topology)
+        x, valid, states, tracked = (repair.apply(a) for a in (x, valid, states, tracked))
+        swapped = repair.swapped
     t = jnp.arange(n_frames)
     init_mask = frame_mask if ref_opts.init_frames is None else frame_mask & (t < ref_opts.init_frames)
     ref = reference_bone_lengths(
@@ -158,7 +166,7 @@ def prepare(arrays: ClipArrays, config: RefineConfig, topology: Topology) -> Pre
     )
     return Prepared(
         y0=initial_unknowns(config.terms, x0, data), data=data, reliable=reliable, reference_lengths=ref,
-        prediction=weights.prediction, adequate=weights.adequate, k=weights.k,
+        prediction=weights.prediction, adequate=weights.adequate, k=weights.k, swapped=swapped,
     )
 
 
@@ -197,6 +205,9 @@ class Refined:
       `[frames, joints]`; `prediction`: `[frames, joints, 3]` (eq. 8).
     - `steps`, `converged`, `energy_initial`, `energy_final`, `seconds` (wall time of the call).
     - `term_values`: each term's final weighted value, by name.
+    - `swapped`: bool `[frames, joints]`, joint-frames whose observation was taken from the
+      mirror partner by the swap repair (all False without it); `swap_counts`: frames repaired
+      per group (`"arms"`, `"legs"`, …, and `"body"` for whole-body flips).
     """
 
     clip: Clip
@@ -214,6 +225,12 @@ class Refined:
     energy_final: float
     seconds: float
     term_values: dict[str, float] = dataclasses.field(default_factory=dict)
+    swapped: np.ndarray | None = None
+
+    @property
+    def swap_counts(self) -> dict[str, int]:
+        return swap_counts(np.zeros(self.reliable.shape, bool) if self.swapped is None else self.swapped,
+                           self.clip.topology)
 
 
 def clip_arrays(clip: Clip, dtype=None) -> ClipArrays:
@@ -234,8 +251,10 @@ def unpack(clip: Clip, out: RefinedArrays, n_frames: int | None = None, seconds:
     positions = np.asarray(out.solution.y[0], dtype=np.float64)[:n]
     bone_lengths = np.asarray(out.solution.bone_lengths, dtype=np.float64)
     reliable = np.asarray(out.prepared.reliable)[:n]
-    # The sensor's states are kept; `reliable` holds skeljax's own verdict.
-    refined_clip = clip.replace(positions=positions, bone_lengths=bone_lengths, reliable=reliable)
+    swapped = (np.zeros(reliable.shape, bool) if out.prepared.swapped is None
+               else np.asarray(out.prepared.swapped, dtype=bool)[:n])
+    # The sensor's states are kept; `reliable` and `swapped` hold skeljax's own verdicts.
+    refined_clip = clip.replace(positions=positions, bone_lengths=bone_lengths, reliable=reliable, swapped=swapped)
     return Refined(
         clip=refined_clip,
         positions=positions,
@@ -252,6 +271,7 @@ def unpack(clip: Clip, out: RefinedArrays, n_frames: int | None = None, seconds:
         energy_final=float(out.solution.energy_final),
         seconds=seconds,
         term_values={k: float(v) for k, v in out.solution.term_values.items()},
+        swapped=swapped,
     )
 
 

@@ -30,6 +30,7 @@ from ._topology import Topology, _role, get_topology
 
 __all__ = [
     "SEVERITIES",
+    "SWAP_KINDS",
     "Corrupted",
     "NoiseModel",
     "corrupt",
@@ -371,7 +372,16 @@ class NoiseModel:
 
     **Limb swaps**: at `swap_rate` per second, the left and right arms (elbow, wrist, hand) or
     legs (knee, ankle, foot), equally likely, exchange positions for a uniform integer number of
-    frames in `swap_frames`; states stay tracked.
+    frames in `swap_frames`; states stay tracked. These break the upper arm's or thigh's length.
+
+    **Whole-limb swaps** (bone lengths kept): at `limb_swap_rate` per second, the whole left and
+    right arms (from the shoulders or clavicles down) or legs (from the hips down), equally likely,
+    exchange positions for a uniform integer number of frames in `limb_swap_frames`.
+
+    **Whole-body flips** (a person turning, the paper's Fig. 19): at `body_swap_rate` per second,
+    every symmetric pair (shoulders, arms, hips, legs, …) exchanges positions for a uniform integer
+    number of frames in `body_swap_frames`. States stay tracked. Overlapping swaps compose (a joint
+    swapped twice is back in place); `Corrupted.swap_kind` says which kind hit a joint-frame.
 
     **Occlusions**: episodes arrive at `occlusion_rate` per second and last a uniform time in
     `occlusion_seconds`; each hides one limb chain (an elbow or a knee and the joints below it),
@@ -399,6 +409,10 @@ class NoiseModel:
     outlier_magnitude: tuple[float, float] = (0.10, 0.40)
     swap_rate: float = 0.02
     swap_frames: tuple[int, int] = (2, 8)
+    limb_swap_rate: float = 0.0
+    limb_swap_frames: tuple[int, int] = (3, 10)
+    body_swap_rate: float = 0.0
+    body_swap_frames: tuple[int, int] = (10, 40)
     occlusion_rate: float = 0.15
     occlusion_seconds: tuple[float, float] = (0.3, 2.0)
     inferred_drift: float = 0.10
@@ -408,7 +422,7 @@ class NoiseModel:
 
     def __post_init__(self):
         for name in ("jitter_sigma", "jitter_lateral", "breathing_sigma", "outlier_rate", "swap_rate",
-                     "occlusion_rate", "inferred_drift"):
+                     "limb_swap_rate", "body_swap_rate", "occlusion_rate", "inferred_drift"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"NoiseModel.{name} must be ≥ 0, got {getattr(self, name)}")
         for name in ("jitter_tau", "breathing_tau"):
@@ -417,7 +431,7 @@ class NoiseModel:
         for name in ("jitter_white", "untracked_prob", "nan_prob"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"NoiseModel.{name} must be in [0, 1], got {getattr(self, name)}")
-        for name in ("outlier_frames", "swap_frames", "outlier_magnitude", "occlusion_seconds", "untracked_error"):
+        for name in ("outlier_frames", "swap_frames", "limb_swap_frames", "body_swap_frames", "outlier_magnitude", "occlusion_seconds", "untracked_error"):
             lo, hi = getattr(self, name)
             if not 0 < lo <= hi:
                 raise ValueError(f"NoiseModel.{name} must be (low, high) with 0 < low ≤ high, got {(lo, hi)}")
@@ -467,6 +481,8 @@ class Corrupted:
     - `clip`: the noisy clip (positions in the input's coordinates, states 0/1/2).
     - `outlier`: bool `[frames, joints]`, joint-frames displaced by an outlier burst (tracked).
     - `swapped`: bool `[frames, joints]`, joint-frames holding the other side's position (tracked).
+    - `swap_kind`: int8 `[frames, joints]`, the kind of swap behind `swapped` (`SWAP_KINDS`: 0 none,
+      1 arm, 2 leg, 3 whole body; the last event wins where events overlap).
     - `inferred`: bool `[frames, joints]`, occluded joint-frames reported inferred (state 1).
     - `not_tracked`: bool `[frames, joints]`, occluded joint-frames reported not tracked (state 0).
     - `jitter`: float `[frames, joints, 3]`, the jitter displacement, metres.
@@ -483,6 +499,7 @@ class Corrupted:
     breathing: np.ndarray
     model: NoiseModel
     seed: int
+    swap_kind: np.ndarray | None = None
 
     @property
     def gross(self) -> np.ndarray:
@@ -533,6 +550,24 @@ def _limbs(topology: Topology) -> list[list[tuple[int, int]]]:
     return limbs
 
 
+# Codes of `Corrupted.swap_kind`.
+SWAP_KINDS: dict[int, str] = {0: "none", 1: "arm", 2: "leg", 3: "body"}
+
+
+def _whole_limbs(topology: Topology) -> list[tuple[int, list[tuple[int, int]]]]:
+    """`(kind, pairs)` of every arm and leg group of `topology` from its top (shoulder, clavicle
+    or hip) down: kind 1 for arms, 2 for legs (by the role of the group's joints)."""
+    from ._swaps import swap_groups
+
+    out = []
+    for g in swap_groups(topology):
+        roles = {_role(topology.joints[a]) for a, _ in g.pairs}
+        kind = 1 if roles & {"shoulder", "elbow", "wrist", "hand"} else 2 if roles & {"hip", "knee", "ankle", "foot"} else 0
+        if kind:
+            out.append((kind, list(g.pairs)))
+    return out
+
+
 def _chain_depth(topology: Topology, j: int) -> int:
     d = 0
     while topology.parents[j] >= 0:
@@ -563,8 +598,9 @@ def corrupt(clip: Clip, model: NoiseModel | str = "moderate", seed: int = 0) -> 
     n_frames, n_joints = x.shape[:2]
     fps = clip.fps
     seconds = n_frames / fps
-    rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(5)]
-    r_breath, r_jitter, r_swap, r_outlier, r_occl = rngs
+    # Spawned children depend only on their index: streams added later leave the first ones alone.
+    rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(7)]
+    r_breath, r_jitter, r_swap, r_outlier, r_occl, r_limb, r_body = rngs
 
     # Breathing: distal joint of each bone displaced along the bone, ∝ |cos θ| to the optical axis.
     breathing = np.zeros_like(x)
@@ -601,6 +637,33 @@ def corrupt(clip: Clip, model: NoiseModel | str = "moderate", seed: int = 0) -> 
             for a, b in pairs:
                 noisy[start:stop, a], noisy[start:stop, b] = base[start:stop, b], base[start:stop, a]
                 swapped[start:stop, [a, b]] = True
+    swap_kind = np.zeros((n_frames, n_joints), dtype=np.int8)
+    for pairs in limbs:
+        kind = 1 if _role(topo.joints[pairs[0][0]]) == "elbow" else 2
+        for a, b in pairs:
+            swap_kind[swapped[:, a], a] = kind
+            swap_kind[swapped[:, b], b] = kind
+    # Whole-limb swaps and whole-body flips (bone lengths kept), composing with the above.
+    whole = _whole_limbs(topo) if model.limb_swap_rate > 0 or model.body_swap_rate > 0 else []
+    events = []
+    if whole and n_frames and model.limb_swap_rate > 0:
+        for _ in range(r_limb.poisson(model.limb_swap_rate * seconds)):
+            kind, pairs = whole[r_limb.integers(len(whole))]
+            start = int(r_limb.integers(n_frames))
+            events.append((kind, pairs, start, start + int(r_limb.integers(model.limb_swap_frames[0], model.limb_swap_frames[1] + 1))))
+    if n_frames and model.body_swap_rate > 0 and topo.symmetric:
+        every = [(topo.index[a], topo.index[b]) for a, b in topo.symmetric]
+        for _ in range(r_body.poisson(model.body_swap_rate * seconds)):
+            start = int(r_body.integers(n_frames))
+            events.append((3, every, start, start + int(r_body.integers(model.body_swap_frames[0], model.body_swap_frames[1] + 1))))
+    for kind, pairs, start, stop in sorted(events, key=lambda e: e[2]):
+        sl = slice(start, min(stop, n_frames))
+        for a, b in pairs:
+            noisy[sl, a], noisy[sl, b] = noisy[sl, b].copy(), noisy[sl, a].copy()
+            swapped[sl, a] ^= True
+            swapped[sl, b] ^= True
+            swap_kind[sl, a] = kind
+            swap_kind[sl, b] = kind
 
     # Outlier bursts of 1-4 frames, still reported tracked.
     if n_frames:
@@ -660,6 +723,7 @@ def corrupt(clip: Clip, model: NoiseModel | str = "moderate", seed: int = 0) -> 
         breathing=breathing,
         model=model,
         seed=seed,
+        swap_kind=np.where(swapped & tracked, swap_kind, 0).astype(np.int8),
     )
 
 

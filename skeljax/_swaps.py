@@ -1,0 +1,360 @@
+"""Left/right swaps and whole-body flips: detection and repair before the energy solve.
+
+A body tracker that confuses left and right (a person turning, the paper's Fig. 19; the
+limb flips every tracker's users report) puts the left limb where the right one is, and reports
+it tracked. A swap of a whole limb keeps every bone length, so the bone-deviation test of
+Sec. 4.3 cannot see it, and a smooth solve spreads the jump instead of undoing it. This stage
+finds and undoes swaps before trust detection.
+
+**Groups and states.** The symmetric pairs of a topology fall into *groups*: the limbs that hang
+from the torso (each arm pair from the shoulders or clavicles down, each leg pair from the hips
+down, the eyes, the ears, …; `swap_groups`). A group's swap state is 0 (as observed) or a *cut*
+`c`: the pairs from pair `c` down are exchanged (a whole arm, or from the elbow down, …; cuts at
+the first `max_depth` levels of the group). The whole body flipped is every group cut at its top.
+The clip's state is the product over groups, one per frame.
+
+**Costs** (`ViterbiSwaps`), minimised exactly over the state sequence by a Viterbi pass:
+
+- continuity: between consecutive frames, every group joint's displacement under the two
+  frames' states, `min(|Δ|², cap²) / σ_v²` (a swap's onset is a jump to the mirror partner);
+- bone geometry: each bone's length under the state against its median over the clip,
+  `min(((l − l_med) / σ_l)², 25)` with `σ_l = max(bone_scale · l_med, bone_floor)` (a cut below
+  the top of a limb breaks the bone above it);
+- chirality: the left-to-right directions of the groups' top pairs (shoulders, hips) point the
+  same way in a real body; per pair of groups `κ (1 − σ_g σ_h cos)/2`, σ = −1 where a group's
+  top pair is exchanged;
+- a cost per frame and swapped group (`swap_cost`: swaps are the exception, so of two equally
+  smooth readings the one with fewer swapped frames wins — this decides swaps touching a clip's
+  first or last frame) and per group that changes state (`switch_cost`).
+
+Everything is a pure function of arrays (jittable, `vmap`-able); padded frames cost nothing.
+"""
+
+from __future__ import annotations
+
+import abc
+import dataclasses
+import functools
+import itertools
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from ._energy import _scalar
+from ._topology import Topology, _role
+
+
+@dataclasses.dataclass(frozen=True)
+class SwapGroup:
+    """One group of symmetric pairs that a tracker can exchange together.
+
+    **Fields:** `name` ("arms", "legs", or the top joint's name without its side); `pairs`:
+    `(left, right)` joint indices, parents first; `depth`: each pair's level below the group's
+    top pair (0); `below`: for each pair, the indices into `pairs` of the pairs at or below it.
+    """
+
+    name: str
+    pairs: tuple[tuple[int, int], ...]
+    depth: tuple[int, ...]
+    below: tuple[tuple[int, ...], ...]
+
+
+_ARM_ROLES = {"shoulder", "elbow", "wrist", "hand"}
+_LEG_ROLES = {"hip", "knee", "ankle", "foot"}
+
+
+def _group_name(topology: Topology, pairs) -> str:
+    roles = {_role(topology.joints[a]) for a, _ in pairs}
+    if roles & _ARM_ROLES and not roles & _LEG_ROLES:
+        return "arms"
+    if roles & _LEG_ROLES and not roles & _ARM_ROLES:
+        return "legs"
+    name = topology.joints[pairs[0][0]]
+    for side in ("Left", "LEFT", "left", "_L", "L_", "_l"):
+        name = name.replace(side, "")
+    return name.strip("_") or topology.joints[pairs[0][0]]
+
+
+@functools.cache
+def swap_groups(topology: Topology) -> tuple[SwapGroup, ...]:
+    """The groups of `topology.symmetric` pairs: a pair whose left joint's parent is no pair's
+    left joint starts a group; the pairs whose left joints descend from it through pairs join it."""
+    index = topology.index
+    pair_of = {index[a]: index[b] for a, b in topology.symmetric}
+    groups = []
+    for a, b in sorted(pair_of.items()):
+        if topology.parents[a] in pair_of:
+            continue
+        members, depth, stack = [], [], [(a, 0)]
+        while stack:
+            j, d = stack.pop(0)
+            members.append((j, pair_of[j]))
+            depth.append(d)
+            stack.extend((c, d + 1) for c, p in enumerate(topology.parents) if p == j and c in pair_of)
+        below = []
+        for j, _ in members:
+            def descends(c, j=j):
+                while c != -1 and c != j:
+                    c = topology.parents[c]
+                return c == j
+            below.append(tuple(k for k, (c, _) in enumerate(members) if descends(c)))
+        groups.append(SwapGroup(_group_name(topology, members), tuple(members), tuple(depth), tuple(below)))
+    names = [g.name for g in groups]
+    return tuple(
+        dataclasses.replace(g, name=f"{g.name}{names[:i].count(g.name) + 1}") if names.count(g.name) > 1 else g
+        for i, g in enumerate(groups)
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class _Tables:
+    """Static tables of the product state space (numpy)."""
+
+    options: tuple[tuple[tuple[int, ...], ...], ...]  # per group, per option: the pairs exchanged
+    choice: np.ndarray  # [states, groups] option of each group
+    perm: np.ndarray  # [states, joints] joint read for each joint
+    swapped: np.ndarray  # [states, joints]
+    top_flipped: np.ndarray  # [states, groups] the group's top pair is exchanged
+    changed: np.ndarray  # [states, states] number of groups whose option differs
+
+
+@functools.cache
+def _tables(topology: Topology, max_depth: int) -> _Tables:
+    groups = swap_groups(topology)
+    options = []
+    for g in groups:
+        cuts = [g.below[i] for i in range(len(g.pairs)) if g.depth[i] < max_depth]
+        # Every combination of cuts (exchanging twice is no exchange): the closure of swaps
+        # that overlap, e.g. a whole-body flip with an arm swapped back from the elbow down.
+        opts = []
+        for bits in itertools.product((0, 1), repeat=len(cuts)):
+            flipped = np.zeros(len(g.pairs), bool)
+            for on, cut in zip(bits, cuts):
+                if on:
+                    flipped[list(cut)] ^= True
+            opts.append(tuple(int(i) for i in np.nonzero(flipped)[0]))
+        options.append(tuple(sorted(set(opts), key=lambda o: (len(o) > 0, o))))
+    options = tuple(options)
+    choice = np.array(list(itertools.product(*(range(len(o)) for o in options))), dtype=np.int32).reshape(-1, len(groups))
+    n = topology.n_joints
+    perm = np.tile(np.arange(n, dtype=np.int32), (len(choice), 1))
+    top = np.zeros(choice.shape, bool)
+    for s, row in enumerate(choice):
+        for g, (grp, k) in enumerate(zip(groups, row)):
+            for i in options[g][k]:
+                a, b = grp.pairs[i]
+                perm[s, a], perm[s, b] = b, a
+            top[s, g] = 0 in options[g][k]
+    changed = (choice[:, None, :] != choice[None, :, :]).sum(-1)
+    return _Tables(options, choice, perm, perm != np.arange(n), top, changed)
+
+
+class SwapResult(eqx.Module):
+    """What a swap repair found (all `[frames, joints]`): `source`, the joint whose observation
+    each joint takes (the identity where nothing is swapped); `swapped`, the joint-frames taking
+    their mirror partner's observation; `state` `[frames]`, the index of the product state."""
+
+    source: Int[Array, "frames joints"]
+    swapped: Bool[Array, "frames joints"]
+    state: Int[Array, " frames"]
+
+    def apply(self, a: Array) -> Array:
+        """`a` `[frames, joints, ...]` with each joint-frame read from its `source`."""
+        idx = self.source.reshape(self.source.shape + (1,) * (a.ndim - 2))
+        return jnp.take_along_axis(a, idx, axis=1)
+
+
+class AbstractSwapRepair(eqx.Module):
+    """A left/right swap detector: `__call__(positions, valid, frame_mask, topology)` returns a
+    `SwapResult` (`RefineConfig.swaps`; `None` there switches the stage off)."""
+
+    @abc.abstractmethod
+    def __call__(
+        self,
+        positions: Float[Array, "frames joints 3"],
+        valid: Bool[Array, "frames joints"],
+        frame_mask: Bool[Array, " frames"],
+        topology: Topology,
+    ) -> SwapResult:
+        raise NotImplementedError
+
+
+class SwapCosts(eqx.Module):
+    """The costs of a Viterbi pass over product states, the transitions factored by group.
+
+    **Fields:** `emission` `[frames, states]`; `continuity`: per group `[frames, options,
+    options]` (into frame t from t − 1; frame 0 zero); `selectors`: per group, the option of
+    each product state (static numpy `[states]`); `switch` `[states, states]` and `switch_mask`
+    `[frames]`: the cost of changing state, on the frames where it counts.
+    """
+
+    emission: Float[Array, "frames states"]
+    continuity: tuple[Float[Array, "frames _ _"], ...]
+    selectors: tuple[tuple[int, ...], ...] = eqx.field(static=True)
+    switch: Float[Array, "states states"]
+    switch_mask: Float[Array, " frames"]
+
+    def transition(self, t: Int[Array, ""] | int) -> Float[Array, "states states"]:
+        """The `[previous, next]` transition costs into frame `t`."""
+        out = self.switch * self.switch_mask[t]
+        for c, sel in zip(self.continuity, self.selectors):
+            idx = np.asarray(sel)
+            out = out + c[t][idx[:, None], idx[None, :]]
+        return out
+
+
+def viterbi(costs: SwapCosts) -> Int[Array, " frames"]:
+    """The state sequence minimising `Σ_t emission[t, s_t] + Σ_{t≥1} transition(t)[s_{t−1}, s_t]`
+    (exact dynamic programming; the `[states, states]` transitions are formed frame by frame)."""
+    emission = costs.emission
+    n = emission.shape[0]
+
+    def forward(delta, t):
+        cand = delta[:, None] + costs.transition(t)
+        back = jnp.argmin(cand, axis=0).astype(jnp.int32)
+        return jnp.min(cand, axis=0) + emission[t], back
+
+    last, back = jax.lax.scan(forward, emission[0], jnp.arange(1, n))
+    end = jnp.argmin(last).astype(jnp.int32)
+
+    def backward(s, b):
+        prev = b[s]
+        return prev, prev
+
+    _, states = jax.lax.scan(backward, end, back, reverse=True)
+    return jnp.concatenate([states, end[None]])
+
+
+class ViterbiSwaps(AbstractSwapRepair):
+    """Swap repair by an exact Viterbi pass over the product of the groups' swap states (module
+    docstring: continuity, bone geometry, chirality, per-frame and per-switch costs).
+
+    **Fields:** `continuity_scale` σ_v (m, 0.05) and `continuity_cap` (m, 0.3) of the continuity
+    cost; `bone_scale` (0.1, of the median length) and `bone_floor` (m, 0.02) of the geometry cost;
+    `chirality_weight` κ (1); `swap_cost` (per swapped group and frame, 0.5); `switch_cost` (per
+    group changing state, 4); `max_depth` (static, 3): cuts at the top three levels of a group
+    (shoulder, elbow, wrist; hip, knee, ankle).
+    """
+
+    continuity_scale: Float[Array, ""] = eqx.field(default=0.05, converter=_scalar)
+    continuity_cap: Float[Array, ""] = eqx.field(default=0.3, converter=_scalar)
+    bone_scale: Float[Array, ""] = eqx.field(default=0.1, converter=_scalar)
+    bone_floor: Float[Array, ""] = eqx.field(default=0.02, converter=_scalar)
+    chirality_weight: Float[Array, ""] = eqx.field(default=1.0, converter=_scalar)
+    swap_cost: Float[Array, ""] = eqx.field(default=0.5, converter=_scalar)
+    switch_cost: Float[Array, ""] = eqx.field(default=4.0, converter=_scalar)
+    max_depth: int = eqx.field(default=3, static=True)
+
+    def __check_init__(self):
+        if self.max_depth < 1:
+            raise ValueError(f"ViterbiSwaps.max_depth must be ≥ 1, got {self.max_depth}")
+
+    def costs(
+        self,
+        positions: Float[Array, "frames joints 3"],
+        valid: Bool[Array, "frames joints"],
+        frame_mask: Bool[Array, " frames"],
+        topology: Topology,
+    ) -> SwapCosts:
+        """The costs of the Viterbi pass (dimensionless; see the module docstring)."""
+        tab = _tables(topology, self.max_depth)
+        groups = swap_groups(topology)
+        dtype = positions.dtype
+        m = frame_mask.astype(dtype)
+        valid = valid & frame_mask[:, None]
+        x = jnp.where(valid[..., None], positions, 0.0)
+        n_states = tab.choice.shape[0]
+
+        # Continuity, per group: [frames, options, options] (into frame t from t − 1).
+        pair_m = m[1:] * m[:-1]
+        continuity, selectors = [], []
+        cap2 = self.continuity_cap**2
+        for g, grp in enumerate(groups):
+            joints = np.array([j for pair in grp.pairs for j in pair], dtype=np.int32)
+            local = {int(j): i for i, j in enumerate(joints)}
+            perms = np.tile(np.arange(len(joints)), (len(tab.options[g]), 1))
+            for k, opt in enumerate(tab.options[g]):
+                for i in opt:
+                    a, b = grp.pairs[i]
+                    perms[k, local[a]], perms[k, local[b]] = local[b], local[a]
+            y = x[:, joints][:, perms]  # [frames, options, n, 3]
+            d2 = jnp.sum((y[1:, None, :, :] - y[:-1, :, None, :]) ** 2, axis=-1)  # [t, prev, next, n]
+            # A pair counts only where both its joints are usable in both frames: the same terms
+            # for every state, so that no state gets cheaper by reading fewer observations.
+            pv = valid[:, joints[0::2]] & valid[:, joints[1::2]]
+            both = jnp.repeat(pv[1:] & pv[:-1], 2, axis=-1)[:, None, None, :]
+            c = jnp.sum(jnp.where(both, jnp.minimum(d2, cap2), 0.0), axis=-1) / self.continuity_scale**2
+            c = jnp.concatenate([jnp.zeros_like(c[:1]), c * pair_m[:, None, None]])
+            continuity.append(c)
+            selectors.append(tuple(int(k) for k in tab.choice[:, g]))
+
+        # Bone geometry under each state: [frames, states, bones].
+        parents = np.array([p for p, _ in topology.bones], dtype=np.int32)
+        children = np.array([c for _, c in topology.bones], dtype=np.int32)
+        moved = np.nonzero((tab.perm[:, parents] != parents).any(0) | (tab.perm[:, children] != children).any(0))[0]
+        emission = jnp.zeros((positions.shape[0], n_states), dtype)
+        if moved.size:
+            pp, cc = tab.perm[:, parents[moved]], tab.perm[:, children[moved]]  # [states, bones]
+            length = jnp.sqrt(jnp.sum((x[:, pp] - x[:, cc]) ** 2, axis=-1) + 1e-12)
+            mirror = np.arange(topology.n_joints)
+            for a, b in topology.symmetric:
+                mirror[topology.index[a]], mirror[topology.index[b]] = topology.index[b], topology.index[a]
+            pm, cm = parents[moved], children[moved]
+            ok = (valid[:, pm] & valid[:, cm] & valid[:, mirror[pm]] & valid[:, mirror[cm]])[:, None, :]
+            observed = jnp.where(valid[:, parents[moved]] & valid[:, children[moved]], length[:, 0], jnp.nan)
+            med = jnp.nanmedian(observed, axis=0)
+            med = jnp.where(jnp.isfinite(med), med, 0.0)
+            scale = jnp.maximum(self.bone_scale * med, self.bone_floor)
+            z2 = jnp.minimum(((length - med) / scale) ** 2, 25.0)
+            emission = emission + jnp.sum(jnp.where(ok & (med > 0), z2, 0.0), axis=-1)
+
+        # Chirality between the groups' top pairs.
+        tops = [grp.pairs[0] for grp in groups]
+        for g, h in itertools.combinations(range(len(groups)), 2):
+            (a, b), (c, d) = tops[g], tops[h]
+            dg, dh = x[:, a] - x[:, b], x[:, c] - x[:, d]
+            ok = valid[:, a] & valid[:, b] & valid[:, c] & valid[:, d]
+            cos = jnp.sum(dg * dh, -1) / jnp.sqrt(jnp.sum(dg**2, -1) * jnp.sum(dh**2, -1) + 1e-12)
+            sign = jnp.asarray(np.where(tab.top_flipped[:, g] ^ tab.top_flipped[:, h], -1.0, 1.0), dtype)
+            emission = emission + jnp.where(ok, 1.0, 0.0)[:, None] * self.chirality_weight * (1 - sign * cos[:, None]) / 2
+
+        n_swapped = jnp.asarray((tab.choice > 0).sum(-1), dtype)
+        emission = (emission + self.swap_cost * n_swapped) * m[:, None]
+        return SwapCosts(
+            emission=emission, continuity=tuple(continuity), selectors=tuple(selectors),
+            switch=self.switch_cost * jnp.asarray(tab.changed, dtype),
+            switch_mask=jnp.concatenate([jnp.zeros_like(m[:1]), pair_m]),
+        )
+
+    def __call__(
+        self,
+        positions: Float[Array, "frames joints 3"],
+        valid: Bool[Array, "frames joints"],
+        frame_mask: Bool[Array, " frames"],
+        topology: Topology,
+    ) -> SwapResult:
+        """Detect swaps: the minimum-cost state sequence and the joint each joint-frame reads."""
+        tab = _tables(topology, self.max_depth)
+        if tab.choice.shape[1] == 0:  # no symmetric pairs: nothing can be swapped
+            f, j = valid.shape
+            return SwapResult(jnp.broadcast_to(jnp.arange(j, dtype=jnp.int32), (f, j)), jnp.zeros((f, j), bool),
+                              jnp.zeros((f,), jnp.int32))
+        state = viterbi(self.costs(positions, valid, frame_mask, topology))
+        return SwapResult(jnp.asarray(tab.perm)[state], jnp.asarray(tab.swapped)[state] & frame_mask[:, None], state)
+
+
+def swap_counts(swapped: Bool[Array | np.ndarray, "frames joints"], topology: Topology) -> dict[str, int]:
+    """Frames with a repaired swap, per group (`swap_groups` names), plus `"body"`: frames where
+    every group's top pair was exchanged (a whole-body flip; those frames count there only)."""
+    s = np.asarray(swapped, bool)
+    groups = swap_groups(topology)
+    if not groups:
+        return {}
+    per = np.stack([s[:, [j for pair in g.pairs for j in pair]].any(-1) for g in groups], axis=-1)
+    body = np.stack([s[:, g.pairs[0][0]] for g in groups], axis=-1).all(-1) if len(groups) > 1 else np.zeros(len(s), bool)
+    out = {g.name: int((per[:, i] & ~body).sum()) for i, g in enumerate(groups)}
+    out["body"] = int(body.sum())
+    return out
