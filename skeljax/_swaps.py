@@ -23,9 +23,9 @@ The clip's state is the product over groups, one per frame.
 - chirality: the left-to-right directions of the groups' top pairs (shoulders, hips) point the
   same way in a real body; per pair of groups `κ (1 − σ_g σ_h cos)/2`, σ = −1 where a group's
   top pair is exchanged;
-- a cost per frame and swapped group (`swap_cost`: swaps are the exception, so of two equally
-  smooth readings the one with fewer swapped frames wins — this decides swaps touching a clip's
-  first or last frame) and per group that changes state (`switch_cost`).
+- a cost per frame and cut (`swap_cost`: swaps are the exception, so of two equally smooth
+  readings the one with fewer swapped frames wins — this decides swaps touching a clip's first or
+  last frame) and per cut that starts or ends (`switch_cost`).
 
 Everything is a pure function of arrays (jittable, `vmap`-able); padded frames cost nothing.
 """
@@ -118,25 +118,30 @@ class _Tables:
     perm: np.ndarray  # [states, joints] joint read for each joint
     swapped: np.ndarray  # [states, joints]
     top_flipped: np.ndarray  # [states, groups] the group's top pair is exchanged
-    changed: np.ndarray  # [states, states] number of groups whose option differs
+    changed: np.ndarray  # [states, states] number of cuts that differ
+    n_cuts: np.ndarray  # [states] number of cuts a state takes
 
 
 @functools.cache
 def _tables(topology: Topology, max_depth: int) -> _Tables:
     groups = swap_groups(topology)
-    options = []
+    options, bits = [], []
     for g in groups:
         cuts = [g.below[i] for i in range(len(g.pairs)) if g.depth[i] < max_depth]
         # Every combination of cuts (exchanging twice is no exchange): the closure of swaps
         # that overlap, e.g. a whole-body flip with an arm swapped back from the elbow down.
-        opts = []
-        for bits in itertools.product((0, 1), repeat=len(cuts)):
+        # The cuts are independent (each is the only one holding its top pair), so each option
+        # has one bit vector: its cost counts the cuts it takes.
+        opts, vecs = [], []
+        for vec in itertools.product((0, 1), repeat=len(cuts)):
             flipped = np.zeros(len(g.pairs), bool)
-            for on, cut in zip(bits, cuts):
+            for on, cut in zip(vec, cuts):
                 if on:
                     flipped[list(cut)] ^= True
             opts.append(tuple(int(i) for i in np.nonzero(flipped)[0]))
-        options.append(tuple(sorted(set(opts), key=lambda o: (len(o) > 0, o))))
+            vecs.append(vec)
+        options.append(tuple(opts))
+        bits.append(np.array(vecs, dtype=np.int32).reshape(len(opts), len(cuts)))
     options = tuple(options)
     choice = np.array(list(itertools.product(*(range(len(o)) for o in options))), dtype=np.int32).reshape(-1, len(groups))
     n = topology.n_joints
@@ -148,8 +153,10 @@ def _tables(topology: Topology, max_depth: int) -> _Tables:
                 a, b = grp.pairs[i]
                 perm[s, a], perm[s, b] = b, a
             top[s, g] = 0 in options[g][k]
-    changed = (choice[:, None, :] != choice[None, :, :]).sum(-1)
-    return _Tables(options, choice, perm, perm != np.arange(n), top, changed)
+    state_bits = np.concatenate([bits[g][choice[:, g]] for g in range(len(groups))] or [np.zeros((len(choice), 0))], axis=1)
+    n_cuts = state_bits.sum(-1).astype(np.int32)
+    changed = (state_bits[:, None, :] != state_bits[None, :, :]).sum(-1).astype(np.int32)
+    return _Tables(options, choice, perm, perm != np.arange(n), top, changed, n_cuts)
 
 
 class SwapResult(eqx.Module):
@@ -234,8 +241,8 @@ class ViterbiSwaps(AbstractSwapRepair):
 
     **Fields:** `continuity_scale` σ_v (m, 0.05) and `continuity_cap` (m, 0.3) of the continuity
     cost; `bone_scale` (0.1, of the median length) and `bone_floor` (m, 0.02) of the geometry cost;
-    `chirality_weight` κ (1); `swap_cost` (per swapped group and frame, 0.5); `switch_cost` (per
-    group changing state, 4); `max_depth` (static, 3): cuts at the top three levels of a group
+    `chirality_weight` κ (1); `swap_cost` (per cut and frame, 0.5); `switch_cost` (per cut
+    starting or ending, 10); `max_depth` (static, 3): cuts at the top three levels of a group
     (shoulder, elbow, wrist; hip, knee, ankle).
     """
 
@@ -245,7 +252,7 @@ class ViterbiSwaps(AbstractSwapRepair):
     bone_floor: Float[Array, ""] = eqx.field(default=0.02, converter=_scalar)
     chirality_weight: Float[Array, ""] = eqx.field(default=1.0, converter=_scalar)
     swap_cost: Float[Array, ""] = eqx.field(default=0.5, converter=_scalar)
-    switch_cost: Float[Array, ""] = eqx.field(default=4.0, converter=_scalar)
+    switch_cost: Float[Array, ""] = eqx.field(default=10.0, converter=_scalar)
     max_depth: int = eqx.field(default=3, static=True)
 
     def __check_init__(self):
@@ -308,8 +315,8 @@ class ViterbiSwaps(AbstractSwapRepair):
             med = jnp.nanmedian(observed, axis=0)
             med = jnp.where(jnp.isfinite(med), med, 0.0)
             scale = jnp.maximum(self.bone_scale * med, self.bone_floor)
-            z2 = jnp.minimum(((length - med) / scale) ** 2, 25.0)
-            emission = emission + jnp.sum(jnp.where(ok & (med > 0), z2, 0.0), axis=-1)
+            z2 = jnp.minimum(((length - med[None, None, :]) / scale[None, None, :]) ** 2, 25.0)
+            emission = emission + jnp.sum(jnp.where(ok & (med > 0)[None, None, :], z2, 0.0), axis=-1)
 
         # Chirality between the groups' top pairs.
         tops = [grp.pairs[0] for grp in groups]
@@ -319,10 +326,10 @@ class ViterbiSwaps(AbstractSwapRepair):
             ok = valid[:, a] & valid[:, b] & valid[:, c] & valid[:, d]
             cos = jnp.sum(dg * dh, -1) / jnp.sqrt(jnp.sum(dg**2, -1) * jnp.sum(dh**2, -1) + 1e-12)
             sign = jnp.asarray(np.where(tab.top_flipped[:, g] ^ tab.top_flipped[:, h], -1.0, 1.0), dtype)
-            emission = emission + jnp.where(ok, 1.0, 0.0)[:, None] * self.chirality_weight * (1 - sign * cos[:, None]) / 2
+            emission = emission + jnp.where(ok, 1.0, 0.0)[:, None] * self.chirality_weight * (1 - sign[None, :] * cos[:, None]) / 2
 
-        n_swapped = jnp.asarray((tab.choice > 0).sum(-1), dtype)
-        emission = (emission + self.swap_cost * n_swapped) * m[:, None]
+        n_swapped = jnp.asarray(tab.n_cuts, dtype)
+        emission = (emission + self.swap_cost * n_swapped[None, :]) * m[:, None]
         return SwapCosts(
             emission=emission, continuity=tuple(continuity), selectors=tuple(selectors),
             switch=self.switch_cost * jnp.asarray(tab.changed, dtype),

@@ -266,6 +266,7 @@ class BatchReport:
     refine_seconds: float = 0.0
     cv_before: list = dataclasses.field(default_factory=list)
     cv_after: list = dataclasses.field(default_factory=list)
+    swaps: dict = dataclasses.field(default_factory=dict)
 
     def carry_over(self, targets: dict, overwrite: bool) -> None:
         """Keep an earlier report's finished entries whose outputs this run will not redo."""
@@ -312,6 +313,7 @@ class BatchReport:
             "refine_seconds": self.refine_seconds,
             "frames_per_second": rate,
             "mean_bone_length_cv": {"before": mean(self.cv_before), "after": mean(self.cv_after)},
+            "swaps_repaired": self.swaps,
             "not_converged": self.not_converged,
             "done": self.done,
             "skipped": self.skipped,
@@ -363,7 +365,7 @@ def _refine_files(pending, targets, fmt, config, strategy, report: BatchReport, 
         n_frames = sum(c.n_frames for c in cs)
         report.done.append({"file": str(f), "output": str(targets[f]), "bodies": len(cs), "frames": n_frames,
                             "steps": [r.steps for r in res], "converged": [r.converged for r in res],
-                            "finished_unix": time.time()})
+                            "swaps": [r.swap_counts for r in res], "finished_unix": time.time()})
         for i, r in slow:
             report.not_converged.append({"file": str(f), "body": i, "steps": r.result.steps, "reason": r.reason})
         report.clips += len(cs)
@@ -371,6 +373,8 @@ def _refine_files(pending, targets, fmt, config, strategy, report: BatchReport, 
         for c, r in zip(cs, res):
             report.cv_before.append(mean_cv(c.positions, c.topology))
             report.cv_after.append(mean_cv(r.positions, c.topology))
+            for group, frames in r.swap_counts.items():
+                report.swaps[group] = report.swaps.get(group, 0) + frames
     report.write()
 
 
@@ -387,6 +391,9 @@ def _print_summary(rep: dict, report_path: Path, out) -> None:
     cv = rep["mean_bone_length_cv"]
     if cv["before"] is not None and cv["after"] is not None:
         print(f"mean bone-length CV: {cv['before']:.2%} → {cv['after']:.2%}", file=out)
+    swaps = rep.get("swaps_repaired") or {}
+    if any(swaps.values()):
+        print("left/right swaps repaired (frames): " + ", ".join(f"{g} {n}" for g, n in swaps.items()), file=out)
     if rep["not_converged"]:
         print(f"not converged within max_steps (result kept, listed in the report): "
               f"{len(rep['not_converged'])} clips", file=out)

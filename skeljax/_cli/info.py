@@ -37,7 +37,12 @@ def run(args) -> int:
     from .._metrics import clip_summary
 
     clips = read_clips(args.input, args.format, args.topology)
+    from .._swaps import swap_counts
+
     summaries = [clip_summary(c) for c in clips]
+    for c, summary in zip(clips, summaries):
+        if c.swapped is not None:  # a refined file: frames with a repaired swap, per group
+            summary["swaps_repaired"] = swap_counts(c.swapped, c.topology)
     made = provenance(Path(args.input))
     if args.json:
         print(json.dumps({"file": str(args.input), "bodies": summaries, "refined": made}, indent=2))
@@ -54,6 +59,10 @@ def run(args) -> int:
             if k < len(solver):
                 outcome = f"; solver {'converged' if solver[k]['converged'] else 'NOT converged'} in {solver[k]['steps']} steps"
             print(f"  refined: reliable joint-frames {c.reliable.mean():.1%}{outcome}")
+        if c.swapped is not None:
+            counts = s["swaps_repaired"]
+            print("  left/right swaps repaired (frames): "
+                  + (", ".join(f"{g} {n}" for g, n in counts.items()) if any(counts.values()) else "none"))
         print(f"  states: tracked {s['tracked']:.1%}, inferred {s['inferred']:.1%}, "
               f"not tracked {s['not_tracked']:.1%}")
         print(f"  {'bone':<30} {'mean (m)':>9} {'CV':>7}")

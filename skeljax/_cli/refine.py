@@ -53,6 +53,10 @@ def run(args) -> int:
               f"energy {r.energy_initial:.4g} → {r.energy_final:.4g}; "
               f"unreliable joint-frames {1 - r.reliable.mean():.1%}")
         print("  terms: " + ", ".join(f"{k} {v:.4g}" for k, v in r.term_values.items()))
+        if config.swaps is not None:
+            counts = r.swap_counts
+            print("  left/right swaps repaired (frames): "
+                  + (", ".join(f"{g} {n}" for g, n in counts.items()) if any(counts.values()) else "none"))
         for name, before, after in refine_summary_rows(clip, r):
             print(f"  {name:<22} {before:>8} → {after:>8}")
     out = [r.clip for r in results]
@@ -62,7 +66,8 @@ def run(args) -> int:
 
         options["metadata"] = {
             "config": config.to_json(), "skeljax_version": __version__,
-            "solver": json.dumps([{"steps": r.steps, "converged": r.converged, "terms": r.term_values} for r in results]),
+            "solver": json.dumps([{"steps": r.steps, "converged": r.converged, "terms": r.term_values,
+                                   "swaps": r.swap_counts} for r in results]),
         }
     write(args.output, out, format=fmt.name, **options)
     print(f"wrote {args.output}")

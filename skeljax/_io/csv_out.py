@@ -17,6 +17,9 @@ Layout::
 - Reading gives one clip per `body` in order of first appearance, `body_id` as a string. Its
   `timestamps` are the `time` column, or `None` when that column is just `frame / fps` (to the
   printed precision). Bone lengths, `reliable` and `confidence` are not stored: use NPZ for them.
+- Refined clips with a `swapped` mask add a last column `swapped`: the names of the joints whose
+  observation was their left/right mirror partner's in that frame (a repaired swap), separated by
+  `;`, empty when none. Files without the column read as before.
 """
 
 from __future__ import annotations
@@ -71,19 +74,26 @@ def write_csv(path: Path, clips: list[Clip]) -> None:
     if "\n" in text or "\r" in text:  # pragma: no cover - json.dumps never emits newlines
         raise InputError("topology text contains a newline", path=path)
     columns = ["frame", "time", "body"] + [f"{j}.{c}" for j in topology.joints for c in ("x", "y", "z", "state")]
+    with_swaps = any(c.swapped is not None for c in clips)
+    if with_swaps:
+        columns.append("swapped")
+    names = np.asarray(topology.joints, dtype=object)
     with open(path, "w", newline="") as fh:
         fh.write(f"{MAGIC} fps={fps!r} topology={text}\n")
         fh.write(",".join(columns) + "\n")
         for clip, body in zip(clips, bodies, strict=True):
             n, nj = clip.n_frames, clip.n_joints
-            cells = np.empty((n, 3 + 4 * nj), dtype=object)
+            cells = np.empty((n, 3 + 4 * nj + with_swaps), dtype=object)
             cells[:, 0] = np.arange(n).astype(str)
             cells[:, 1] = _fmt(clip.times)
             cells[:, 2] = body
             per_joint = np.empty((n, nj, 4), dtype=object)
             per_joint[:, :, :3] = _fmt(clip.positions)
             per_joint[:, :, 3] = clip.states.astype(str)
-            cells[:, 3:] = per_joint.reshape(n, 4 * nj)
+            cells[:, 3:3 + 4 * nj] = per_joint.reshape(n, 4 * nj)
+            if with_swaps:
+                sw = np.zeros((n, nj), bool) if clip.swapped is None else np.asarray(clip.swapped, bool)
+                cells[:, -1] = [";".join(names[row]) for row in sw]
             fh.writelines(",".join(row) + "\n" for row in cells.tolist())
 
 
@@ -108,19 +118,25 @@ def read_csv(path: Path, topology: Topology | None = None) -> list[Clip]:
     except InputError as e:
         raise FormatError(f"header line: topology: {e.message}", path=path, line=1) from None
     columns = ["frame", "time", "body"] + [f"{j}.{c}" for j in topo.joints for c in ("x", "y", "z", "state")]
-    if len(lines) < 2 or [c.strip() for c in lines[1].split(",")] != columns:
+    header = [c.strip() for c in lines[1].split(",")] if len(lines) > 1 else []
+    with_swaps = header == [*columns, "swapped"]
+    if len(lines) < 2 or (header != columns and not with_swaps):
         raise FormatError(
             f"line 2: expected the columns frame,time,body then <joint>.x,.y,.z,.state for the "
             f"{topo.n_joints} joints of {topo.name!r}",
             path=path, line=2,
         )
-    rows, numbers, bodies = [], [], []
+    rows, numbers, bodies, swapped_names = [], [], [], []
+    n_fields = len(columns) + with_swaps
     for i, line in enumerate(lines[2:], start=3):
         if not line.strip():
             continue
-        if line.count(",") != len(columns) - 1:
-            raise FormatError(f"expected {len(columns)} fields, got {line.count(',') + 1}", path=path, line=i)
+        if line.count(",") != n_fields - 1:
+            raise FormatError(f"expected {n_fields} fields, got {line.count(',') + 1}", path=path, line=i)
         bodies.append(line.split(",", 3)[2].strip())
+        if with_swaps:
+            line, _, names = line.rpartition(",")
+            swapped_names.append((i, names.strip()))
         rows.append(line)
         numbers.append(i)
     joints = [None, None, None] + [j for j in topo.joints for _ in range(4)]
@@ -151,10 +167,20 @@ def read_csv(path: Path, topology: Topology | None = None) -> list[Clip]:
             raise FormatError("time: expected a number, got an empty field", path=path, line=numbers[r])
         tol = 0.6 * 10.0 ** -_DECIMALS
         timestamps = None if np.all(np.abs(times - np.arange(n) / fps) <= tol) else times
+        swapped = None
+        if with_swaps:
+            swapped = np.zeros((n, topo.n_joints), bool)
+            index = topo.index
+            for f, r in enumerate(rec):
+                line_no, names = swapped_names[r]
+                for name in filter(None, (t.strip() for t in names.split(";"))):
+                    if name not in index:
+                        raise FormatError(f"swapped: {name!r} is not a joint of {topo.name!r}", path=path, line=line_no)
+                    swapped[f, index[name]] = True
         clips.append(
             Clip(
                 positions=data[:, :, :3].copy(), states=states, topology=topo, fps=fps,
-                timestamps=timestamps, body_id=body, source=str(path),
+                timestamps=timestamps, body_id=body, source=str(path), swapped=swapped,
             )
         )
     return clips

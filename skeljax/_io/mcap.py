@@ -10,13 +10,14 @@
                    "reliable": [true, ...], "confidence": [...]}]}
 
   `positions` are metres in skeljax camera coordinates; a missing joint's three values are
-  `null` (NaN is not JSON). `reliable` and `confidence` are present when the clip has them.
+  `null` (NaN is not JSON). `reliable`, `confidence` and `swapped` (joints whose observation
+  was their left/right mirror partner's: a repaired swap) are present when the clip has them.
   The message log time is the capture time in nanoseconds (`round(t * 1e9)`).
 - the topology (`topology_to_string`), fps, body order and bone lengths in the channel
   metadata, and the topology and fps again in a metadata record `skeljax.topology`;
 - with `scene=True`, a `<channel>/scene` channel of `foxglove.SceneUpdate` JSON messages (frame
   `camera`): per body, one sphere per finite joint coloured by state (tracked green, inferred
-  yellow, not tracked red) and one `LINE_LIST` primitive with the bones whose two joints are
+  yellow, not tracked red; a joint whose swap was repaired magenta, `SWAPPED_COLOR`) and one `LINE_LIST` primitive with the bones whose two joints are
   finite. Each update first deletes all earlier entities of its topic, so a body that leaves
   the view disappears.
 
@@ -78,6 +79,7 @@ STATE_COLORS = {
     INFERRED: {"r": 1.0, "g": 0.85, "b": 0.0, "a": 1.0},
     NOT_TRACKED: {"r": 0.9, "g": 0.1, "b": 0.1, "a": 1.0},
 }
+SWAPPED_COLOR = {"r": 1.0, "g": 0.0, "b": 1.0, "a": 1.0}  # magenta: a repaired left/right swap
 BONE_COLORS = {False: {"r": 0.2, "g": 0.6, "b": 1.0, "a": 1.0}, True: {"r": 0.6, "g": 0.6, "b": 0.6, "a": 0.8}}
 
 # What a damaged or cut-off file raises inside the mcap reader.
@@ -146,6 +148,12 @@ SKELETON_FRAME_SCHEMA = {
                         "type": "array",
                         "items": {"type": "number"},
                         "description": "Optional raw per-joint confidence of the source (null if unknown).",
+                    },
+                    "swapped": {
+                        "type": "array",
+                        "items": {"type": "boolean"},
+                        "description": "Optional per-joint flags of a refined skeleton: the observation was "
+                        "the left/right mirror partner's (a repaired swap).",
                     },
                 },
                 "required": ["body_id", "positions", "states"],
@@ -356,6 +364,8 @@ def _body_json(bid: str, clip: Clip, i: int) -> dict:
         body["reliable"] = np.asarray(clip.reliable[i], dtype=bool).tolist()
     if clip.confidence is not None:
         body["confidence"] = _nullable(clip.confidence[i])
+    if clip.swapped is not None:
+        body["swapped"] = np.asarray(clip.swapped[i], dtype=bool).tolist()
     return body
 
 
@@ -376,9 +386,11 @@ def _scene_json(ns: int, bodies: list[tuple[str, Clip, int]], raw: bool) -> dict
         pos = clip.positions[i]
         ok = np.isfinite(pos).all(axis=-1).tolist()
         points = [{"x": x, "y": y, "z": z} if good else None for (x, y, z), good in zip(pos.tolist(), ok)]
+        swapped = [False] * len(points) if clip.swapped is None else np.asarray(clip.swapped[i], bool).tolist()
         spheres = [
-            {"pose": {"position": p, "orientation": _ORIENTATION}, "size": size, "color": STATE_COLORS[s]}
-            for p, s in zip(points, clip.states[i].tolist())
+            {"pose": {"position": p, "orientation": _ORIENTATION}, "size": size,
+             "color": SWAPPED_COLOR if w else STATE_COLORS[s]}
+            for p, s, w in zip(points, clip.states[i].tolist(), swapped)
             if p is not None
         ]
         segments = [points[k] for a, b in clip.topology.bones if ok[a] and ok[b] for k in (a, b)]
@@ -748,7 +760,7 @@ def _read_skeljax(
             states = _float_list(b.get("states"), path, k, bid, "states", J)
             if not np.isin(states, (NOT_TRACKED, INFERRED, TRACKED)).all():
                 raise FormatError(f"body {bid}: 'states' must be 0, 1 or 2", path=path, frame=k)
-            t = tracks.setdefault(bid, {"t": [], "pos": [], "states": [], "reliable": [], "confidence": []})
+            t = tracks.setdefault(bid, {"t": [], "pos": [], "states": [], "reliable": [], "confidence": [], "swapped": []})
             t["t"].append(log_time / 1e9)
             t["pos"].append(pos)
             t["states"].append(states.astype(np.int8))
@@ -756,6 +768,8 @@ def _read_skeljax(
             t["reliable"].append(None if rel is None else _float_list(rel, path, k, bid, "reliable", J).astype(bool))
             conf = b.get("confidence")
             t["confidence"].append(None if conf is None else _float_list(conf, path, k, bid, "confidence", J))
+            sw = b.get("swapped")
+            t["swapped"].append(None if sw is None else _float_list(sw, path, k, bid, "swapped", J).astype(bool))
     try:
         order = [str(i) for i in json.loads(meta.get("bodies", "[]"))]
     except ValueError:
@@ -780,6 +794,9 @@ def _read_skeljax(
         confidence = None
         if any(c is not None for c in t["confidence"]):
             confidence = np.stack([np.full(J, np.nan) if c is None else c for c in t["confidence"]])
+        swapped = None
+        if any(w is not None for w in t["swapped"]):
+            swapped = np.stack([np.zeros(J, bool) if w is None else w for w in t["swapped"]])
         bone_lengths = lengths.get(bid)
         clips.append(Clip(
             positions=np.stack(t["pos"]),
@@ -792,6 +809,7 @@ def _read_skeljax(
             source=str(path),
             bone_lengths=None if bone_lengths is None else np.array(bone_lengths, dtype=float),
             reliable=reliable,
+            swapped=swapped,
         ))
     return clips
 

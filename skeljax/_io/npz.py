@@ -12,7 +12,9 @@ Keys of body 0 (every array is a plain numeric, boolean or unicode array):
   `kinect_v2`).
 - `timestamps`: float `[F]` seconds, optional.
 - `bone_lengths`: float `[bones]` metres, `reliable`: bool `[F, J]`, `confidence`: float
-  `[F, J]` (raw source confidence), `body_id`: unicode scalar — each written when present.
+  `[F, J]` (raw source confidence), `body_id`: unicode scalar, `swapped`: bool `[F, J]` (refined
+  outputs: the joint-frame's observation was its left/right mirror partner's, a repaired swap) —
+  each written when present.
 - Refined outputs of the CLI also hold unicode scalars `config` (the `RefineConfig` as JSON, the
   form `--config` reads), `skeljax_version` and `solver` (JSON list, per body: steps, converged,
   each term's final value).
@@ -35,7 +37,8 @@ from .._errors import FormatError, InputError
 from .._topology import Topology, get_topology, topology_to_string
 from ._registry import Format
 
-_OPTIONAL_ARRAYS = ("timestamps", "bone_lengths", "reliable", "confidence")
+_OPTIONAL_ARRAYS = ("timestamps", "bone_lengths", "reliable", "confidence", "swapped")
+_BOOL_ARRAYS = ("reliable", "swapped")
 
 
 def _prefix(k: int) -> str:
@@ -67,7 +70,7 @@ def write_npz(path: Path, clips: list[Clip], *, compress: bool = True, metadata:
             value = getattr(clip, name)
             if value is not None:
                 value = np.asarray(value)
-                arrays[p + name] = value.astype(bool) if name == "reliable" else value
+                arrays[p + name] = value.astype(bool) if name in _BOOL_ARRAYS else value
         if clip.body_id is not None:
             arrays[p + "body_id"] = np.asarray(str(clip.body_id))
     if len(clips) > 1:
@@ -159,6 +162,7 @@ def _read_body(data: Any, k: int, path: Path) -> Clip:
         "timestamps": ((n_frames,), "iuf"),
         "bone_lengths": ((topology.n_bones,), "iuf"),
         "reliable": ((n_frames, n_joints), "biu"),
+        "swapped": ((n_frames, n_joints), "biu"),
         "confidence": ((n_frames, n_joints), "biuf"),
     }
     for name, (shape, kinds) in shapes.items():
@@ -166,7 +170,7 @@ def _read_body(data: Any, k: int, path: Path) -> Clip:
             value = data[p + name]
             if value.shape != shape or value.dtype.kind not in kinds:
                 raise bad(name, f"an array of shape {shape}", value)
-            extra[name] = value.astype(bool) if name == "reliable" else value
+            extra[name] = value.astype(bool) if name in _BOOL_ARRAYS else value
     if p + "body_id" in keys:
         extra["body_id"] = _scalar_str(data, p + "body_id", path)
     return Clip(

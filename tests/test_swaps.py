@@ -1,0 +1,192 @@
+"""Left/right swap detection and repair (skeljax._swaps) on planted swaps, every preset topology."""
+
+import dataclasses
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import skeljax
+from skeljax import synth
+from skeljax._swaps import ViterbiSwaps, swap_counts, swap_groups
+
+PRESETS = sorted(skeljax.PRESETS)
+
+
+def _motion(topology: skeljax.Topology, n_frames: int = 90, seed: int = 0) -> np.ndarray:
+    """A smooth motion with constant bone lengths on any topology, `[frames, joints, 3]` metres:
+    every bone turns about its parent joint by smooth angles; left joints sit at +x, right at −x."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n_frames) / 30.0
+    side = {}
+    for a, b in topology.symmetric:
+        side[topology.index[a]], side[topology.index[b]] = 1.0, -1.0
+    x = np.zeros((n_frames, topology.n_joints, 3))
+    x[:, topology.parents.index(-1)] = [0.0, 0.9, 2.5] + 0.05 * np.stack([np.sin(t), 0 * t, np.cos(0.7 * t)], -1)
+    for j in topology.tree_order():
+        p = topology.parents[j]
+        if p < 0:
+            continue
+        s = side.get(j, 0.0)
+        name = topology.joints[j].lower()
+        down = -1.0 if any(k in name for k in ("hip", "knee", "ankle", "foot", "elbow", "wrist", "hand", "thumb")) else 1.0
+        offset = np.array([0.12 * s, 0.2 * down, 0.03])  # left and right bones alike, as in a body
+        a = 0.5 * np.sin(2 * np.pi * rng.uniform(0.3, 0.8) * t + rng.uniform(0, 6))
+        b = 0.3 * np.sin(2 * np.pi * rng.uniform(0.3, 0.8) * t + rng.uniform(0, 6))
+        ca, sa, cb, sb = np.cos(a), np.sin(a), np.cos(b), np.sin(b)
+        # rotate about z by a, then about x by b: a rotation, so the bone keeps its length
+        v = np.stack([ca * offset[0] - sa * offset[1], sa * offset[0] + ca * offset[1], np.full_like(a, offset[2])], -1)
+        v = np.stack([v[:, 0], cb * v[:, 1] - sb * v[:, 2], sb * v[:, 1] + cb * v[:, 2]], -1)
+        x[:, j] = x[:, p] + v
+    return x
+
+
+def _plant(x: np.ndarray, topology, events) -> tuple[np.ndarray, np.ndarray]:
+    """Exchange the pairs of `events` (`(kind, start, stop)`; kind "arms"/"legs": a whole group,
+    "arms_distal": from the group's second level down, "body": every pair)."""
+    y, truth = x.copy(), np.zeros(x.shape[:2], bool)
+    groups = {g.name: g for g in swap_groups(topology)}
+    for kind, start, stop in events:
+        if kind == "body":
+            pairs = [(topology.index[a], topology.index[b]) for a, b in topology.symmetric]
+        else:
+            g = groups[kind.split("_")[0]]
+            first = 1 if kind.endswith("distal") else 0
+            pairs = [g.pairs[i] for i in g.below[first]]
+        for a, b in pairs:
+            y[start:stop, a], y[start:stop, b] = y[start:stop, b].copy(), y[start:stop, a].copy()
+            truth[start:stop, [a, b]] ^= True
+    return y, truth
+
+
+@eqx.filter_jit
+def _run(det, a, v, m, topology):
+    return det(a, v, m, topology)
+
+
+def _detect(y: np.ndarray, topology, valid=None, det=None) -> np.ndarray:
+    det = ViterbiSwaps() if det is None else det
+    valid = np.ones(y.shape[:2], bool) if valid is None else valid
+    out = _run(det, jnp.asarray(np.where(valid[..., None], y, 0.0)), jnp.asarray(valid), jnp.ones(len(y), bool), topology)
+    return np.asarray(out.swapped)
+
+
+@pytest.mark.parametrize("name", PRESETS)
+def test_groups_of_every_preset(name):
+    topo = skeljax.get_topology(name)
+    groups = {g.name: g for g in swap_groups(topo)}
+    assert {"arms", "legs"} <= set(groups)
+    paired = {j for g in groups.values() for pair in g.pairs for j in pair}
+    assert paired == {topo.index[n] for pair in topo.symmetric for n in pair}  # every pair in one group
+    for g in groups.values():
+        assert g.depth[0] == 0 and g.below[0] == tuple(range(len(g.pairs)))  # the top carries the whole group
+    if name == "azure_kinect":
+        assert {"EYE", "EAR"} <= set(groups)
+
+
+@pytest.mark.parametrize("name", PRESETS)
+def test_planted_swaps_of_each_kind_are_found_exactly(name):
+    topo = skeljax.get_topology(name)
+    rng = np.random.default_rng(1)
+    x = _motion(topo)
+    events = [
+        ("arms", 0, 6),  # at the clip's first frame
+        ("legs", 15, 22),
+        ("arms_distal", 30, 36),
+        ("body", 40, 62),
+        ("legs", 62, 70),  # back to back with the flip
+        ("body", 80, 90),  # to the clip's last frame
+    ]
+    y, truth = _plant(x, topo, events)
+    y = y + rng.normal(0, 0.004, y.shape)
+    found = _detect(y, topo)
+    assert truth.sum() > 0
+    np.testing.assert_array_equal(found, truth)
+
+
+@pytest.mark.parametrize("name", PRESETS)
+def test_swap_free_motion_is_left_alone(name):
+    topo = skeljax.get_topology(name)
+    x = _motion(topo, seed=3) + np.random.default_rng(2).normal(0, 0.01, (90, topo.n_joints, 3))
+    assert not _detect(x, topo).any()
+
+
+def test_missing_joints_do_not_make_a_swap_cheaper():
+    """A limb that the tracker lost (invalid on one side) is not exchanged with its partner."""
+    topo = skeljax.get_topology("kinect_v2_21")
+    x = _motion(topo, seed=4)
+    valid = np.ones(x.shape[:2], bool)
+    valid[20:60, [topo.index["WristLeft"], topo.index["HandLeft"]]] = False
+    assert not _detect(x, topo, valid).any()
+
+
+def test_swap_counts_and_whole_body_frames():
+    topo = skeljax.get_topology("kinect_v2_21")
+    _, truth = _plant(_motion(topo), topo, [("arms", 0, 5), ("legs", 10, 13), ("body", 20, 30)])
+    assert swap_counts(truth, topo) == {"arms": 5, "legs": 3, "body": 10}
+
+
+def test_config_part_serialises_and_switches_off(tmp_path):
+    config = skeljax.RefineConfig()
+    assert isinstance(config.swaps, ViterbiSwaps)
+    assert skeljax.RefineConfig.paper().swaps is None
+    off = skeljax.RefineConfig(swaps=False)
+    assert off.swaps is None and skeljax.RefineConfig.from_dict(off.to_dict()).swaps is None
+    tuned = skeljax.RefineConfig(switch_cost=12.0, swap_cost=1.0)
+    back = skeljax.RefineConfig.from_json(tuned.to_json())
+    assert float(back.swaps.switch_cost) == 12.0 and float(back.swaps.swap_cost) == 1.0
+    toml = tmp_path / "c.toml"
+    toml.write_text("swaps = false\n")
+    assert skeljax.RefineConfig.load(toml).swaps is None
+    toml.write_text("[swaps]\nmax_depth = 2\nswitch_cost = 8.0\n")
+    loaded = skeljax.RefineConfig.load(toml).swaps
+    assert loaded.max_depth == 2 and float(loaded.switch_cost) == 8.0
+    with pytest.raises(ValueError, match="swaps"):
+        skeljax.RefineConfig.from_dict({"swaps": "yes"})
+
+
+def test_synth_whole_body_flips_keep_bone_lengths_and_other_streams():
+    clean = synth.place_in_camera(synth.demo_motion(seconds=6, seed=2))
+    base = dataclasses.replace(synth.SEVERITIES["moderate"], occlusion_rate=0.0)
+    plain = synth.corrupt(clean, base, seed=7)
+    flips = synth.corrupt(clean, dataclasses.replace(base, body_swap_rate=0.5, limb_swap_rate=0.5), seed=7)
+    np.testing.assert_array_equal(plain.outlier, flips.outlier)  # the new streams leave the old ones alone
+    np.testing.assert_array_equal(plain.jitter, flips.jitter)
+    assert (flips.swap_kind == 3).any() and set(np.unique(flips.swap_kind)) <= {0, 1, 2, 3}
+    assert ((flips.swap_kind > 0) == flips.swapped).all()
+    flipped = flips.swap_kind[:, clean.topology.index["HipLeft"]] == 3
+    undisturbed = flipped & ~flips.outlier.any(1)
+    noisy_free = synth.corrupt(clean, dataclasses.replace(base, outlier_rate=0.0), seed=7)
+    clean_flips = synth.corrupt(clean, dataclasses.replace(base, outlier_rate=0.0, body_swap_rate=0.5, limb_swap_rate=0.5), seed=7)
+    np.testing.assert_allclose(  # a whole-limb or whole-body swap keeps every bone length
+        np.sort(clean_flips.clip.bone_length_series(), axis=1), np.sort(noisy_free.clip.bone_length_series(), axis=1),
+        atol=0.25,
+    )
+    assert undisturbed.any()
+
+
+def test_refine_repairs_a_flip_and_reports_it(tmp_path):
+    clean = synth.place_in_camera(synth.demo_motion(seconds=3, seed=5))
+    topo = clean.topology
+    y, truth = _plant(clean.positions, topo, [("body", 30, 55), ("arms", 70, 78)])
+    y = y + np.random.default_rng(0).normal(0, 0.005, y.shape)
+    noisy = clean.replace(positions=y)
+    r = skeljax.refine(noisy)
+    np.testing.assert_array_equal(r.swapped, truth)
+    assert r.swap_counts == {"arms": 8, "legs": 0, "body": 25}
+    err = np.linalg.norm(r.positions - clean.positions, axis=-1)
+    assert err[truth].mean() < 0.02 and err[truth].mean() < 2 * err[~truth].mean()
+    # Reported in every output: NPZ key, CSV column, MCAP field and scene colour.
+    for ext in ("npz", "csv", "mcap"):
+        path = tmp_path / f"out.{ext}"
+        skeljax.write(path, [r.clip])
+        (back,) = skeljax.read(path)
+        np.testing.assert_array_equal(back.swapped, truth, err_msg=ext)
+    with np.load(tmp_path / "out.npz") as z:
+        assert z["swapped"].dtype == bool
+    from skeljax._io.mcap import SWAPPED_COLOR, _scene_json
+
+    scene = _scene_json(0, [("0", r.clip, 40)], raw=False)
+    colours = [s["color"] for s in scene["entities"][0]["spheres"]]
+    assert colours.count(SWAPPED_COLOR) == int(truth[40].sum())
