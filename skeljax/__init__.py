@@ -60,6 +60,13 @@ from ._refine import (
     refine_arrays as refine_arrays,
 )
 from ._solve import Solution as Solution, initial_unknowns as initial_unknowns, solve as solve
+from ._swaps import (
+    AbstractSwapRepair as AbstractSwapRepair,
+    SwapResult as SwapResult,
+    ViterbiSwaps as ViterbiSwaps,
+    swap_counts as swap_counts,
+    swap_groups as swap_groups,
+)
 from ._weighting import (
     AbstractWeighting as AbstractWeighting,
     Evidence as Evidence,

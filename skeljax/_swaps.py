@@ -18,14 +18,15 @@ The clip's state is the product over groups, one per frame.
 - continuity: between consecutive frames, every group joint's displacement under the two
   frames' states, `min(|Δ|², cap²) / σ_v²` (a swap's onset is a jump to the mirror partner);
 - bone geometry: each bone's length under the state against its median over the clip,
-  `min(((l − l_med) / σ_l)², 25)` with `σ_l = max(bone_scale · l_med, bone_floor)` (a cut below
+  `min(((l − l_med) / σ_l)², bone_cap)` with `σ_l = max(bone_scale · l_med, bone_floor)` (a cut below
   the top of a limb breaks the bone above it);
 - chirality: the left-to-right directions of the groups' top pairs (shoulders, hips) point the
   same way in a real body; per pair of groups `κ (1 − σ_g σ_h cos)/2`, σ = −1 where a group's
   top pair is exchanged;
 - a cost per frame and cut (`swap_cost`: swaps are the exception, so of two equally smooth
   readings the one with fewer swapped frames wins — this decides swaps touching a clip's first or
-  last frame) and per cut that starts or ends (`switch_cost`).
+  last frame) and per cut that starts or ends (`switch_cost`). (Charging a switch at the clip's
+  edges too was tried: it makes a flip that runs to the clip's end lose to its complement.)
 
 Everything is a pure function of arrays (jittable, `vmap`-able); padded frames cost nothing.
 """
@@ -250,6 +251,7 @@ class ViterbiSwaps(AbstractSwapRepair):
     continuity_cap: Float[Array, ""] = eqx.field(default=0.3, converter=_scalar)
     bone_scale: Float[Array, ""] = eqx.field(default=0.1, converter=_scalar)
     bone_floor: Float[Array, ""] = eqx.field(default=0.02, converter=_scalar)
+    bone_cap: Float[Array, ""] = eqx.field(default=25.0, converter=_scalar)
     chirality_weight: Float[Array, ""] = eqx.field(default=1.0, converter=_scalar)
     swap_cost: Float[Array, ""] = eqx.field(default=0.5, converter=_scalar)
     switch_cost: Float[Array, ""] = eqx.field(default=10.0, converter=_scalar)
@@ -315,7 +317,7 @@ class ViterbiSwaps(AbstractSwapRepair):
             med = jnp.nanmedian(observed, axis=0)
             med = jnp.where(jnp.isfinite(med), med, 0.0)
             scale = jnp.maximum(self.bone_scale * med, self.bone_floor)
-            z2 = jnp.minimum(((length - med[None, None, :]) / scale[None, None, :]) ** 2, 25.0)
+            z2 = jnp.minimum(((length - med[None, None, :]) / scale[None, None, :]) ** 2, self.bone_cap)
             emission = emission + jnp.sum(jnp.where(ok & (med > 0)[None, None, :], z2, 0.0), axis=-1)
 
         # Chirality between the groups' top pairs.
