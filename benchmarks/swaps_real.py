@@ -59,10 +59,10 @@ def main(argv=None):
             print(rows[-1])
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "swaps_real.json").write_text(json.dumps(rows, indent=1))
-    lines = ["# The swap detector on the shared real recordings", "",
-             "`python benchmarks/swaps_real.py`: the default `ViterbiSwaps` (before refinement) on every body track of "
-             "every depth-camera recording in `../shared/data`. Frames it would repair per group, and the runs of "
-             "flagged frames.", "",
+    intro = ("`python benchmarks/swaps_real.py`: the default `ViterbiSwaps` (before refinement) on every body track "
+             "of every depth-camera recording in `../shared/data`. Frames it would repair per group, and the runs of "
+             "flagged frames.")
+    lines = ["# The swap detector on the shared real recordings", "", intro, "",
              "| file | body | topology | frames | repaired frames per group | runs [start, stop) | joints |",
              "|---|---|---|---:|---|---|---|"]
     for r in rows:
