@@ -72,6 +72,13 @@ from ._stream import (
     StreamFrame as StreamFrame,
     StreamOptions as StreamOptions,
 )
+from ._swaps import (
+    AbstractSwapRepair as AbstractSwapRepair,
+    SwapResult as SwapResult,
+    ViterbiSwaps as ViterbiSwaps,
+    swap_counts as swap_counts,
+    swap_groups as swap_groups,
+)
 from ._weighting import (
     AbstractWeighting as AbstractWeighting,
     Evidence as Evidence,

@@ -135,28 +135,72 @@ def run_on_cluster(
     futures = {submit(g): g for g in groups}
     finished = 0
     suspects: list[Path] = []
-    for fut in distributed.as_completed(list(futures)):
-        group = futures.pop(fut)
+
+    def settle(group, fut) -> bool:
+        """Merge one finished task; False when its worker died (the files become suspects)."""
         try:
             report.absorb(fut.result())
         except distributed.KilledWorker:
-            # Every task queued on a dying worker is blamed, not only the one that killed it:
-            # retry these files afterwards, one at a time, so that the blame is exact.
-            suspects.extend(group)
-            continue
+            return False
         except Exception as e:  # the task itself raised: report its files, go on
             for f in group:
                 report.fail(f, "worker", f"{type(e).__name__}: {e}")
-        finished += len(group)
+        return True
+
+    try:
+        for fut in _completed(client, list(futures), distributed):
+            group = futures.pop(fut)
+            if not settle(group, fut):
+                # Every task queued on a dying worker is blamed, not only the one that killed
+                # it: retry these files afterwards, one at a time, so that the blame is exact.
+                suspects.extend(group)
+                continue
+            finished += len(group)
+            report.write()
+            on_task(finished)
+        for f in suspects:
+            fut = submit([f])
+            for _ in _completed(client, [fut], distributed):
+                pass
+            if not settle([f], fut):
+                report.fail(f, "worker", "refining this file killed a Dask worker twice (a crash or out of memory)")
+            finished += 1
+            report.write()
+            on_task(finished)
+    except _NoWorkers as e:
+        done = {d["file"] for d in report.done} | {d["file"] for d in report.failed}
+        for f in todo:
+            if str(f) not in done:
+                report.fail(f, "worker", str(e))
         report.write()
-        on_task(finished)
-    for f in suspects:
+
+
+NO_WORKER_GRACE = 180.0  # seconds without any worker before the client gives up
+
+
+class _NoWorkers(RuntimeError):
+    pass
+
+
+def _completed(client, futures, distributed):
+    """`as_completed(futures)`, but raises `_NoWorkers` when the cluster has had no worker for
+    `NO_WORKER_GRACE` seconds (all died and none restarted), instead of waiting forever."""
+    import time
+
+    pending = set(futures)
+    empty_since = None
+    while pending:
         try:
-            report.absorb(submit([f]).result())
-        except distributed.KilledWorker:
-            report.fail(f, "worker", "refining this file killed a Dask worker twice (a crash or out of memory)")
-        except Exception as e:
-            report.fail(f, "worker", f"{type(e).__name__}: {e}")
-        finished += 1
-        report.write()
-        on_task(finished)
+            done, pending = distributed.wait(list(pending), timeout=10, return_when="FIRST_COMPLETED")
+        except TimeoutError:  # nothing finished within 10 s: are there workers at all?
+            done = set()
+        yield from done
+        if done:
+            empty_since = None
+            continue
+        if client.scheduler_info().get("workers"):
+            empty_since = None
+        elif empty_since is None:
+            empty_since = time.monotonic()
+        elif time.monotonic() - empty_since > NO_WORKER_GRACE:
+            raise _NoWorkers(f"no Dask worker left for {NO_WORKER_GRACE:.0f} s; rerun to retry these files")

@@ -15,10 +15,12 @@ Layout::
   clip's `body_id` (the clip's index when it has none); per joint `x, y, z` in metres with six
   decimals (micrometres; an empty field is a missing joint) and the `state` 0/1/2; a refined
   clip also has `<joint>.reliable` (1 where skeljax trusted the observation, 0 where it did not:
-  `Clip.reliable`) after each joint's `state`. Files without it read as before.
+  `Clip.reliable`) and `<joint>.swapped` (1 where the observation was its left/right mirror
+  partner's, repaired: `Clip.swapped`) after each joint's `state`. Files without them read as
+  before.
 - Reading gives one clip per `body` in order of first appearance, `body_id` as a string. Its
   `timestamps` are the `time` column, or `None` when that column is just `frame / fps` (to the
-  printed precision); `reliable` from its column when present. Bone lengths and `confidence`
+  printed precision); `reliable` and `swapped` from their columns when present. Bone lengths and `confidence`
   are not stored: use NPZ for them.
 """
 
@@ -39,7 +41,7 @@ MAGIC = "# skeljax csv"
 _DECIMALS = 6
 _JOINT_FIELDS = ("x", "y", "z", "state")
 # Per-joint flag columns written after `state` when a clip has them (the `Clip` field of that name).
-_OPTIONAL_FIELDS = ("reliable",)
+_OPTIONAL_FIELDS = ("reliable", "swapped")
 
 
 def _columns(topology: Topology, fields: tuple[str, ...]) -> list[str]:
