@@ -10,7 +10,8 @@ bone-length term (`AbstractBoneLengthTerm.optimal_lengths`; no other term depend
   the terms' Hessian diagonals (`AbstractTerm.curvature`, or `probed_curvature` for a term that
   does not give one), `K` the tridiagonal second-difference matrix over real frames and
   `c = √(2 Σ weight·s)` over the terms with a `temporal_stiffness` s. Then `M² ≈ diag(a) + c² K²
-  ≈ H`, and `M⁻¹` is one batched tridiagonal solve (O(frames·joints)).
+  ≈ H`, and `M⁻¹` is two linear recurrences over the frames on a Thomas factorisation
+  computed once per solve (O(frames·joints)).
 
 The minimiser does not depend on the change of variables, so derivatives through the solve
 (implicit adjoint) are those of the original problem.
@@ -51,16 +52,54 @@ class Solution(eqx.Module):
 
 
 class Preconditioner(eqx.Module):
-    """`x = x0 + M⁻¹ z`: a tridiagonal temporal factor per joint and coordinate."""
+    """`x = x0 + M⁻¹ z`: a tridiagonal temporal factor `M` per joint and coordinate, stored as its
+    Thomas-algorithm factors (computed once per solve; each application is then two linear
+    recurrences over the frames, `linear_recurrence`, cheaper on a CPU than
+    `lax.linalg.tridiagonal_solve`, which refactors on every call: benchmarks/preconditioner.py).
 
-    lower: Float[Array, "joints 3 frames"]
-    diag: Float[Array, "joints 3 frames"]
-    upper: Float[Array, "joints 3 frames"]
+    **Fields** (`[frames, joints, 3]`, frames along axis 0): `forward` (`−l_t / d'_t`), `scale`
+    (`1 / d'_t`) and `backward` (`−c'_t`), with `l_t = M[t, t−1]` and `c'_t`, `d'_t` the
+    eliminated upper diagonal and pivots.
+    """
+
+    forward: Float[Array, "frames joints 3"]
+    scale: Float[Array, "frames joints 3"]
+    backward: Float[Array, "frames joints 3"]
+
+    @classmethod
+    def factor(
+        cls, lower: Float[Array, "frames joints 3"], diag: Float[Array, "frames joints 3"], upper: Float[Array, "frames joints 3"]
+    ) -> Preconditioner:
+        """Thomas factors of the tridiagonal `M` (diagonally dominant here: no pivoting needed)."""
+
+        def sweep(c_prev, x):
+            lo, d, up = x
+            pivot = d - lo * c_prev
+            c = up / pivot
+            return c, (c, pivot)
+
+        _, (c, pivot) = jax.lax.scan(sweep, jnp.zeros(diag.shape[1:], diag.dtype), (lower, diag, upper))
+        return cls(forward=-lower / pivot, scale=1.0 / pivot, backward=-c)
 
     def __call__(self, z: Float[Array, "frames joints 3"]) -> Float[Array, "frames joints 3"]:
-        rhs = jnp.transpose(z, (1, 2, 0))[..., None]
-        dx = jax.lax.linalg.tridiagonal_solve(self.lower, self.diag, self.upper, rhs)[..., 0]
-        return jnp.transpose(dx, (2, 0, 1))
+        # Forward: v_t = (z_t − l_t v_{t−1}) / d'_t; backward: dx_t = v_t − c'_t dx_{t+1}.
+        v = linear_recurrence(self.forward, z * self.scale)
+        return linear_recurrence(self.backward, v, reverse=True)
+
+
+def linear_recurrence(
+    a: Float[Array, "frames ..."], b: Float[Array, "frames ..."], reverse: bool = False
+) -> Float[Array, "frames ..."]:
+    """`y_t = a_t y_{t−1} + b_t` with `y_{−1} = 0` (`reverse`: `y_t = a_t y_{t+1} + b_t`), one
+    `lax.scan` over the frames (a chunked variant with ≈ 3√frames sequential steps measured
+    3–8× slower on this CPU at 320–54 000 frames)."""
+
+    def step(y, x):
+        at, bt = x
+        y = at * y + bt
+        return y, y
+
+    return jax.lax.scan(step, jnp.zeros(a.shape[1:], a.dtype), (a, b), reverse=reverse)[1]
 
 
 def _depth_parity(data: EnergyArgs, n_joints: int) -> list[int]:
@@ -124,10 +163,9 @@ def preconditioner(terms: tuple[AbstractTerm, ...], y0: Unknowns, data: EnergyAr
     d = jnp.sqrt(jnp.maximum(diag_x, 1e-12)) + (c * neighbours)[:, None, None]
     d = jnp.where(m[:, None, None] > 0, d, 1.0)
     zero = jnp.zeros((1,), d.dtype)
-    shape = (joints.shape[1], 3, m.shape[0])
-    lower = jnp.broadcast_to(jnp.concatenate([zero, off]), shape)
-    upper = jnp.broadcast_to(jnp.concatenate([off, zero]), shape)
-    return Preconditioner(lower=lower, diag=jnp.transpose(d, (1, 2, 0)), upper=upper)
+    lower = jnp.broadcast_to(jnp.concatenate([zero, off])[:, None, None], d.shape)
+    upper = jnp.broadcast_to(jnp.concatenate([off, zero])[:, None, None], d.shape)
+    return Preconditioner.factor(lower, d, upper)
 
 
 def initial_unknowns(terms: tuple[AbstractTerm, ...], joints: Float[Array, "frames joints 3"], data: EnergyArgs) -> Unknowns:
