@@ -101,6 +101,8 @@ def run_case(case: dict) -> dict:
                    mpjpe_mm=1e3 * float(np.nanmean(np.linalg.norm(r.positions - clean.positions, axis=-1))))
         if case.get("save"):
             np.save(case["save"], r.positions)
+        if case.get("compare") and os.path.exists(case["compare"]):
+            out["max_diff_mm"] = 1e3 * float(np.max(np.linalg.norm(r.positions - np.load(case["compare"]), axis=-1)))
     elif case["kind"] == "scipy":
         import jax.numpy as jnp
         import scipy.optimize
@@ -150,7 +152,7 @@ def _subprocess(case: dict, timeout: float) -> dict:
     return out
 
 
-def cases(sizes, repeats: int, tmp: Path) -> list[dict]:
+def cases(sizes, repeats: int, tmp: Path, filters: bool = True) -> list[dict]:
     out = []
     for n in sizes:
         ref = str(tmp / f"lbfgs64_{n}.npy")
@@ -161,9 +163,12 @@ def cases(sizes, repeats: int, tmp: Path) -> list[dict]:
                 c = dict(kind="skeljax", frames=n, solver=solver, dtype=dtype, repeats=repeats if n <= 1000 else 1)
                 if solver == "lbfgs" and dtype == "float64":
                     c["save"] = ref
+                else:
+                    c["compare"] = ref
                 out.append(c)
         out.append(dict(kind="scipy", frames=n, solver="scipy L-BFGS-B", dtype="float64", compare=ref))
-        out.append(dict(kind="filters", frames=n, dtype="float64", repeats=3))
+        if filters:
+            out.append(dict(kind="filters", frames=n, dtype="float64", repeats=3))
     return out
 
 
@@ -180,7 +185,8 @@ def format_tables(results: list[dict], markdown: bool = False) -> str:
         rows = [r for r in results if r["frames"] == n]
         base = next((r for r in rows if r["kind"] == "skeljax" and r["solver"] == "lbfgs" and r["dtype"] == "float64"
                      and "run_s" in r), None)
-        head = ("case", "compile s", "run s", "frames/s", "× lbfgs64", "steps", "peak MB", "energy", "MPJPE mm")
+        head = ("case", "compile s", "run s", "frames/s", "× lbfgs64", "steps", "peak MB", "energy", "MPJPE mm",
+                "max mm to lbfgs64")
         if markdown:
             lines += [f"### {n} frames", "", "| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
         else:
@@ -200,7 +206,8 @@ def format_tables(results: list[dict], markdown: bool = False) -> str:
                              f"{ratio:.2f}", f"{v.get('steps', '')}{conv}",
                              f"{v['peak_rss_mb']:.0f}" if "peak_rss_mb" in v else "",
                              f"{v['energy_final']:.6g}" if "energy_final" in v else "",
-                             f"{v['mpjpe_mm']:.2f}" if "mpjpe_mm" in v else ""]
+                             f"{v['mpjpe_mm']:.2f}" if "mpjpe_mm" in v else "",
+                             f"{v['max_diff_mm']:.3f}" if "max_diff_mm" in v else ""]
                 if markdown:
                     lines.append("| " + " | ".join(cells) + " |")
                 else:
@@ -218,6 +225,7 @@ def main(argv=None) -> int:
     p.add_argument("--timeout", type=float, default=900.0, help="per case, seconds")
     p.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results")
     p.add_argument("--no-write", action="store_true")
+    p.add_argument("--quick", action="store_true", help="300 frames only, 1 repeat, no filters")
     args = p.parse_args(argv)
     if args.case:
         print(json.dumps(run_case(json.loads(args.case))))
@@ -227,10 +235,12 @@ def main(argv=None) -> int:
     import tempfile
 
     sizes = list(args.sizes) + ([10000] if args.long else [])
+    if args.quick:
+        sizes, args.repeats = [300], 1
     t0 = time.perf_counter()
     results = []
     with tempfile.TemporaryDirectory() as tmp:
-        for c in cases(sizes, args.repeats, Path(tmp)):
+        for c in cases(sizes, args.repeats, Path(tmp), filters=not args.quick):
             r = _subprocess(c, args.timeout)
             results.append(r)
             print(json.dumps({k: v for k, v in r.items() if k not in ("save", "compare")}), flush=True)
@@ -256,7 +266,8 @@ def main(argv=None) -> int:
             f"jax {meta['jax']}, optimistix {meta['optimistix']}, scipy {meta['scipy']}. "
             f"Wall time {time.perf_counter() - t0:.0f} s.\n\n"
             "Moderate-severity synthetic clips (`demo_motion` + `corrupt`, seed 0). `× lbfgs64`: run time relative "
-            "to skeljax lbfgs float64 on the same clip. `peak MB`: RSS high-water mark added by compiling and "
+            "to skeljax lbfgs float64 on the same clip; `max mm to lbfgs64`: the largest distance of a refined joint to that "
+            "float64 result (the accuracy a faster row must keep). `peak MB`: RSS high-water mark added by compiling and "
             "running the case (own subprocess). SciPy minimises the same `skeljax.energy` on the same `prepare`d "
             "arguments through a jitted `jax.value_and_grad`, without skeljax's preconditioning; its compile "
             "column is the first (compiling) value-and-gradient call. See the docstring of `benchmarks/speed.py`."
