@@ -59,6 +59,7 @@ def test_dask_batch_equals_in_process_and_resumes(tmp_path, client):
     assert {p.name: p.stat().st_mtime_ns for p in there.glob("c*.npz")} == stamps
 
 
+@pytest.mark.slow  # ~1–4 min: five worker deaths and restarts (each re-imports JAX)
 def test_dead_workers_are_survived_and_a_killer_file_is_reported(tmp_path, monkeypatch):
     src, out, marks = tmp_path / "in", tmp_path / "out", tmp_path / "marks"
     _dataset(src, n=4)
