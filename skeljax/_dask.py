@@ -88,9 +88,8 @@ def refine_files_task(
     import jax
 
     jax.config.update("jax_enable_x64", bool(x64))
-    from . import read
     from ._cache import enable_compilation_cache
-    from ._cli.batch import BatchReport, _refine_files
+    from ._cli.batch import BatchReport, _refine_files, read_input
     from ._config import RefineConfig
     from ._io import FORMATS
 
@@ -99,15 +98,9 @@ def refine_files_task(
     pending = []
     for f in files:
         _maybe_crash(f)
-        try:
-            clips = read(f, format=input_format, topology=topology)
-        except Exception as e:  # an unreadable file is reported, the task goes on
-            report.fail(f, "read", str(e) if isinstance(e, InputError) else f"{type(e).__name__}: {e}")
-            continue
-        if not clips:
-            report.fail(f, "read", "no body track in the file")
-            continue
-        pending.append((Path(f), clips))
+        clips = read_input(f, input_format, topology, report)
+        if clips is not None:
+            pending.append((Path(f), clips))
     target_of = {Path(f): Path(t) for f, t in zip(files, targets, strict=True)}
     _refine_files(pending, target_of, FORMATS[fmt_name], RefineConfig.from_dict(config), "loop", report)
     return report.partial()

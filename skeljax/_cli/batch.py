@@ -182,7 +182,7 @@ def run_batch(
     Raises `InputError` for usage errors (no input matches, unknown format, two inputs with the
     same output name).
     """
-    from .. import __version__, read
+    from .. import __version__
     from .._config import RefineConfig
     from .._errors import InputError
 
@@ -228,13 +228,8 @@ def run_batch(
         if target.exists() and not overwrite:
             report.skipped.append({"file": str(f), "output": str(target)})
             continue
-        try:
-            clips = read(f, format=input_format, topology=topology)
-        except Exception as e:  # an unreadable file is logged, the run goes on
-            report.fail(f, "read", str(e) if isinstance(e, InputError) else f"{type(e).__name__}: {e}")
-            continue
-        if not clips:
-            report.fail(f, "read", "no body track in the file")
+        clips = read_input(f, input_format, topology, report)
+        if clips is None:
             continue
         pending.append((f, clips))
         if sum(len(cs) for _, cs in pending) >= batch_size:
@@ -392,6 +387,23 @@ class BatchReport:
         data = self.to_json(finished)
         write_json(self.path, data)
         return data
+
+
+def read_input(path, input_format, topology, report: BatchReport) -> list | None:
+    """The clips of one input, or `None` with the failure in `report` (an unreadable file or
+    one without a body track is logged; the run goes on)."""
+    from .. import read
+    from .._errors import InputError
+
+    try:
+        clips = read(path, format=input_format, topology=topology)
+    except Exception as e:
+        report.fail(path, "read", str(e) if isinstance(e, InputError) else f"{type(e).__name__}: {e}")
+        return None
+    if not clips:
+        report.fail(path, "read", "no body track in the file")
+        return None
+    return clips
 
 
 def _refine_files(pending, targets, fmt, config, strategy, report: BatchReport, progress=None) -> None:
