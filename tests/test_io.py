@@ -814,3 +814,23 @@ def test_zip_with_unexpected_members_is_still_npz(tmp_path):
         assert "note.npy" in z.namelist()
     (clip,) = skeljax.read(path)
     assert clip.n_frames == 1
+
+
+def test_readers_refuse_inf_fields_and_implausible_coordinates(tmp_path):
+    clip = _clip(timestamps=np.arange(12) / 30.0)
+    path = skeljax.write(tmp_path / "k.csv", clip, format="kinect_v2_csv")
+    lines = path.read_text().splitlines()
+    fields = lines[6].split(",")
+    fields[9] = "inf"  # Neck.x on line 7
+    lines[6] = ",".join(fields)
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(FormatError) as e:
+        skeljax.read(path)
+    assert str(e.value) == f"{path}: line 7: joint Neck: field 10 (Neck.x): expected a finite number, got 'inf'"
+    far = clip.positions.copy()
+    far[1, 4, 2] = 2500.0  # millimetres written as metres
+    mm = skeljax.write(tmp_path / "mm.npz", clip.replace(positions=far))
+    with pytest.raises(FormatError) as e:
+        skeljax.read(mm)
+    assert e.value.frame == 1 and e.value.joint == "ShoulderLeft"
+    assert str(e.value).startswith(f"{mm}: frame 1: joint ShoulderLeft: coordinate z = 2500 m is not a plausible")
