@@ -16,6 +16,7 @@ from pathlib import Path
 _OFF = {"", "0", "off", "none", "false", "no"}
 _lock = threading.Lock()
 _done = False
+_disabled = False
 
 
 def cache_dir() -> Path | None:
@@ -54,7 +55,13 @@ def enable_compilation_cache() -> Path | None:
 
 
 def disable_compilation_cache() -> None:
-    """Keep this process from switching the cache on (the CLI's `--no-cache`)."""
-    global _done
+    """Keep this process from switching the cache on (the CLI's `--no-cache`); the program store
+    (`_programs`) stays off too."""
+    global _done, _disabled
     with _lock:
-        _done = True
+        _done = _disabled = True
+
+
+def cache_disabled() -> bool:
+    """Whether `disable_compilation_cache` was called in this process."""
+    return _disabled

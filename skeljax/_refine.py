@@ -16,6 +16,7 @@ from ._cache import enable_compilation_cache
 from ._clip import Clip
 from ._config import RefineConfig
 from ._energy import EnergyArgs
+from ._programs import program_key, program_store
 from ._solve import Solution, initial_unknowns, solve
 from ._swaps import swap_counts
 from ._timegrid import TimeGrid, to_time_grid
@@ -201,6 +202,18 @@ def refine_arrays(arrays: ClipArrays, config: RefineConfig, topology: Topology) 
     return RefinedArrays(prepared=prepared, solution=solution)
 
 
+def run_refine_arrays(arrays: ClipArrays, config: RefineConfig, topology: Topology) -> RefinedArrays:
+    """`refine_arrays(arrays, config, topology)`, its executable taken from the program store
+    (`_programs`: kept on disk, so a new process neither traces nor compiles it again) where
+    the store is on and the configuration can be keyed; else through `jax.jit` (and JAX's
+    compilation cache). Same program, same results."""
+    store = program_store()
+    key = None if store is None else program_key("refine_arrays", arrays, config, topology)
+    if key is None:
+        return refine_arrays(arrays, config, topology)
+    return store.get(key, refine_arrays, arrays, config, topology)(arrays, config, topology)
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class Refined:
     """The result of `refine`.
@@ -307,7 +320,7 @@ def refine(clip: Clip, config: RefineConfig | None = None) -> Refined:
     start = time.perf_counter()
     grid = to_time_grid(clip) if config.time_grid else None
     work = clip if grid is None or grid.regular else grid.clip
-    out = jax.block_until_ready(refine_arrays(clip_arrays(work), config, clip.topology))
+    out = jax.block_until_ready(run_refine_arrays(clip_arrays(work), config, clip.topology))
     refined = unpack(work, out, seconds=time.perf_counter() - start)
     return refined if work is clip else at_input_frames(refined, clip, grid)
 

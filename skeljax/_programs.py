@@ -1,0 +1,320 @@
+"""Whole compiled programs kept on disk: a warm run skips tracing, lowering and compiling.
+
+JAX's persistent compilation cache (`_cache`) saves the XLA compilation, but every new process
+still traces and lowers the program to compute its key: for `refine_arrays` that is 2–6 s on a
+2-core CPU, most of a warm `skeljax refine` after the imports. A `ProgramStore` keeps the
+*executable* itself (`jax.experimental.serialize_executable`) under a key computed without
+tracing (`program_key`): the format, the versions of skeljax (with a hash of its source files),
+JAX, jaxlib, equinox, optimistix and lineax, the backend, the CPU, the JAX flags that change a
+traced program, the configuration's structure and static values, the topology, and the shapes
+and dtypes of every array argument. A key that cannot be computed safely (a configuration with a
+class from outside those packages, whose code may change under the same name) is `None`: those
+configurations go through `jax.jit` and the compilation cache as before.
+
+Files are `<cache_dir>/programs/<key>.bin`: a magic line, a SHA-256 of the payload, then the
+payload (a pickle); they are written to a temporary name and renamed (safe with concurrent
+processes). A file that does not verify or does not load is ignored (and replaced after the
+program compiles): a corrupt entry costs a compilation, never an error. The files are executable
+code: the directory is the user's own, like JAX's cache (never load one from elsewhere).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import functools
+import hashlib
+import importlib.metadata
+import io
+import os
+import pickle
+import platform
+import threading
+import time
+import types
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import equinox as eqx
+import jax
+import numpy as np
+
+FORMAT = "skeljax-program-1"
+_MAGIC = b"SKELJAX-PROGRAM 1\n"
+# Where a configuration's classes and functions may come from (their versions are in the key).
+_KNOWN_PACKAGES = ("skeljax", "optimistix", "equinox", "lineax", "jax", "jaxlib", "numpy", "builtins")
+_OFF = {"", "0", "off", "none", "false", "no"}
+# The store keeps at most this much (least recently used files go first); SKELJAX_PROGRAM_CACHE_MB.
+DEFAULT_LIMIT_MB = 512
+_FLAGS = ("jax_enable_x64", "jax_numpy_rank_promotion", "jax_numpy_dtype_promotion",
+          "jax_default_matmul_precision", "jax_debug_nans", "jax_debug_infs", "jax_disable_jit")
+
+
+@functools.cache
+def _source_hash() -> str:
+    """SHA-256 of skeljax's own source files (so an edited checkout never loads a stale program)."""
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        h.update(str(path.relative_to(root)).encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()
+
+
+@functools.cache
+def _environment() -> tuple:
+    """What the machine and the installed packages add to every key."""
+    from . import __version__
+
+    versions = []
+    for dist in ("jax", "jaxlib", "equinox", "optimistix", "lineax", "numpy", "ml_dtypes"):
+        try:
+            versions.append((dist, importlib.metadata.version(dist)))
+        except importlib.metadata.PackageNotFoundError:
+            versions.append((dist, None))
+    cpu = ""
+    try:  # XLA:CPU compiles for this CPU's features: a shared home on other CPUs must not load it
+        with open("/proc/cpuinfo") as f:
+            cpu = next((line for line in f if line.startswith(("flags", "Features"))), "")
+    except OSError:
+        pass
+    device = jax.devices()[0]
+    return (FORMAT, __version__, _source_hash(), tuple(versions), platform.machine(),
+            hashlib.sha256(cpu.encode()).hexdigest(), device.platform, device.device_kind,
+            getattr(device.client, "platform_version", ""), len(jax.devices()))
+
+
+class _Unkeyable(Exception):
+    """A value whose identity across processes cannot be told from its description."""
+
+
+def _known(obj) -> bool:
+    module = getattr(obj, "__module__", None) or ""
+    return module.split(".")[0] in _KNOWN_PACKAGES
+
+
+def _describe(value) -> Any:
+    """A plain, process-independent description of a configuration value: types by name (from
+    the known packages only), static values by value, arrays by shape and dtype (their values
+    are inputs of the program). Raises `_Unkeyable` for anything else."""
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return (type(value).__name__, repr(value))
+    if isinstance(value, (jax.Array, np.ndarray, np.generic)):
+        return ("array", tuple(np.shape(value)), str(value.dtype), bool(getattr(value, "weak_type", False)))
+    if isinstance(value, (tuple, list)):
+        return (type(value).__name__, tuple(_describe(v) for v in value))
+    if isinstance(value, (set, frozenset)):
+        return ("set", tuple(sorted(repr(_describe(v)) for v in value)))
+    if isinstance(value, dict):
+        return ("dict", tuple((repr(k), _describe(v)) for k, v in sorted(value.items(), key=lambda kv: repr(kv[0]))))
+    if isinstance(value, type):
+        if not _known(value):
+            raise _Unkeyable(value)
+        return ("type", value.__module__, value.__qualname__)
+    if isinstance(value, (types.FunctionType, types.BuiltinFunctionType)) or type(value).__name__ in (
+        "PjitFunction", "ufunc", "_JitWrapper",
+    ):
+        qualname = getattr(value, "__qualname__", "")
+        if not _known(value) or "<lambda>" in qualname or "<locals>" in qualname:
+            raise _Unkeyable(value)
+        return ("function", value.__module__, qualname)
+    if isinstance(value, functools.partial):
+        return ("partial", _describe(value.func), _describe(value.args), _describe(value.keywords))
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        cls = type(value)
+        if not _known(cls):
+            raise _Unkeyable(cls)
+        fields = tuple((f.name, _describe(getattr(value, f.name))) for f in dataclasses.fields(value))
+        return ("object", cls.__module__, cls.__qualname__, fields)
+    raise _Unkeyable(value)
+
+
+def program_key(name: str, *args) -> str | None:
+    """The store key of program `name` called on `args` (configurations, topologies, arrays,
+    any mix of pytrees of them), or `None` when it cannot be computed safely (then the caller
+    compiles as usual)."""
+    try:
+        description = (name, _describe(args), tuple((f, str(getattr(jax.config, f, None))) for f in _FLAGS))
+    except _Unkeyable:
+        return None
+    text = repr((_environment(), description)).encode()
+    return hashlib.sha256(text).hexdigest()
+
+
+def _template(tree):
+    """`tree` with every array replaced by zeros of its shape and dtype (a picklable skeleton)."""
+    return jax.tree.map(lambda x: np.zeros(x.shape, x.dtype) if eqx.is_array(x) else x, tree)
+
+
+def _fill(template, leaves: list):
+    """`template` with its array leaves replaced, in order, by `leaves`."""
+    flat, treedef = jax.tree.flatten(template)
+    it = iter(leaves)
+    return jax.tree.unflatten(treedef, [next(it) if eqx.is_array(x) else x for x in flat])
+
+
+class Program:
+    """A loaded executable of `fn(*args)` for one key: call it with arguments of the same structure,
+    shapes and dtypes as those it was compiled for; returns the output pytree."""
+
+    def __init__(self, compiled, template):
+        self.compiled = compiled
+        self.template = template
+
+    def __call__(self, *args):
+        leaves = jax.tree.leaves(eqx.filter(args, eqx.is_array))
+        return _fill(self.template, self.compiled(*leaves))
+
+
+def compile_program(fn: Callable, *args) -> tuple[Program, Any]:
+    """Trace, lower and compile `fn(*args)` (array leaves traced, the rest static). Returns the
+    `Program` and the `jax.stages.Compiled` (to serialise)."""
+    dynamic, static = eqx.partition(args, eqx.is_array)
+    leaves, treedef = jax.tree.flatten(dynamic)
+    templates = []
+
+    def flat(*xs):
+        out = fn(*eqx.combine(jax.tree.unflatten(treedef, xs), static))
+        templates.append(_template(out))
+        return jax.tree.leaves(eqx.filter(out, eqx.is_array))
+
+    compiled = jax.jit(flat).lower(*leaves).compile()
+    return Program(compiled, templates[0]), compiled
+
+
+@dataclasses.dataclass
+class StoreStats:
+    """What a `ProgramStore` did in this process (for the CLI's messages and the benchmarks)."""
+
+    loaded: int = 0
+    compiled: int = 0
+    rejected: int = 0
+    load_seconds: float = 0.0
+    compile_seconds: float = 0.0
+
+
+class ProgramStore:
+    """Compiled programs by key: in memory for this process, on disk in `directory`."""
+
+    def __init__(self, directory: Path, limit_bytes: int | None = None):
+        self.directory = Path(directory)
+        if limit_bytes is None:
+            try:
+                limit_bytes = int(float(os.environ.get("SKELJAX_PROGRAM_CACHE_MB", DEFAULT_LIMIT_MB)) * 2**20)
+            except ValueError:
+                limit_bytes = DEFAULT_LIMIT_MB * 2**20
+        self.limit_bytes = limit_bytes
+        self.stats = StoreStats()
+        self._memory: dict[str, Program] = {}
+        self._locks: dict[str, threading.Lock] = {}
+        self._lock = threading.Lock()
+
+    def path(self, key: str) -> Path:
+        return self.directory / f"{key}.bin"
+
+    def has(self, key: str) -> bool:
+        """Whether `key` is loaded here or has a file (not verified)."""
+        return key in self._memory or self.path(key).is_file()
+
+    def get(self, key: str, fn: Callable, *args) -> Program:
+        """The program of `key`: from memory, else from its file, else compiled (and saved)."""
+        program = self._memory.get(key)
+        if program is not None:
+            return program
+        with self._lock:
+            lock = self._locks.setdefault(key, threading.Lock())
+        with lock:  # two threads wanting one program compile it once
+            program = self._memory.get(key)
+            if program is None:
+                program = self._load(key)
+            if program is None:
+                start = time.perf_counter()
+                program, compiled = compile_program(fn, *args)
+                self.stats.compiled += 1
+                self.stats.compile_seconds += time.perf_counter() - start
+                self._save(key, compiled, program.template)
+            self._memory[key] = program
+            return program
+
+    def _load(self, key: str) -> Program | None:
+        path = self.path(key)
+        start = time.perf_counter()
+        try:
+            blob = path.read_bytes()
+        except OSError:
+            return None
+        try:
+            head, digest, payload = blob[: len(_MAGIC)], blob[len(_MAGIC) : len(_MAGIC) + 64], blob[len(_MAGIC) + 65 :]
+            if head != _MAGIC or hashlib.sha256(payload).hexdigest().encode() != digest:
+                raise ValueError("checksum mismatch")
+            entry = pickle.loads(payload)
+            if entry.get("key") != key:
+                raise ValueError("key mismatch")
+            from jax.experimental import serialize_executable
+
+            compiled = serialize_executable.deserialize_and_load(entry["executable"], entry["in_tree"], entry["out_tree"])
+        except Exception:  # a corrupt or foreign entry: compile instead (and overwrite it)
+            self.stats.rejected += 1
+            return None
+        self.stats.loaded += 1
+        self.stats.load_seconds += time.perf_counter() - start
+        with contextlib.suppress(OSError):
+            os.utime(path)  # recently used: pruned last
+        return Program(compiled, entry["template"])
+
+    def _save(self, key: str, compiled, template) -> None:
+        try:
+            from jax.experimental import serialize_executable
+
+            executable, in_tree, out_tree = serialize_executable.serialize(compiled)
+            buf = io.BytesIO()
+            pickle.dump({"key": key, "executable": executable, "in_tree": in_tree, "out_tree": out_tree,
+                         "template": template}, buf, protocol=pickle.HIGHEST_PROTOCOL)
+            payload = buf.getvalue()
+            self.directory.mkdir(parents=True, exist_ok=True)
+            tmp = self.directory / f".{key}.{os.getpid()}.{threading.get_ident()}.tmp"
+            tmp.write_bytes(_MAGIC + hashlib.sha256(payload).hexdigest().encode() + b"\n" + payload)
+            os.replace(tmp, self.path(key))
+            self.prune()
+        except Exception:  # a backend that cannot serialise, a full disk: the program still runs
+            return
+
+    def prune(self) -> None:
+        """Delete the least recently used files while the store holds more than `limit_bytes`."""
+        entries = []
+        for p in self.directory.glob("*.bin"):
+            with contextlib.suppress(OSError):
+                st = p.stat()
+                entries.append((st.st_mtime, st.st_size, p))
+        total = sum(size for _, size, _ in entries)
+        for _, size, p in sorted(entries, key=lambda e: e[0]):
+            if total <= self.limit_bytes:
+                break
+            with contextlib.suppress(OSError):
+                p.unlink()
+                total -= size
+
+
+_store_lock = threading.Lock()
+_store: list[ProgramStore | None] = []
+
+
+def program_store() -> ProgramStore | None:
+    """The process's `ProgramStore` in `<cache_dir()>/programs`, or `None` when switched off:
+    `SKELJAX_CACHE_DIR=off`, `skeljax --no-cache`, or `SKELJAX_PROGRAM_CACHE=off` (this store
+    only; JAX's compilation cache stays on)."""
+    from ._cache import cache_dir, cache_disabled
+
+    with _store_lock:
+        if not _store:
+            root = cache_dir()
+            off = os.environ.get("SKELJAX_PROGRAM_CACHE", "on").strip().lower() in _OFF
+            _store.append(None if root is None or off or cache_disabled() else ProgramStore(root / "programs"))
+        return _store[0]
+
+
+def reset_program_store() -> None:
+    """Forget the process's store (it is looked up again, from the environment, on next use)."""
+    with _store_lock:
+        _store.clear()
