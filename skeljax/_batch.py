@@ -46,6 +46,7 @@ from ._refine import (
     at_input_frames,
     pad_clips,
     refine_arrays,
+    run_refine_arrays,
     unpack,
 )
 from ._timegrid import TimeGrid, to_time_grid
@@ -281,7 +282,7 @@ def _solve_one(index: int, clip: Clip, length: int, config: RefineConfig, topolo
     try:
         # The program `refine` compiles, at the bucket's length (so they share compilations).
         arrays = ClipArrays.from_clip(clip, length)
-        out = jax.device_get(jax.block_until_ready(refine_arrays(arrays, config, topology)))
+        out = jax.device_get(jax.block_until_ready(run_refine_arrays(arrays, config, topology)))
         return _outcome(index, clip, out, time.perf_counter() - start)
     except Exception as e:  # one clip's trouble never aborts the batch
         return BatchFailure(index, clip, "error", f"{type(e).__name__}: {e}")
@@ -292,14 +293,25 @@ def _run_loop(items, length, config, topology, results):
         results[index] = _solve_one(index, clip, length, config, topology)
 
 
-def _run_threads(buckets, config, results, workers: int, progress=None):
+def _first_solve(bucket, config, results, progress, cached) -> None:
+    """The first clip of a bucket, alone: its solve compiles (or loads) the bucket's program.
+    Reports `bucket` before and `ready` (with the wall time) after."""
+    (topology, length), items = bucket
+    index, clip = items[0]
+    _notify(progress, event="bucket", topology=topology.name, length=length, clips=len(items), cached=cached)
+    start = time.perf_counter()
+    results[index] = _solve_one(index, clip, length, config, topology)
+    _notify(progress, event="ready", topology=topology.name, length=length, cached=cached,
+            seconds=time.perf_counter() - start, frames=clip.n_frames)
+
+
+def _run_threads(buckets, config, results, workers: int, progress=None, cached=None):
     """Every clip of every bucket on a pool of threads (XLA runs each solve on the calling thread
     and releases the GIL): one clip per bucket first, alone, so that each program compiles once."""
     jobs = []
-    for (topology, length), items in buckets.items():
-        index, clip = items[0]
-        _notify(progress, event="bucket", topology=topology.name, length=length, clips=len(items))
-        results[index] = _solve_one(index, clip, length, config, topology)
+    for key, items in buckets.items():
+        _first_solve((key, items), config, results, progress, (cached or {}).get(key))
+        topology, length = key
         jobs.extend((index, clip, length, topology) for index, clip in items[1:])
     with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
         futures = [pool.submit(_solve_one, i, c, n, config, t) for i, c, n, t in jobs]
@@ -307,26 +319,33 @@ def _run_threads(buckets, config, results, workers: int, progress=None):
             results[index] = fut.result()
 
 
-def _run_vmap(items, length, config, topology, results, chunk, devices):
+def _run_vmap(items, length, config, topology, results, chunk, devices, progress=None):
     n_dev = len(jax.devices()) if devices is None else len(devices)
     for lo in range(0, len(items), chunk):
         part = items[lo : lo + chunk]
-        size = _padded_batch_size(len(part), n_dev, chunk)
-        # Fill the padded batch with copies of the first clip: real, well-posed data.
-        clips = [c for _, c in part] + [part[0][1]] * (size - len(part))
         start = time.perf_counter()
+        _vmap_chunk(part, length, config, topology, results, _padded_batch_size(len(part), n_dev, chunk), devices)
+        if lo == 0:  # the first chunk compiled the program
+            _notify(progress, event="ready", topology=topology.name, length=length, cached=None,
+                    seconds=time.perf_counter() - start, frames=sum(c.n_frames for _, c in part))
+
+
+def _vmap_chunk(part, length, config, topology, results, size, devices) -> None:
+    # Fill the padded batch with copies of the first clip: real, well-posed data.
+    clips = [c for _, c in part] + [part[0][1]] * (size - len(part))
+    start = time.perf_counter()
+    try:
+        out = solve_lanes(pad_clips(clips, length), config_lanes(config, size), topology, devices)
+    except Exception:
+        # Something went wrong for the batch as a whole: isolate the clips one by one.
+        _run_loop(part, length, config, topology, results)
+        return
+    seconds = (time.perf_counter() - start) / len(part)
+    for i, (index, clip) in enumerate(part):
         try:
-            out = solve_lanes(pad_clips(clips, length), config_lanes(config, size), topology, devices)
-        except Exception:
-            # Something went wrong for the batch as a whole: isolate the clips one by one.
-            _run_loop(part, length, config, topology, results)
-            continue
-        seconds = (time.perf_counter() - start) / len(part)
-        for i, (index, clip) in enumerate(part):
-            try:
-                results[index] = _outcome(index, clip, take_lane(out, i), seconds)
-            except Exception as e:
-                results[index] = BatchFailure(index, clip, "error", f"{type(e).__name__}: {e}")
+            results[index] = _outcome(index, clip, take_lane(out, i), seconds)
+        except Exception as e:
+            results[index] = BatchFailure(index, clip, "error", f"{type(e).__name__}: {e}")
 
 
 class _Results:
@@ -375,8 +394,12 @@ def refine_batch(
     - `devices`: the devices to shard over with `"vmap"`; default `jax.devices()`.
     - `workers`: threads for `"threads"`; default the usable CPU cores (`cpu_workers()`).
     - `progress`: called with a dict per event, from any thread: `{"event": "start", "clips",
-      "buckets"}`, `{"event": "bucket", "topology", "length", "clips"}` before a bucket's first
-      solve (which compiles its program unless cached), `{"event": "clip", "index", "ok"}` as each
+      "buckets", "programs"}` (`programs`: how many of the buckets' programs must be compiled,
+      the others being in the program store; `None` when unknown), `{"event": "bucket",
+      "topology", "length", "clips", "cached"}` before a bucket's first solve (which compiles its
+      program unless `cached`), `{"event": "ready", "topology", "length", "cached", "seconds",
+      "frames"}` after it (its wall time: compiling or loading the program, and that first
+      solve; for `"vmap"` the bucket's first chunk), `{"event": "clip", "index", "ok"}` as each
       clip finishes.
 
     **Returns:** one entry per input clip, in order: a `Refined` (its `seconds` is the clip's share
@@ -407,17 +430,34 @@ def refine_batch(
                 grids[index], clip = grid, grid.clip
         key = (clip.topology, bucket_length(clip.n_frames, bucket_sizes))
         buckets.setdefault(key, []).append((index, clip))
-    _notify(progress, event="start", clips=len(clips), buckets=len(buckets))
+    cached = {} if strategy == "vmap" else {key: _program_cached(key, items[0][1], config) for key, items in buckets.items()}
+    known = bool(cached) and all(c is not None for c in cached.values())
+    _notify(progress, event="start", clips=len(clips), buckets=len(buckets),
+            programs=sum(not c for c in cached.values()) if known else None)
     if strategy == "threads":
-        _run_threads(buckets, config, results, cpu_workers() if workers is None else workers, progress)
+        _run_threads(buckets, config, results, cpu_workers() if workers is None else workers, progress, cached)
         return _at_input_frames(results.items, clips, grids)
     for (topology, length), items in buckets.items():
-        _notify(progress, event="bucket", topology=topology.name, length=length, clips=len(items))
         if strategy == "vmap":
-            _run_vmap(items, length, config, topology, results, chunk, devices)
+            _notify(progress, event="bucket", topology=topology.name, length=length, clips=len(items), cached=None)
+            _run_vmap(items, length, config, topology, results, chunk, devices, progress)
         else:
-            _run_loop(items, length, config, topology, results)
+            _first_solve(((topology, length), items), config, results, progress, cached.get((topology, length)))
+            _run_loop(items[1:], length, config, topology, results)
     return _at_input_frames(results.items, clips, grids)
+
+
+def _program_cached(bucket: tuple[Topology, int], clip: Clip, config: RefineConfig) -> bool | None:
+    """Whether the program store holds the compiled program of `bucket` (`None`: the store is
+    off or cannot key this configuration)."""
+    from ._programs import program_key, program_store
+
+    store = program_store()
+    if store is None:
+        return None
+    topology, length = bucket
+    key = program_key("refine_arrays", ClipArrays.from_clip(clip, length), config, topology)
+    return None if key is None else store.has(key)
 
 
 def _at_input_frames(items: list, clips: Sequence[Clip], grids: dict[int, TimeGrid]) -> list:

@@ -84,8 +84,9 @@ def _output_format(name: str | None):
 
 class _Progress:
     """The status line on stderr: rewritten in place on a terminal (every clip), plain lines at
-    most every `LOG_EVERY` seconds otherwise (a log file), and a line whenever a new length bucket
-    starts (its first solve compiles the bucket's program unless the cache holds it)."""
+    most every `LOG_EVERY` seconds otherwise (a log file). Each `refine_batch` call first says
+    how many programs it compiles ("compiling 3 programs for 5 length buckets…"), then a line per
+    length bucket as its first solve compiles or loads the program, and when it is ready."""
 
     LOG_EVERY = 2.0
 
@@ -115,17 +116,37 @@ class _Progress:
             return
         self.last = now
 
+    def _say(self, line: str) -> None:
+        """A line of its own (kept on a terminal: the status line continues below it)."""
+        if self.tty:
+            print("\r" + line.ljust(79), file=sys.stderr, flush=True)
+            self.last = -float("inf")
+        else:
+            self._show(line, force=True)
+
     def event(self, ev: dict) -> None:
         """`refine_batch`'s progress callback."""
         if not self.enabled:
             return
         with self.lock:
-            if ev["event"] == "bucket":
-                if self.tty:
-                    print(file=sys.stderr)
-                self._show(f"{ev['clips']} clips of ≤ {ev['length']} frames ({ev['topology']}): compiling "
-                           "their program on first use (kept in the cache)…", force=True)
-            elif ev["event"] == "clip":
+            kind = ev["event"]
+            if kind == "start":
+                n, b = ev.get("programs"), ev["buckets"]
+                buckets = f"{b} length bucket{'s' * (b != 1)}"
+                if n is None:
+                    self._say(f"{ev['clips']} clips in {buckets}: each bucket's program compiles on first use "
+                              "unless JAX's cache holds it…")
+                elif n:
+                    self._say(f"compiling {n} program{'s' * (n != 1)} for {buckets} ({ev['clips']} clips; "
+                              f"{b - n} loaded from the cache; kept there for later runs)…")
+                else:
+                    self._say(f"{ev['clips']} clips in {buckets}: every program loaded from the cache")
+            elif kind == "bucket":
+                what = "loading its program" if ev.get("cached") else "compiling its program"
+                self._say(f"  {ev['clips']} clips of ≤ {ev['length']} frames ({ev['topology']}): {what}…")
+            elif kind == "ready":
+                self._say(f"  ≤ {ev['length']} frames ready in {ev['seconds']:.1f} s")
+            elif kind == "clip":
                 self.chunk_done += 1
                 self._show(self._line())
 
@@ -307,6 +328,9 @@ class BatchReport:
     clips: int = 0
     frames: int = 0
     refine_seconds: float = 0.0
+    # Each bucket's first solve, which compiles (or loads) its program: seconds and frames.
+    compile_seconds: float = 0.0
+    compile_frames: int = 0
     cv_before: list = dataclasses.field(default_factory=list)
     cv_after: list = dataclasses.field(default_factory=list)
     swaps: dict = dataclasses.field(default_factory=dict)
@@ -353,6 +377,9 @@ class BatchReport:
 
     def to_json(self, finished: bool) -> dict:
         rate = self.frames / self.refine_seconds if self.refine_seconds > 0 else None
+        steady = self.refine_seconds - self.compile_seconds
+        after = ((self.frames - self.compile_frames) / steady
+                 if self.compile_seconds > 0 and steady > 0 and self.frames > self.compile_frames else None)
         mean = (lambda xs: nan_to_none(sum(xs) / len(xs)) if xs else None)  # noqa: E731
         wall = time.perf_counter() - self.wall0
         run = {"started_unix": self.started, "wall_seconds": wall, "done": len(self.done),
@@ -373,6 +400,8 @@ class BatchReport:
             "frames": self.frames,
             "refine_seconds": self.refine_seconds,
             "frames_per_second": rate,
+            "compile_seconds": self.compile_seconds,
+            "frames_per_second_after_compile": after,
             "mean_bone_length_cv": {"before": mean(self.cv_before), "after": mean(self.cv_after)},
             "swaps_repaired": self.swaps,
             "not_converged": self.not_converged,
@@ -414,9 +443,17 @@ def _refine_files(pending, targets, fmt, config, strategy, report: BatchReport, 
     if not pending:
         return
     clips = [c for _, cs in pending for c in cs]
+
+    def on_event(ev: dict) -> None:
+        if ev["event"] == "ready":  # a bucket's first solve: compiling or loading its program
+            report.compile_seconds += ev["seconds"]
+            report.compile_frames += ev["frames"]
+        if progress is not None:
+            progress(ev)
+
     t = time.perf_counter()
     try:
-        results = refine_batch(clips, config, strategy=strategy, progress=progress)
+        results = refine_batch(clips, config, strategy=strategy, progress=on_event)
     except Exception as e:  # refine_batch isolates clips; this is a last resort
         results = [BatchFailure(i, c, "error", f"{type(e).__name__}: {e}") for i, c in enumerate(clips)]
     report.refine_seconds += time.perf_counter() - t
@@ -465,6 +502,10 @@ def _print_summary(rep: dict, report_path: Path, out) -> None:
     rate = rep["frames_per_second"]
     print(f"throughput: {'–' if rate is None else f'{rate:,.0f}'} frames/s refining "
           f"({rep['refine_seconds']:.1f} s), {rep['wall_seconds']:.1f} s in all", file=out)
+    after = rep.get("frames_per_second_after_compile")
+    if after is not None:
+        print(f"            {after:,.0f} frames/s after compiling or loading the programs "
+              f"({rep['compile_seconds']:.1f} s: each length bucket's first clip)", file=out)
     cv = rep["mean_bone_length_cv"]
     if cv["before"] is not None and cv["after"] is not None:
         print(f"mean bone-length CV: {cv['before']:.2%} → {cv['after']:.2%}", file=out)
