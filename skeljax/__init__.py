@@ -4,7 +4,6 @@ Implements Li, Si, Weinmann, Klein, "Constraint-Based Optimized Human Skeleton E
 Single-Depth Camera", Sensors 2019. See README.md for the equations mapped to functions.
 """
 
-from . import search as search, synth as synth
 from ._batch import BatchFailure as BatchFailure, refine_batch as refine_batch
 from ._clip import INFERRED as INFERRED, NOT_TRACKED as NOT_TRACKED, TRACKED as TRACKED, Clip as Clip
 from ._errors import FormatError as FormatError, InputError as InputError, SkeljaxError as SkeljaxError
@@ -66,12 +65,6 @@ from ._timegrid import (
     to_time_grid as to_time_grid,
 )
 from ._solve import Solution as Solution, initial_unknowns as initial_unknowns, solve as solve
-from ._stream import (
-    MultiStream as MultiStream,
-    Stream as Stream,
-    StreamFrame as StreamFrame,
-    StreamOptions as StreamOptions,
-)
 from ._swaps import (
     AbstractSwapRepair as AbstractSwapRepair,
     SwapResult as SwapResult,
@@ -104,3 +97,29 @@ from ._topology import (
 )
 
 __version__ = "0.2.0"
+
+# Imported on first use (PEP 562), so that `skeljax refine` does not pay for them at start-up.
+_LAZY = {
+    "search": ("skeljax.search", None),
+    "synth": ("skeljax.synth", None),
+    "MultiStream": ("skeljax._stream", "MultiStream"),
+    "Stream": ("skeljax._stream", "Stream"),
+    "StreamFrame": ("skeljax._stream", "StreamFrame"),
+    "StreamOptions": ("skeljax._stream", "StreamOptions"),
+}
+
+
+def __getattr__(name: str):
+    if name not in _LAZY:
+        raise AttributeError(f"module 'skeljax' has no attribute {name!r}")
+    import importlib
+
+    module, attr = _LAZY[name]
+    value = importlib.import_module(module)
+    value = value if attr is None else getattr(value, attr)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_LAZY})
