@@ -80,7 +80,7 @@ def _environment() -> tuple:
     except OSError:
         pass
     device = jax.devices()[0]
-    return (FORMAT, __version__, _source_hash(), tuple(versions), platform.machine(),
+    return (FORMAT, __version__, _source_hash(), tuple(versions), os.environ.get("XLA_FLAGS", ""), platform.machine(),
             hashlib.sha256(cpu.encode()).hexdigest(), device.platform, device.device_kind,
             getattr(device.client, "platform_version", ""), len(jax.devices()))
 
@@ -100,6 +100,8 @@ def _describe(value) -> Any:
     are inputs of the program). Raises `_Unkeyable` for anything else."""
     if value is None or isinstance(value, (bool, int, float, str)):
         return (type(value).__name__, repr(value))
+    if isinstance(value, jax.core.Tracer):  # under a transformation: the caller traces as usual
+        raise _Unkeyable(value)
     if isinstance(value, (jax.Array, np.ndarray, np.generic)):
         return ("array", tuple(np.shape(value)), str(value.dtype), bool(getattr(value, "weak_type", False)))
     if isinstance(value, (tuple, list)):
@@ -132,8 +134,8 @@ def _describe(value) -> Any:
 
 def program_key(name: str, *args) -> str | None:
     """The store key of program `name` called on `args` (configurations, topologies, arrays,
-    any mix of pytrees of them), or `None` when it cannot be computed safely (then the caller
-    compiles as usual)."""
+    any mix of pytrees of them), or `None` when it cannot be computed safely (a class or function
+    from outside the known packages, a tracer: then the caller traces and compiles as usual)."""
     try:
         description = (name, _describe(args), tuple((f, str(getattr(jax.config, f, None))) for f in _FLAGS))
     except _Unkeyable:

@@ -123,6 +123,9 @@ def test_a_configuration_with_a_user_class_is_not_keyed(short):
     config = skeljax.RefineConfig()
     config = config.replace(terms=(*config.terms, _UserTerm()))
     assert program_key("refine_arrays", clip_arrays(short), config, short.topology) is None
+    keys = []
+    jax.jit(lambda x: keys.append(program_key("f", x)) or x)(np.zeros(3))  # under a transformation
+    assert keys == [None] and program_key("f", np.zeros(3)) is not None
 
 
 def test_the_source_and_the_jax_flags_are_part_of_the_key(short, monkeypatch):

@@ -43,9 +43,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"skeljax {__version__}")
     parser.add_argument("--float64", action="store_true", help="solve in float64 (1.4–3x slower, measured; default float32)")
     parser.add_argument("--no-cache", dest="no_cache", action="store_true",
-                        help="do not keep compiled programs on disk (default: kept in $SKELJAX_CACHE_DIR, "
-                             "else $XDG_CACHE_HOME/skeljax/jax, else ~/.cache/skeljax/jax; SKELJAX_CACHE_DIR=off "
-                             "switches it off too)")
+                        help="do not keep compiled programs on disk (default: JAX's cache in $SKELJAX_CACHE_DIR, "
+                             "else $XDG_CACHE_HOME/skeljax/jax, else ~/.cache/skeljax/jax, and whole executables "
+                             "in its programs/ folder; SKELJAX_CACHE_DIR=off switches both off, "
+                             "SKELJAX_PROGRAM_CACHE=off the second)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
 
