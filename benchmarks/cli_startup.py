@@ -3,12 +3,21 @@
 Each run is a fresh process (`python -m skeljax refine FILE -o OUT`), timed wall-clock from
 launch to exit, in one session side by side:
 
-- `no cache`: `--no-cache` (every run compiles, as before the persistent cache);
+- `no cache`: `--no-cache` (every run traces and compiles, as before the persistent caches);
 - `cold cache`: the first run with an empty cache directory (`SKELJAX_CACHE_DIR` a new folder):
   what a fresh machine sees once;
-- `warm cache`: the runs after it, with the same directory.
+- `warm, JAX cache only`: later runs with `SKELJAX_PROGRAM_CACHE=off` (JAX's compilation cache:
+  the program is still traced and lowered to find its entry);
+- `warm cache`: later runs with both (the default: the executable is loaded from the program
+  store, `skeljax/_programs.py`, without tracing). The two warm rows alternate.
 
-Run: `python benchmarks/cli_startup.py [--file F] [--repeats 3] [--out benchmarks/results]`.
+Then (`--profile`, default on) where the time of one warm run goes, measured in a fresh process
+per mode by timers and `jax.monitoring` events: importing JAX, equinox + optimistix, skeljax and
+its CLI; reading; tracing, lowering, compiling, loading from JAX's cache or from the program
+store; the solve itself (the same call again, warm); writing. And the import of `ml_dtypes`
+alone (its 0.7 release registers its NumPy ufunc loops in ~2–3 s on this machine).
+
+Run: `python benchmarks/cli_startup.py [--file F] [--repeats 3] [--quick] [--out benchmarks/results]`.
 Default file: the first NTU recording in `../shared/data/kinect_v2/ntu` (or a built-in synthetic
 clip written to a temporary NPZ when the shared data is absent).
 """
@@ -46,31 +55,164 @@ def _input(path: Path | None, tmp: Path) -> Path:
 
 def _run(args: list[str], env: dict) -> float:
     start = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "skeljax", *args], env=env, capture_output=True, text=True)
+    proc = subprocess.run([sys.executable, "-m", "skeljax", *args], env=env, capture_output=True, text=True,
+                          check=False)
     seconds = time.perf_counter() - start
     if proc.returncode not in (0, 1):
         raise SystemExit(f"skeljax {' '.join(args)} failed:\n{proc.stderr}")
     return seconds
 
 
+PROFILE = r"""
+import sys, time
+t0 = time.perf_counter()
+import jax
+t1 = time.perf_counter()
+import equinox, optimistix
+t2 = time.perf_counter()
+import skeljax, skeljax._cli
+t3 = time.perf_counter()
+from collections import defaultdict
+events = defaultdict(float)
+jax.monitoring.register_event_duration_secs_listener(lambda ev, d, **kw: events.__setitem__(ev, events[ev] + d))
+from skeljax._cache import enable_compilation_cache
+from skeljax._programs import program_store
+enable_compilation_cache()
+jax.config.update("jax_enable_x64", False)
+t = time.perf_counter(); clips = skeljax.read(sys.argv[1]); t4 = time.perf_counter()
+results = [skeljax.refine(c) for c in clips]; t5 = time.perf_counter()
+again = [skeljax.refine(c) for c in clips]; t6 = time.perf_counter()
+skeljax.write(sys.argv[2], [r.clip for r in results]); t7 = time.perf_counter()
+store = program_store()
+E = lambda name: events.get("/jax/" + name, 0.0)
+out = {"import jax": t1 - t0, "import equinox + optimistix": t2 - t1, "import skeljax + CLI": t3 - t2,
+       "read": t4 - t, "refine (first call)": t5 - t4,
+       "  tracing": E("core/compile/jaxpr_trace_duration"),
+       "  lowering": E("core/compile/jaxpr_to_mlir_module_duration"),
+       "  compiling or loading (JAX cache)": E("core/compile/backend_compile_duration"),
+       "    of which JAX cache retrieval": E("compilation_cache/cache_retrieval_time_sec"),
+       "  program store load": store.stats.load_seconds if store else 0.0,
+       "  solve (the same call again, warm)": t6 - t5,
+       "write": t7 - t6, "in-process total": t7 - t0}
+import json; print("PROFILE" + json.dumps(out))
+"""
+
+
+def _profile(src: Path, env: dict, tmp: Path) -> dict:
+    proc = subprocess.run([sys.executable, "-c", PROFILE, str(src), str(tmp / "p.npz")], env=env,
+                          capture_output=True, text=True, check=False)
+    line = next((x for x in proc.stdout.splitlines() if x.startswith("PROFILE")), None)
+    if line is None:
+        raise SystemExit(f"profile run failed:\n{proc.stderr}")
+    return json.loads(line[len("PROFILE"):])
+
+
+def _import_seconds(module: str, env: dict) -> float:
+    code = f"import time, numpy; t = time.perf_counter(); import {module}; print(time.perf_counter() - t)"
+    return float(subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                                check=True).stdout)
+
+
+def _batch_runs(inputs: list[Path], env: dict, tmp: Path) -> list[dict]:
+    """`skeljax batch INPUTS` with an empty cache, then again (outputs overwritten): wall time,
+    the report's rates and the progress lines' first second."""
+    runs = []
+    for name in ("first run (empty cache)", "second run (warm cache)"):
+        start = time.perf_counter()
+        proc = subprocess.run([sys.executable, "-m", "skeljax", "batch", *map(str, inputs), "-o", str(tmp / "bout"),
+                               "--overwrite"], env=env, capture_output=True, text=True, check=False)
+        wall = time.perf_counter() - start
+        if proc.returncode not in (0, 1):
+            raise SystemExit(f"skeljax batch failed:\n{proc.stderr}")
+        rep = json.loads((tmp / "bout" / "batch_report.json").read_text())
+        runs.append({"run": name, "wall_s": wall, "frames": rep["frames"], "clips": rep["clips"],
+                     "frames_per_s": rep["frames_per_second"], "compile_s": rep["compile_seconds"],
+                     "frames_per_s_after_compile": rep["frames_per_second_after_compile"],
+                     "first_lines": proc.stderr.splitlines()[:3]})
+    return runs
+
+
+def _batch_table(batch: list[dict]) -> str:
+    b = [("| `skeljax batch` | wall s | clips | frames | frames/s (refining) | s compiling or loading | "
+          "frames/s after that |"), "|---|---:|---:|---:|---:|---:|---:|"]
+    for r in batch:
+        after = r["frames_per_s_after_compile"]
+        b.append(f"| {r['run']} | {r['wall_s']:.1f} | {r['clips']} | {r['frames']} | {r['frames_per_s']:.0f} | "
+                 f"{r['compile_s']:.1f} | {'–' if after is None else f'{after:.0f}'} |")
+    b += ["", "First lines of the first run's log (stderr, not a terminal):", ""]
+    b.extend(f"    {line}" for line in batch[0]["first_lines"])
+    return "\n".join(b)
+
+
+def _batch_only(args) -> int:
+    import importlib.metadata
+
+    inputs = args.batch or [DEFAULT_DATA / "kinect_v2" / "ntu", DEFAULT_DATA / "kinect_v2" / "labanotation"]
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        env = dict(os.environ, OPENBLAS_NUM_THREADS="1", SKELJAX_CACHE_DIR=str(tmp / "cache"))
+        env.pop("SKELJAX_PROGRAM_CACHE", None)
+        batch = _batch_runs(inputs, env, tmp)
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    ml_dtypes = importlib.metadata.version("ml_dtypes")
+    text = _batch_table(batch) + f"\n\nml_dtypes {ml_dtypes}. Load average at the end: {load:.1f}."
+    print(text)
+    if not args.no_write:
+        args.out.mkdir(parents=True, exist_ok=True)
+        meta = {"inputs": [str(i) for i in inputs], "batch": batch, "load_average": load, "ml_dtypes": ml_dtypes,
+                "platform": platform.platform(), "cpus": os.cpu_count()}
+        (args.out / "cli_startup_batch.json").write_text(json.dumps(meta, indent=1))
+        (args.out / "cli_startup_batch.md").write_text(
+            "# `skeljax batch`: first run and a second run\n\n"
+            "Generated by `python benchmarks/cli_startup.py --batch-only`: `skeljax batch` of "
+            f"{', '.join(Path(i).name for i in inputs)} (float32, default configuration) in a fresh process "
+            f"with an empty cache directory, then again with the same directory (outputs overwritten), on "
+            f"{os.cpu_count()} CPU cores ({platform.platform()}). One session, side by side.\n\n{text}\n")
+        print(f"wrote {args.out / 'cli_startup_batch.md'}")
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--file", type=Path)
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--quick", action="store_true", help="one run per row (the profile still runs)")
+    p.add_argument("--no-profile", dest="profile", action="store_false")
+    p.add_argument("--batch", nargs="*", type=Path, default=None,
+                   help="also time `skeljax batch` of these inputs (default with no value: the shared NTU and "
+                        "Labanotation folders), first run and second run")
+    p.add_argument("--batch-only", action="store_true",
+                   help="only the `skeljax batch` runs (of --batch, default the shared folders): cli_startup_batch.md")
     p.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results")
     p.add_argument("--no-write", action="store_true")
     args = p.parse_args(argv)
+    if args.batch_only:
+        return _batch_only(args)
+    repeats = 1 if args.quick else args.repeats
+    profiles = {}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         src = _input(args.file, tmp)
         env = dict(os.environ, OPENBLAS_NUM_THREADS="1", SKELJAX_CACHE_DIR=str(tmp / "cache"))
+        env.pop("SKELJAX_PROGRAM_CACHE", None)
+        jax_only = dict(env, SKELJAX_PROGRAM_CACHE="off")
         refine = ["refine", str(src), "-o", str(tmp / "out.npz")]
-        rows = {"no cache": [], "cold cache": [], "warm cache": []}
-        for _ in range(args.repeats):
+        rows = {"no cache": [], "cold cache": [], "warm, JAX cache only": [], "warm cache": []}
+        for _ in range(repeats):
             rows["no cache"].append(_run(["--no-cache", *refine], env))
         rows["cold cache"].append(_run(refine, env))
-        for _ in range(args.repeats):
+        _run(refine, jax_only)  # JAX's cache entry of the plain jitted program (another name)
+        for _ in range(repeats):
+            rows["warm, JAX cache only"].append(_run(refine, jax_only))
             rows["warm cache"].append(_run(refine, env))
+        if args.profile:
+            profiles["JAX cache only"] = _profile(src, jax_only, tmp)
+            profiles["JAX cache + program store"] = _profile(src, env, tmp)
+        batch = None
+        if args.batch is not None:
+            inputs = args.batch or [DEFAULT_DATA / "kinect_v2" / "ntu", DEFAULT_DATA / "kinect_v2" / "labanotation"]
+            batch = _batch_runs(inputs, dict(env, SKELJAX_CACHE_DIR=str(tmp / "batch_cache")), tmp)
+        imports = {"ml_dtypes": _import_seconds("ml_dtypes", env), "jax": _import_seconds("jax", env)}
         entries = sum(1 for _ in (tmp / "cache").rglob("*") if _.is_file())
     base = statistics.median(rows["no cache"])
     table = [
@@ -81,13 +223,29 @@ def main(argv=None) -> int:
         med = statistics.median(times)
         table.append(f"| {name} | {med:.2f} | {len(times)} | {med / base:.2f}× |")
     text = "\n".join(table)
+    import importlib.metadata
+
+    ml_dtypes = importlib.metadata.version("ml_dtypes")
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    if profiles:
+        names = list(profiles)
+        prof = ["| stage (one warm run) | " + " | ".join(f"{n}, s" for n in names) + " |",
+                "|---|" + "---:|" * len(names)]
+        for stage in profiles[names[0]]:
+            prof.append(f"| {stage} | " + " | ".join(f"{profiles[n][stage]:.2f}" for n in names) + " |")
+        text += "\n\n" + "\n".join(prof)
+    if batch:
+        text += "\n\n" + _batch_table(batch)
+    text += (f"\n\nImport alone in a fresh process: ml_dtypes {ml_dtypes} {imports['ml_dtypes']:.2f} s, "
+             f"jax {imports['jax']:.2f} s. Load average at the end: {load:.1f}.")
     print(f"skeljax refine {src.name}\n{text}\ncache entries: {entries}")
     if not args.no_write:
         import jax
 
         args.out.mkdir(parents=True, exist_ok=True)
         meta = {
-            "file": src.name, "repeats": args.repeats, "seconds": rows, "cache_entries": entries,
+            "file": src.name, "repeats": repeats, "seconds": rows, "cache_entries": entries,
+            "profile": profiles, "batch": batch, "import_seconds": imports, "ml_dtypes": ml_dtypes, "load_average": load,
             "platform": platform.platform(), "cpus": os.cpu_count(), "jax": jax.__version__,
         }
         (args.out / "cli_startup.json").write_text(json.dumps(meta, indent=1))
@@ -96,7 +254,7 @@ def main(argv=None) -> int:
             f"Generated by `python benchmarks/cli_startup.py`: wall time of a fresh process refining "
             f"`{src.name}` (float32), launch to exit, on {os.cpu_count()} CPU cores "
             f"({platform.platform()}), jax {jax.__version__}. One session, side by side.\n\n"
-            f"{text}\n\nCompiled programs in the cache after the runs: {entries} files.\n"
+            f"{text}\n\nFiles in the cache after the runs (JAX's entries and the program store's): {entries}.\n"
         )
         print(f"wrote {args.out / 'cli_startup.md'}")
     return 0
