@@ -152,6 +152,9 @@ def _batch_only(args) -> int:
         tmp = Path(tmp)
         env = dict(os.environ, OPENBLAS_NUM_THREADS="1", SKELJAX_CACHE_DIR=str(tmp / "cache"))
         env.pop("SKELJAX_PROGRAM_CACHE", None)
+        # As an installed package has: bytecode (a session that sets PYTHONDONTWRITEBYTECODE recompiles
+        # skeljax's sources in every process, 0.5-1 s measured under load).
+        env.pop("PYTHONDONTWRITEBYTECODE", None)
         batch = _batch_runs(inputs, env, tmp)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     ml_dtypes = importlib.metadata.version("ml_dtypes")
@@ -195,6 +198,9 @@ def main(argv=None) -> int:
         src = _input(args.file, tmp)
         env = dict(os.environ, OPENBLAS_NUM_THREADS="1", SKELJAX_CACHE_DIR=str(tmp / "cache"))
         env.pop("SKELJAX_PROGRAM_CACHE", None)
+        # As an installed package has: bytecode (a session that sets PYTHONDONTWRITEBYTECODE recompiles
+        # skeljax's sources in every process, 0.5-1 s measured under load).
+        env.pop("PYTHONDONTWRITEBYTECODE", None)
         jax_only = dict(env, SKELJAX_PROGRAM_CACHE="off")
         refine = ["refine", str(src), "-o", str(tmp / "out.npz")]
         rows = {"no cache": [], "cold cache": [], "warm, JAX cache only": [], "warm cache": []}
