@@ -19,6 +19,8 @@ The minimiser does not depend on the change of variables, so derivatives through
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -38,7 +40,8 @@ class Solution(eqx.Module):
     **Fields:** `y` (joints `[frames, joints, 3]` m, the bone-length term's lengths), `bone_lengths`
     `[bones]` m, `steps`, `converged` (bool: optimistix reported success), `result` (the
     optimistix `RESULTS` item), `energy_initial`, `energy_final`, `term_values` (each term's
-    final weighted value, by name).
+    final weighted value, by name), `linear_steps` (the structured solvers' CG iterations, all
+    steps together; 0 for the others).
     """
 
     y: Unknowns
@@ -49,6 +52,7 @@ class Solution(eqx.Module):
     energy_initial: Float[Array, ""]
     energy_final: Float[Array, ""]
     term_values: dict[str, Float[Array, ""]]
+    linear_steps: Int[Array, ""] | int = 0
 
 
 class Preconditioner(eqx.Module):
@@ -187,6 +191,13 @@ def _reduced_energy(zx: Float[Array, "frames joints 3"], pargs) -> Float[Array, 
     return energy(terms, (joints, _lengths(length_term(terms), joints, data, y0[1])), data)
 
 
+def _offset_energy(dx: Float[Array, "frames joints 3"], args) -> Float[Array, ""]:
+    # The energy of `x0 + dx` with the lengths eliminated (the structured solvers' objective).
+    terms, data, y0 = args
+    joints = y0[0] + dx
+    return energy(terms, (joints, _lengths(length_term(terms), joints, data, y0[1])), data)
+
+
 def implicit_adjoint(rtol: float = 1e-8, atol: float = 1e-8, max_steps: int = 2000) -> optx.ImplicitAdjoint:
     """Implicit-function-theorem adjoint with matrix-free CG (the default dense solve of
     optimistix materialises the n×n Hessian: out of memory beyond a few hundred frames)."""
@@ -225,18 +236,22 @@ def solve(
         )
     terms = tuple(terms)
     owner = length_term(terms)
-    precond = jax.lax.stop_gradient(preconditioner(terms, y0, data))
-    sol = optx.minimise(
-        _reduced_energy,
-        solver,
-        jnp.zeros_like(y0[0]),
-        (terms, data, y0, precond),
-        max_steps=max_steps,
-        throw=False,
-        adjoint=implicit_adjoint() if adjoint is None else adjoint,
-        tags=frozenset({lx.symmetric_tag, lx.positive_semidefinite_tag}),
-    )
-    joints = y0[0] + precond(sol.value)
+    adjoint = implicit_adjoint() if adjoint is None else adjoint
+    tags = frozenset({lx.symmetric_tag, lx.positive_semidefinite_tag})
+    if isinstance(solver, AbstractStructuredSolver):
+        problem = jax.lax.stop_gradient(ResidualProblem.build(terms, y0, data))
+        sol = optx.minimise(
+            _offset_energy, solver, jnp.zeros_like(y0[0]), (terms, data, y0), options={"problem": problem},
+            max_steps=max_steps, throw=False, adjoint=adjoint, tags=tags,
+        )
+        joints = y0[0] + sol.value
+    else:
+        precond = jax.lax.stop_gradient(preconditioner(terms, y0, data))
+        sol = optx.minimise(
+            _reduced_energy, solver, jnp.zeros_like(y0[0]), (terms, data, y0, precond),
+            max_steps=max_steps, throw=False, adjoint=adjoint, tags=tags,
+        )
+        joints = y0[0] + precond(sol.value)
     y = (joints, _lengths(owner, joints, data, y0[1]))
     bone_lengths = _mean_bone_lengths(joints, data) if owner is None else owner.bone_lengths(y[1], data)
     return Solution(
@@ -248,4 +263,302 @@ def solve(
         energy_initial=energy(terms, y0, data),
         energy_final=energy(terms, y, data),
         term_values=energy_terms(terms, y, data),
+        linear_steps=sol.stats.get("cg_steps", jnp.zeros((), jnp.int32)),
     )
+
+
+# ---------------------------------------------------------------------------------------
+# Gauss–Newton / Levenberg–Marquardt on the residuals, with a structured preconditioner
+
+
+class TreePreconditioner(eqx.Module):
+    """`P⁻¹ v` for the per-frame block matrix `P = D + Σ_bones S_b` (3×3 blocks): `D` the joints'
+    diagonal curvatures, `S_b` a bone's spring coupling of its two joints. The bone graph is a tree,
+    so eliminating leaves first factorises `P` exactly with no fill-in: cost ∝ frames·joints.
+
+    **Fields:** `inv` `[frames, joints, 3, 3]` the inverted pivot blocks; `coupling`
+    `[frames, bones, 3, 3]` `P[child, parent]`; `levels`: static `(children, parents)` bone index
+    tuples per tree depth, deepest first.
+    """
+
+    inv: Float[Array, "frames joints 3 3"]
+    coupling: Float[Array, "frames bones 3 3"]
+    levels: tuple[tuple[tuple[int, ...], tuple[int, ...], tuple[int, ...]], ...] = eqx.field(static=True)
+
+    @classmethod
+    def factor(
+        cls, diag: Float[Array, "frames joints 3 3"], springs: Float[Array, "frames bones 3 3"], data: EnergyArgs
+    ) -> TreePreconditioner:
+        """`P = diag + Σ_b springs_b ⊗ [[1, −1], [−1, 1]]` (bone `b` joins `data.parents[b]` to
+        `data.children[b]`), factorised by leaves-first elimination."""
+        children, parents = data.children, data.parents
+        ci, pi = jnp.asarray(children), jnp.asarray(parents)
+        blocks = diag.at[:, ci].add(springs).at[:, pi].add(springs)
+        coupling = -springs  # P[child, parent] (symmetric blocks: P[parent, child] = its transpose)
+        levels = _tree_levels(children, parents)
+        inv = jnp.zeros_like(blocks)
+        for bones, kids, pars in levels:
+            b, k, p = jnp.asarray(bones), jnp.asarray(kids), jnp.asarray(pars)
+            ik = _inv3(blocks[:, k])
+            inv = inv.at[:, k].set(ik)
+            c = coupling[:, b]
+            schur = jnp.einsum("fbji,fbjk,fbkl->fbil", c, ik, c)
+            blocks = blocks.at[:, p].add(-schur)
+        roots = sorted(set(range(diag.shape[1])) - set(children))
+        r = jnp.asarray(roots)
+        inv = inv.at[:, r].set(_inv3(blocks[:, r]))
+        return cls(inv=inv, coupling=coupling, levels=levels + ((tuple(roots), (), ()),))
+
+    def __call__(self, v: Float[Array, "frames joints 3"]) -> Float[Array, "frames joints 3"]:
+        *tree, (roots, _, _) = self.levels
+        b_vec = v
+        for bones, kids, pars in tree:
+            b, k, p = jnp.asarray(bones), jnp.asarray(kids), jnp.asarray(pars)
+            y = jnp.einsum("fbij,fbj->fbi", self.inv[:, k], b_vec[:, k])
+            b_vec = b_vec.at[:, p].add(-jnp.einsum("fbji,fbj->fbi", self.coupling[:, b], y))
+        r = jnp.asarray(roots)
+        x = jnp.zeros_like(v).at[:, r].set(jnp.einsum("fbij,fbj->fbi", self.inv[:, r], b_vec[:, r]))
+        for bones, kids, pars in reversed(tree):
+            b, k, p = jnp.asarray(bones), jnp.asarray(kids), jnp.asarray(pars)
+            rhs = b_vec[:, k] - jnp.einsum("fbij,fbj->fbi", self.coupling[:, b], x[:, p])
+            x = x.at[:, k].set(jnp.einsum("fbij,fbj->fbi", self.inv[:, k], rhs))
+        return x
+
+
+def _tree_levels(children: tuple[int, ...], parents: tuple[int, ...]):
+    """Bones grouped by the depth of their child joint, deepest first: `(bones, children, parents)`."""
+    parent = dict(zip(children, parents))
+    if len(parent) != len(children):
+        raise ValueError("the bone graph must be a tree (every joint the child of at most one bone)")
+
+    def depth(j):
+        d = 0
+        while j in parent:
+            j, d = parent[j], d + 1
+            if d > len(children):
+                raise ValueError("the bone graph has a cycle")
+        return d
+
+    by_depth: dict[int, list[int]] = {}
+    for b, c in enumerate(children):
+        by_depth.setdefault(depth(c), []).append(b)
+    return tuple(
+        (tuple(bs), tuple(children[b] for b in bs), tuple(parents[b] for b in bs))
+        for _, bs in sorted(by_depth.items(), reverse=True)
+    )
+
+
+def _inv3(a: Float[Array, "*batch 3 3"]) -> Float[Array, "*batch 3 3"]:
+    """Inverse of 3×3 matrices by the adjugate (symmetric positive definite here)."""
+    c00 = a[..., 1, 1] * a[..., 2, 2] - a[..., 1, 2] * a[..., 2, 1]
+    c01 = a[..., 1, 2] * a[..., 2, 0] - a[..., 1, 0] * a[..., 2, 2]
+    c02 = a[..., 1, 0] * a[..., 2, 1] - a[..., 1, 1] * a[..., 2, 0]
+    c10 = a[..., 0, 2] * a[..., 2, 1] - a[..., 0, 1] * a[..., 2, 2]
+    c11 = a[..., 0, 0] * a[..., 2, 2] - a[..., 0, 2] * a[..., 2, 0]
+    c12 = a[..., 0, 1] * a[..., 2, 0] - a[..., 0, 0] * a[..., 2, 1]
+    c20 = a[..., 0, 1] * a[..., 1, 2] - a[..., 0, 2] * a[..., 1, 1]
+    c21 = a[..., 0, 2] * a[..., 1, 0] - a[..., 0, 0] * a[..., 1, 2]
+    c22 = a[..., 0, 0] * a[..., 1, 1] - a[..., 0, 1] * a[..., 1, 0]
+    det = a[..., 0, 0] * c00 + a[..., 0, 1] * c01 + a[..., 0, 2] * c02
+    adj = jnp.stack([jnp.stack([c00, c10, c20], -1), jnp.stack([c01, c11, c21], -1), jnp.stack([c02, c12, c22], -1)], -2)
+    return adj / det[..., None, None]
+
+
+class ResidualProblem(eqx.Module):
+    """What a `AbstractStructuredSolver` reads from `options["problem"]`: the energy as stacked
+    residuals of the joint offsets `dx` (`x = x0 + dx`, the lengths eliminated by variable
+    projection) and a structured curvature model for the preconditioner.
+
+    **Fields:** `terms`, `data`, `y0` (as for `solve`), `fixed_diag` `[frames, joints, 3]`: the
+    probed Hessian diagonal of the terms that give no `curvature` (computed once, at `y0`).
+    """
+
+    terms: tuple[AbstractTerm, ...]
+    data: EnergyArgs
+    y0: Unknowns
+    fixed_diag: Float[Array, "frames joints 3"]
+
+    @classmethod
+    def build(cls, terms: tuple[AbstractTerm, ...], y0: Unknowns, data: EnergyArgs) -> ResidualProblem:
+        fixed = jnp.zeros_like(y0[0])
+        for term in terms:
+            if term.curvature(y0, data) is None and _springs(term, y0, data) is None:
+                fixed = fixed + probed_curvature(term, y0, data)
+        return cls(terms=tuple(terms), data=data, y0=y0, fixed_diag=fixed)
+
+    def unknowns(self, dx: Float[Array, "frames joints 3"]) -> Unknowns:
+        joints = self.y0[0] + dx
+        return joints, _lengths(length_term(self.terms), joints, self.data, self.y0[1])
+
+    def residuals(self, dx: Float[Array, "frames joints 3"]) -> tuple[Float[Array, "..."], ...]:
+        """`sqrt(weight_k) r_k` for every term: `energy = Σ_k |·|²`."""
+        y = self.unknowns(dx)
+        return tuple(jnp.sqrt(t.weight) * t.residuals(y, self.data) for t in self.terms)
+
+    def model(
+        self, dx: Float[Array, "frames joints 3"], damping: Float[Array, ""]
+    ) -> tuple[TreePreconditioner, Float[Array, "frames joints 3"]]:
+        """At `x0 + dx`: the tree-factorised `P ≈ JᵀJ + Λ` (`JᵀJ`: half the Gauss–Newton Hessian
+        of the energy) and the Levenberg–Marquardt damping `Λ = damping·diag(P₀)` (Marquardt's
+        scaling, floored so that joints no term constrains stay invertible). Bone-length terms
+        contribute spring blocks, the others their diagonal curvature (`AbstractTerm.curvature`,
+        or the probed one)."""
+        y = self.unknowns(dx)
+        diag = self.fixed_diag
+        springs = jnp.zeros((dx.shape[0], len(self.data.children), 3, 3), dx.dtype)
+        for term in self.terms:
+            s = _springs(term, y, self.data)
+            if s is not None:
+                springs = springs + term.weight * s
+                continue
+            c = term.curvature(y, self.data)
+            if c is not None:
+                diag = diag + term.weight * c
+        diag = 0.5 * diag  # curvature() is of Σ r², i.e. 2 JᵀJ
+        eye = jnp.eye(3, dtype=dx.dtype)
+        ci, pi = jnp.asarray(self.data.children), jnp.asarray(self.data.parents)
+        spring_diag = jnp.zeros_like(dx).at[:, ci].add(jnp.diagonal(springs, axis1=-2, axis2=-1))
+        spring_diag = spring_diag.at[:, pi].add(jnp.diagonal(springs, axis1=-2, axis2=-1))
+        scale = diag + spring_diag
+        floor = 1e-6 * jnp.maximum(jnp.max(scale), 1e-12)
+        lam = damping * jnp.maximum(scale, floor) + floor
+        return TreePreconditioner.factor((diag + lam)[..., None] * eye, springs, self.data), lam
+
+
+def _springs(term: AbstractTerm, y: Unknowns, data: EnergyArgs) -> Float[Array, "frames bones 3 3"] | None:
+    """`n nᵀ` per bone and frame for the bone-length terms (residual `|v_child − v_parent| − l`:
+    its Gauss–Newton block couples the bone's two joints along the bone), else `None`."""
+    from ._energy import AbstractBoneLengthTerm
+
+    if not isinstance(term, AbstractBoneLengthTerm):
+        return None
+    d = data.bone_vectors(y[0])
+    n = d / jnp.sqrt(jnp.sum(d * d, axis=-1, keepdims=True) + 1e-12)
+    return data.frame_mask[:, None, None, None] * n[..., :, None] * n[..., None, :]
+
+
+class _GNState(eqx.Module):
+    mu: Float[Array, ""]
+    nu: Float[Array, ""]
+    value: Float[Array, ""]
+    last_step: Float[Array, ""]
+    done: Bool[Array, ""]
+    cg_steps: Int[Array, ""]
+    rejected: Int[Array, ""]
+
+
+def _dot(a, b):
+    return sum(jnp.sum(x * y) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
+
+
+class AbstractStructuredSolver(optx.AbstractMinimiser):
+    """A minimiser of a skeljax energy that reads the energy's residual form from
+    `options["problem"]` (a `ResidualProblem`; `solve` passes it) instead of only the scalar `fn`,
+    and works on the joint offsets directly (no change of variables). `fn` stays the energy, so
+    optimistix's implicit adjoint differentiates the original problem."""
+
+
+class GaussNewtonCG(AbstractStructuredSolver):
+    """Levenberg–Marquardt on the terms' residuals with a matrix-free, tree-preconditioned CG.
+
+    Each step linearises the stacked residuals `r(x)` (`jax.linearize`), solves
+    `(JᵀJ + Λ) δ = −Jᵀr` by conjugate gradients (`JᵀJ v` by a JVP and its transpose), preconditioned
+    by `TreePreconditioner` (per-frame joint blocks with the bones' spring couplings, exact on the
+    bone tree), and accepts the step when the energy falls (gain ratio > 0; actual and predicted
+    decreases are summed elementwise, `Σ (r₀ − r₁)(r₀ + r₁)`, so that they stay accurate in float32
+    near the optimum). The damping `Λ = μ·diag` follows Nielsen's rule.
+
+    **Fields:**
+
+    - `rtol`, `atol`: stop when the largest accepted joint step is below `atol + rtol·max|x|`
+      (metres: `atol = 1e-6` stops within ≈ 0.001 mm of a converged iteration).
+    - `cg_rtol`: relative residual at which CG stops (inexact Newton); `cg_max_steps`: its cap.
+    - `damping`: the initial `μ`.
+    """
+
+    rtol: float = 1e-6
+    atol: float = 1e-6
+    norm: Callable = eqx.field(default=optx.max_norm, static=True)
+    cg_rtol: float = 1e-2
+    cg_max_steps: int = 50
+    damping: float = 1e-3
+
+    def init(self, fn, y, args, options, f_struct, aux_struct, tags):
+        dtype = y.dtype
+        return _GNState(
+            mu=jnp.asarray(self.damping, dtype), nu=jnp.asarray(2.0, dtype), value=jnp.asarray(jnp.inf, dtype),
+            last_step=jnp.asarray(jnp.inf, dtype), done=jnp.asarray(False), cg_steps=jnp.zeros((), jnp.int32),
+            rejected=jnp.zeros((), jnp.int32),
+        )
+
+    def step(self, fn, y, args, options, state, tags):
+        problem = _problem(options)
+        r0, lin = jax.linearize(problem.residuals, y)
+        lin_t = jax.linear_transpose(lin, y)
+        g = lin_t(r0)[0]
+        value = _dot(r0, r0)
+        precond, lam = problem.model(y, state.mu)
+
+        def matvec(v):
+            return lin_t(lin(v))[0] + lam * v
+
+        delta, iters = _pcg(matvec, -g, precond, self.cg_rtol, self.cg_max_steps)
+        r1 = problem.residuals(y + delta)
+        jd = lin(delta)
+        actual = sum(jnp.sum((a - b) * (a + b)) for a, b in zip(r0, r1))  # Σ r₀² − Σ r₁²
+        predicted = -sum(jnp.sum(j * (2.0 * a + j)) for j, a in zip(jd, r0))
+        ratio = actual / jnp.maximum(predicted, jnp.finfo(y.dtype).tiny)
+        ok = jnp.isfinite(actual) & (actual > 0) & (ratio > 1e-4)
+        size = jnp.max(jnp.abs(delta))
+        new_y = jnp.where(ok, y + delta, y)
+        shrink = jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * ratio - 1.0) ** 3)
+        mu = jnp.where(ok, state.mu * shrink, state.mu * state.nu)
+        nu = jnp.where(ok, 2.0, 2.0 * state.nu)
+        tol = self.atol + self.rtol * jnp.max(jnp.abs(problem.y0[0] + new_y))
+        small = size <= tol
+        # Converged: an accepted step below tolerance, or a rejected one so small that float
+        # rounding, not the model, decides the energy change.
+        done = small | (~ok & (size <= 10.0 * tol)) | (predicted <= 0)
+        new_state = _GNState(
+            mu=mu, nu=nu, value=jnp.where(ok, value - actual, value), last_step=size, done=done,
+            cg_steps=state.cg_steps + iters, rejected=state.rejected + jnp.where(ok, 0, 1),
+        )
+        return new_y, new_state, None
+
+    def terminate(self, fn, y, args, options, state, tags):
+        return state.done, optx.RESULTS.successful
+
+    def postprocess(self, fn, y, aux, args, options, state, tags, result):
+        return y, aux, {"cg_steps": state.cg_steps, "rejected": state.rejected}
+
+
+def _problem(options) -> ResidualProblem:
+    problem = options.get("problem") if options else None
+    if not isinstance(problem, ResidualProblem):
+        raise ValueError("a skeljax structured solver needs options={'problem': ResidualProblem}; call skeljax.solve")
+    return problem
+
+
+def _pcg(matvec, b, precond, rtol, max_steps):
+    """Preconditioned conjugate gradients for `A x = b` from `x = 0`; stops at `|r| ≤ rtol |b|`."""
+    z = precond(b)
+    rz = jnp.sum(b * z)
+    bnorm2 = jnp.sum(b * b)
+
+    def cond(c):
+        _, r, _, _, k = c
+        return (k < max_steps) & (jnp.sum(r * r) > rtol**2 * bnorm2)
+
+    def body(c):
+        x, r, p, rz, k = c
+        ap = matvec(p)
+        alpha = rz / jnp.sum(p * ap)
+        x = x + alpha * p
+        r = r - alpha * ap
+        z = precond(r)
+        rz_new = jnp.sum(r * z)
+        p = z + (rz_new / rz) * p
+        return x, r, p, rz_new, k + 1
+
+    x, _, _, _, k = jax.lax.while_loop(cond, body, (jnp.zeros_like(b), b, z, rz, jnp.zeros((), jnp.int32)))
+    return x, k
