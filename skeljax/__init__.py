@@ -65,7 +65,15 @@ from ._timegrid import (
     grid_period as grid_period,
     to_time_grid as to_time_grid,
 )
-from ._solve import Solution as Solution, initial_unknowns as initial_unknowns, solve as solve
+from ._solve import (
+    AbstractStructuredSolver as AbstractStructuredSolver,
+    GaussNewtonCG as GaussNewtonCG,
+    ResidualProblem as ResidualProblem,
+    Solution as Solution,
+    TreePreconditioner as TreePreconditioner,
+    initial_unknowns as initial_unknowns,
+    solve as solve,
+)
 from ._stream import (
     MultiStream as MultiStream,
     Stream as Stream,

@@ -35,6 +35,7 @@ from jaxtyping import Array, Float
 
 from . import _energy as E
 from ._energy import AbstractTerm, _scalar, length_term
+from ._solve import GaussNewtonCG
 from ._swaps import AbstractSwapRepair, ViterbiSwaps
 from ._weighting import AbstractWeighting, PaperWeighting, TrustedWeighting
 
@@ -84,7 +85,7 @@ class TrustOptions(eqx.Module):
 
 
 # Solver names the CLI's `--solver` takes (a boundary convenience; configs hold the objects).
-SOLVERS = {"lbfgs": optx.LBFGS, "bfgs": optx.BFGS, "nonlinear_cg": optx.NonlinearCG}
+SOLVERS = {"lbfgs": optx.LBFGS, "bfgs": optx.BFGS, "nonlinear_cg": optx.NonlinearCG, "gauss_newton": GaussNewtonCG}
 DEFAULT_TOLERANCE = 1e-6
 
 # Weight names shared by several terms or naming a built-in term to add when absent.
@@ -276,7 +277,7 @@ class RefineConfig(eqx.Module):
         `trust`, `solver`, `max_steps`); a weight by name (`lambda1`, `lambda2`, `lambda_accel`,
         `damping`, or a term's name); a field of the weighting (`sigma`, `unreliable_weight`, …),
         of `reference` (`init_frames`, …) or of `trust` (`bone_tolerance`, …); `rtol`, `atol`
-        (the solver's); `solver` also as a name (`"lbfgs"`, `"bfgs"`, `"nonlinear_cg"`)."""
+        (the solver's); `solver` also as a name (`"lbfgs"`, `"bfgs"`, `"nonlinear_cg"`, `"gauss_newton"`)."""
         return _replace(self, changes)
 
     # -- serialisation ---------------------------------------------------------------
@@ -460,6 +461,7 @@ def _builtin_classes() -> dict[str, type]:
         for name, obj in vars(module).items():
             if isinstance(obj, type) and issubclass(obj, eqx.Module) and not name.startswith("_"):
                 classes[name] = obj
+    classes["GaussNewtonCG"] = GaussNewtonCG
     classes["ReferenceLengthOptions"] = ReferenceLengthOptions
     classes["TrustOptions"] = TrustOptions
     return classes

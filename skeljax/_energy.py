@@ -112,6 +112,13 @@ class AbstractTerm(eqx.Module):
         for the solver's preconditioner; `None` (the default): the solver estimates it."""
         return None
 
+    def bone_springs(self, y: Unknowns, data: EnergyArgs) -> Float[Array, "frames bones 3 3"] | None:
+        """Where the term's Gauss–Newton Hessian of `Σ r²` (without `weight`) in the joints is a sum
+        of per-bone springs `Σ_b S_b ⊗ [[1, −1], [−1, 1]]` coupling each bone's two joints: the 3×3
+        blocks `S_b` per frame (the structured solvers' tree preconditioner takes them instead of
+        `curvature`). `None` (the default) otherwise."""
+        return None
+
     def temporal_stiffness(self, data: EnergyArgs) -> Float[Array, ""] | None:
         """`s` where the term is `s · Σ_t |x(t+1) − 2x(t) + x(t−1)|²` (without `weight`): the solver
         then preconditions it by a tridiagonal factor instead of its diagonal. `None` otherwise."""
@@ -226,6 +233,14 @@ def _bone_curvature(joints, data) -> Float[Array, "frames joints 3"]:
     return jnp.zeros_like(joints).at[:, children].add(gn).at[:, parents].add(gn)
 
 
+def _bone_springs(joints, data) -> Float[Array, "frames bones 3 3"]:
+    # Residual |v_child − v_parent| − l: its Gauss–Newton block couples the bone's joints along
+    # the bone direction n, `2 n nᵀ` (of Σ r²).
+    d = data.bone_vectors(joints)
+    n = d / jnp.sqrt(jnp.sum(d * d, axis=-1, keepdims=True) + 1e-12)
+    return 2.0 * data.frame_mask[:, None, None, None] * n[..., :, None] * n[..., None, :]
+
+
 def _mean_bone_lengths(joints, data) -> Float[Array, " bones"]:
     """Each bone's mean length over the real frames."""
     lengths = jnp.sum(data.frame_mask[:, None] * safe_norm(data.bone_vectors(joints)), axis=0)
@@ -246,6 +261,9 @@ class SymmetricBoneLengthTerm(AbstractBoneLengthTerm):
 
     def curvature(self, y, data):
         return _bone_curvature(y[0], data)
+
+    def bone_springs(self, y, data):
+        return _bone_springs(y[0], data)
 
     def initial_lengths(self, data):
         return data.reference_lengths
@@ -276,6 +294,9 @@ class PerBoneLengthTerm(AbstractBoneLengthTerm):
     def curvature(self, y, data):
         return _bone_curvature(y[0], data)
 
+    def bone_springs(self, y, data):
+        return _bone_springs(y[0], data)
+
     def initial_lengths(self, data):
         return data.reference_lengths[jnp.asarray(data.group)]
 
@@ -300,6 +321,9 @@ class KnownBoneLengthTerm(AbstractBoneLengthTerm):
 
     def curvature(self, y, data):
         return _bone_curvature(y[0], data)
+
+    def bone_springs(self, y, data):
+        return _bone_springs(y[0], data)
 
     def initial_lengths(self, data):
         return self.lengths

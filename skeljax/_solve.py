@@ -28,7 +28,15 @@ import lineax as lx
 import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
 
-from ._energy import AbstractTerm, EnergyArgs, Unknowns, _mean_bone_lengths, energy, energy_terms, length_term
+from ._energy import (
+    AbstractTerm,
+    EnergyArgs,
+    Unknowns,
+    _mean_bone_lengths,
+    energy,
+    energy_terms,
+    length_term,
+)
 
 # Dense BFGS stores an n×n inverse Hessian: refuse sizes that would take gigabytes.
 MAX_DENSE_UNKNOWNS = 6000
@@ -287,11 +295,14 @@ class TreePreconditioner(eqx.Module):
 
     @classmethod
     def factor(
-        cls, diag: Float[Array, "frames joints 3 3"], springs: Float[Array, "frames bones 3 3"], data: EnergyArgs
+        cls,
+        diag: Float[Array, "frames joints 3 3"],
+        springs: Float[Array, "frames bones 3 3"],
+        children: tuple[int, ...],
+        parents: tuple[int, ...],
     ) -> TreePreconditioner:
-        """`P = diag + Σ_b springs_b ⊗ [[1, −1], [−1, 1]]` (bone `b` joins `data.parents[b]` to
-        `data.children[b]`), factorised by leaves-first elimination."""
-        children, parents = data.children, data.parents
+        """`P = diag + Σ_b springs_b ⊗ [[1, −1], [−1, 1]]` (bone `b` joins `parents[b]` to
+        `children[b]`), factorised by leaves-first elimination."""
         ci, pi = jnp.asarray(children), jnp.asarray(parents)
         blocks = diag.at[:, ci].add(springs).at[:, pi].add(springs)
         coupling = -springs  # P[child, parent] (symmetric blocks: P[parent, child] = its transpose)
@@ -382,7 +393,7 @@ class ResidualProblem(eqx.Module):
     def build(cls, terms: tuple[AbstractTerm, ...], y0: Unknowns, data: EnergyArgs) -> ResidualProblem:
         fixed = jnp.zeros_like(y0[0])
         for term in terms:
-            if term.curvature(y0, data) is None and _springs(term, y0, data) is None:
+            if term.curvature(y0, data) is None and term.bone_springs(y0, data) is None:
                 fixed = fixed + probed_curvature(term, y0, data)
         return cls(terms=tuple(terms), data=data, y0=y0, fixed_diag=fixed)
 
@@ -390,7 +401,7 @@ class ResidualProblem(eqx.Module):
         joints = self.y0[0] + dx
         return joints, _lengths(length_term(self.terms), joints, self.data, self.y0[1])
 
-    def residuals(self, dx: Float[Array, "frames joints 3"]) -> tuple[Float[Array, "..."], ...]:
+    def residuals(self, dx: Float[Array, "frames joints 3"]) -> tuple[Float[Array, ...], ...]:
         """`sqrt(weight_k) r_k` for every term: `energy = Σ_k |·|²`."""
         y = self.unknowns(dx)
         return tuple(jnp.sqrt(t.weight) * t.residuals(y, self.data) for t in self.terms)
@@ -407,14 +418,14 @@ class ResidualProblem(eqx.Module):
         diag = self.fixed_diag
         springs = jnp.zeros((dx.shape[0], len(self.data.children), 3, 3), dx.dtype)
         for term in self.terms:
-            s = _springs(term, y, self.data)
+            s = term.bone_springs(y, self.data)
             if s is not None:
                 springs = springs + term.weight * s
                 continue
             c = term.curvature(y, self.data)
             if c is not None:
                 diag = diag + term.weight * c
-        diag = 0.5 * diag  # curvature() is of Σ r², i.e. 2 JᵀJ
+        diag, springs = 0.5 * diag, 0.5 * springs  # curvature() and bone_springs() are of Σ r²: 2 JᵀJ
         eye = jnp.eye(3, dtype=dx.dtype)
         ci, pi = jnp.asarray(self.data.children), jnp.asarray(self.data.parents)
         spring_diag = jnp.zeros_like(dx).at[:, ci].add(jnp.diagonal(springs, axis1=-2, axis2=-1))
@@ -422,19 +433,7 @@ class ResidualProblem(eqx.Module):
         scale = diag + spring_diag
         floor = 1e-6 * jnp.maximum(jnp.max(scale), 1e-12)
         lam = damping * jnp.maximum(scale, floor) + floor
-        return TreePreconditioner.factor((diag + lam)[..., None] * eye, springs, self.data), lam
-
-
-def _springs(term: AbstractTerm, y: Unknowns, data: EnergyArgs) -> Float[Array, "frames bones 3 3"] | None:
-    """`n nᵀ` per bone and frame for the bone-length terms (residual `|v_child − v_parent| − l`:
-    its Gauss–Newton block couples the bone's two joints along the bone), else `None`."""
-    from ._energy import AbstractBoneLengthTerm
-
-    if not isinstance(term, AbstractBoneLengthTerm):
-        return None
-    d = data.bone_vectors(y[0])
-    n = d / jnp.sqrt(jnp.sum(d * d, axis=-1, keepdims=True) + 1e-12)
-    return data.frame_mask[:, None, None, None] * n[..., :, None] * n[..., None, :]
+        return TreePreconditioner.factor((diag + lam)[..., None] * eye[None, None], springs, self.data.children, self.data.parents), lam
 
 
 class _GNState(eqx.Module):
@@ -535,7 +534,7 @@ class GaussNewtonCG(AbstractStructuredSolver):
 def _problem(options) -> ResidualProblem:
     problem = options.get("problem") if options else None
     if not isinstance(problem, ResidualProblem):
-        raise ValueError("a skeljax structured solver needs options={'problem': ResidualProblem}; call skeljax.solve")
+        raise TypeError("a skeljax structured solver needs options={'problem': ResidualProblem}; call skeljax.solve")
     return problem
 
 

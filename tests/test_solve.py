@@ -1,10 +1,18 @@
-"""The solver's preconditioner: Thomas factors and linear recurrences against dense references."""
+"""The solvers: the temporal preconditioner (Thomas factors, linear recurrences) and the tree one against
+dense references; the Gauss–Newton solver against L-BFGS, in float32, for a user's term, through
+derivatives and the configuration."""
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 import pytest
+from helpers import noisy_clip
 
+import skeljax
+from skeljax import GaussNewtonCG, RefineConfig, TreePreconditioner, solve
+from skeljax._refine import clip_arrays, prepare
 from skeljax._solve import Preconditioner, linear_recurrence
 
 
@@ -39,3 +47,115 @@ def test_linear_recurrence_matches_a_loop(reverse):
         prev = a[t] * prev + b[t]
         expected[t] = prev
     np.testing.assert_allclose(y, expected, rtol=1e-12, atol=1e-12)
+
+
+# ---------------------------------------------------------------------------------------
+# The structured Gauss–Newton solver
+
+
+def _tree_system(n_frames, seed=0):
+    parents, children = (0, 1, 1, 3, 0, 5, 5), (1, 2, 3, 4, 5, 6, 7)
+    rng = np.random.default_rng(seed)
+    a = rng.normal(size=(n_frames, 8, 3, 3))
+    diag = np.einsum("fjab,fjcb->fjac", a, a) + 0.1 * np.eye(3)
+    n = rng.normal(size=(n_frames, len(children), 3))
+    springs = 2.0 * n[..., :, None] * n[..., None, :]
+    dense = np.zeros((n_frames, 24, 24))
+    for j in range(8):
+        dense[:, 3 * j : 3 * j + 3, 3 * j : 3 * j + 3] += diag[:, j]
+    for b, (p, c) in enumerate(zip(parents, children)):
+        for i, k, sign in ((c, c, 1), (p, p, 1), (c, p, -1), (p, c, -1)):
+            dense[:, 3 * i : 3 * i + 3, 3 * k : 3 * k + 3] += sign * springs[:, b]
+    return diag, springs, children, parents, dense
+
+
+@pytest.mark.parametrize("n_frames", [1, 5])
+def test_tree_preconditioner_solves_the_block_system(n_frames):
+    diag, springs, children, parents, dense = _tree_system(n_frames)
+    precond = TreePreconditioner.factor(jnp.asarray(diag), jnp.asarray(springs), children, parents)
+    v = np.random.default_rng(1).normal(size=(n_frames, 8, 3))
+    expected = np.linalg.solve(dense, v.reshape(n_frames, 24)[..., None])[..., 0]
+    np.testing.assert_allclose(np.asarray(precond(jnp.asarray(v))).reshape(n_frames, 24), expected, rtol=1e-9, atol=1e-10)
+
+
+class _UserVelocity(skeljax.AbstractTerm):
+    """A user's term: residuals only (no curvature, no springs)."""
+
+    weight: jax.Array = eqx.field(default=0.5, converter=jnp.asarray)
+    name: str = eqx.field(default="user_velocity", static=True)
+
+    def residuals(self, y, data):
+        m = data.frame_mask[1:] * data.frame_mask[:-1]
+        return jnp.sqrt(m)[:, None, None] * (y[0][1:] - y[0][:-1])
+
+
+@pytest.fixture(scope="module")
+def clip32():
+    _, clip = noisy_clip(32, sigma=0.03)
+    config = RefineConfig()
+    return config.terms, eqx.filter_jit(prepare)(clip_arrays(clip), config, clip.topology)
+
+
+@eqx.filter_jit
+def _solve(terms, y0, data, solver):
+    return solve(terms, y0, data, solver=solver, max_steps=1000)
+
+
+def _cast(tree, dtype):
+    return jax.tree_util.tree_map(lambda a: a.astype(dtype) if eqx.is_inexact_array(a) else a, tree)
+
+
+def _max_mm(a, b):
+    return 1e3 * float(np.max(np.linalg.norm(np.asarray(a, np.float64) - np.asarray(b, np.float64), axis=-1)))
+
+
+def test_gauss_newton_reaches_the_lbfgs_optimum_in_few_steps(clip32):
+    terms, p = clip32
+    ref = _solve(terms, p.y0, p.data, optx.LBFGS(rtol=1e-11, atol=1e-11))
+    gn = _solve(terms, p.y0, p.data, GaussNewtonCG())
+    assert bool(ref.converged) and bool(gn.converged)
+    assert _max_mm(gn.y[0], ref.y[0]) < 0.05  # default atol = 1e-6 m: measured 0.011 mm here
+    assert float(gn.energy_final) <= float(ref.energy_final) * (1 + 1e-9)
+    assert int(gn.steps) <= 20 < int(ref.steps) and int(gn.linear_steps) > int(gn.steps)
+    # float32: within 0.1 mm of the float64 optimum (L-BFGS stalls where float32 no longer
+    # resolves the energy; the gain ratio here is summed elementwise).
+    gn32 = _solve(_cast(terms, jnp.float32), _cast(p.y0, jnp.float32), _cast(p.data, jnp.float32), GaussNewtonCG())
+    assert gn32.y[0].dtype == jnp.float32 and bool(gn32.converged)
+    assert _max_mm(gn32.y[0], ref.y[0]) < 0.1
+
+
+def test_gauss_newton_generic_path_for_a_users_term(clip32):
+    terms, p = clip32
+    builtin = (*terms[:3], skeljax.VelocityTerm(0.5), skeljax.DampingTerm())
+    user = (*terms[:3], _UserVelocity(0.5), skeljax.DampingTerm())
+    a = _solve(builtin, p.y0, p.data, GaussNewtonCG())
+    b = _solve(user, p.y0, p.data, GaussNewtonCG())
+    assert bool(a.converged) and bool(b.converged)
+    assert _max_mm(a.y[0], b.y[0]) < 1e-3
+    assert int(b.steps) <= 2 * int(a.steps) and int(b.linear_steps) <= 2 * int(a.linear_steps)
+
+
+def test_gauss_newton_derivatives_through_the_solve_match_finite_differences(clip32):
+    terms, p = clip32
+    v = jnp.asarray(np.random.default_rng(0).normal(size=p.y0[0].shape))
+    solver = GaussNewtonCG(rtol=0.0, atol=1e-12, cg_rtol=1e-8)
+
+    def loss(log_w):
+        ts = (*terms[:3], terms[3].with_weight(jnp.exp(log_w)), *terms[4:])
+        return jnp.sum(_solve(ts, p.y0, p.data, solver).y[0] * v)
+
+    w0 = jnp.log(terms[3].weight)
+    g = float(jax.grad(loss)(w0))
+    h = 1e-4
+    fd = (float(loss(w0 + h)) - float(loss(w0 - h))) / (2 * h)
+    assert g == pytest.approx(fd, rel=1e-4, abs=1e-9)
+
+
+def test_gauss_newton_is_a_config_solver():
+    config = RefineConfig(solver="gauss_newton")
+    assert isinstance(config.solver, GaussNewtonCG)
+    back = RefineConfig.from_dict(config.to_dict())
+    assert isinstance(back.solver, GaussNewtonCG) and back.solver.cg_rtol == config.solver.cg_rtol
+    assert config.replace(atol=1e-7).solver.atol == 1e-7
+    custom = RefineConfig(solver=GaussNewtonCG(cg_rtol=0.3, cg_max_steps=20))
+    assert RefineConfig.from_json(custom.to_json()).solver.cg_max_steps == 20
