@@ -393,8 +393,7 @@ class ResidualProblem(eqx.Module):
     def build(cls, terms: tuple[AbstractTerm, ...], y0: Unknowns, data: EnergyArgs) -> ResidualProblem:
         fixed = jnp.zeros_like(y0[0])
         for term in terms:
-            hinted = term.bone_springs(y0, data) is not None or term.temporal_stiffness(data) is not None
-            if not hinted and term.curvature(y0, data) is None:
+            if term.curvature(y0, data) is None and term.bone_springs(y0, data) is None:
                 fixed = fixed + probed_curvature(term, y0, data)
         return cls(terms=tuple(terms), data=data, y0=y0, fixed_diag=fixed)
 
@@ -407,149 +406,34 @@ class ResidualProblem(eqx.Module):
         y = self.unknowns(dx)
         return tuple(jnp.sqrt(t.weight) * t.residuals(y, self.data) for t in self.terms)
 
-    def model(self, dx: Float[Array, "frames joints 3"], damping: Float[Array, ""]) -> tuple[Callable, Float[Array, "frames joints 3"]]:
-        """At `x0 + dx`: a preconditioner `v ↦ P⁻¹ v` for `JᵀJ + Λ` (`JᵀJ`: half the Gauss–Newton
-        Hessian of the energy) and the Levenberg–Marquardt damping `Λ = damping·diag(JᵀJ)`
-        (Marquardt's scaling, floored so that joints no term constrains stay invertible).
-
-        The model `H̃ = B + A` of `JᵀJ + Λ`: `B` per frame, the bone-length terms' spring blocks
-        (`bone_springs`) plus every other term's diagonal curvature (`curvature`, or the probed one)
-        plus `Λ`; `A` the second-difference penalties (`temporal_stiffness`) along time. Without
-        those, `P = B` (`TreePreconditioner`, exact). With them, `P⁻¹` is the symmetric
-        multiplicative Schwarz sweep `T̂, B̂, T̂` over the two exactly solvable parts (`T̂`: `A` plus
-        a Gershgorin bound of `B`'s joint blocks, pentadiagonal per joint and coordinate; `B̂`: `B`
-        plus `A`'s diagonal, the tree): symmetric positive definite because `2T̂ − H̃ ⪰ 0`.
-        """
+    def model(
+        self, dx: Float[Array, "frames joints 3"], damping: Float[Array, ""]
+    ) -> tuple[TreePreconditioner, Float[Array, "frames joints 3"]]:
+        """At `x0 + dx`: the tree-factorised `P ≈ JᵀJ + Λ` (`JᵀJ`: half the Gauss–Newton Hessian
+        of the energy) and the Levenberg–Marquardt damping `Λ = damping·diag(P₀)` (Marquardt's
+        scaling, floored so that joints no term constrains stay invertible). Bone-length terms
+        contribute spring blocks, the others their diagonal curvature (`AbstractTerm.curvature`,
+        or the probed one)."""
         y = self.unknowns(dx)
         diag = self.fixed_diag
         springs = jnp.zeros((dx.shape[0], len(self.data.children), 3, 3), dx.dtype)
-        stiffness = jnp.zeros((), dx.dtype)
-        temporal = False
         for term in self.terms:
             s = term.bone_springs(y, self.data)
             if s is not None:
                 springs = springs + term.weight * s
                 continue
-            st = term.temporal_stiffness(self.data)
-            if st is not None:
-                stiffness, temporal = stiffness + term.weight * st, True
-                continue
             c = term.curvature(y, self.data)
             if c is not None:
                 diag = diag + term.weight * c
         diag, springs = 0.5 * diag, 0.5 * springs  # curvature() and bone_springs() are of Σ r²: 2 JᵀJ
-        m3 = self.data.triple_mask() if dx.shape[0] >= 3 else jnp.zeros((0,), dx.dtype)
-        counts = jnp.zeros_like(self.data.frame_mask).at[2:].add(m3).at[1:-1].add(4.0 * m3).at[:-2].add(m3)
-        accel_diag = (stiffness * counts)[:, None, None]
+        eye = jnp.eye(3, dtype=dx.dtype)
         ci, pi = jnp.asarray(self.data.children), jnp.asarray(self.data.parents)
-        spring_diag = jnp.diagonal(springs, axis1=-2, axis2=-1)
-        spring_diag = jnp.zeros_like(dx).at[:, ci].add(spring_diag).at[:, pi].add(spring_diag)
-        scale = diag + spring_diag + accel_diag
+        spring_diag = jnp.zeros_like(dx).at[:, ci].add(jnp.diagonal(springs, axis1=-2, axis2=-1))
+        spring_diag = spring_diag.at[:, pi].add(jnp.diagonal(springs, axis1=-2, axis2=-1))
+        scale = diag + spring_diag
         floor = 1e-6 * jnp.maximum(jnp.max(scale), 1e-12)
         lam = damping * jnp.maximum(scale, floor) + floor
-        eye = jnp.eye(3, dtype=dx.dtype)[None, None]
-        a = diag + lam
-        children, parents = self.data.children, self.data.parents
-        if not temporal:
-            return TreePreconditioner.factor(a[..., None] * eye, springs, children, parents), lam
-        tree = TreePreconditioner.factor((a + accel_diag)[..., None] * eye, springs, children, parents)
-        # Gershgorin bound of B's joint blocks diag(a) + Σ_bones at the joint S_b, per coordinate.
-        rows = jnp.sum(jnp.abs(springs), axis=-1)
-        bound = a + jnp.zeros_like(dx).at[:, ci].add(rows).at[:, pi].add(rows)
-        d, e, f = _second_difference_bands(m3, dx.shape[0], stiffness)
-        bands = Pentadiagonal.factor(bound + d[:, None, None], jnp.broadcast_to(e[:, None, None], dx.shape),
-                                     jnp.broadcast_to(f[:, None, None], dx.shape))
-        model = SchwarzPreconditioner(tree=tree, bands=bands, diag=a, springs=springs, stiffness=stiffness, m3=m3,
-                                      children=children, parents=parents)
-        return model, lam
-
-
-def _second_difference_bands(m3: Float[Array, " triples"], n_frames: int, c: Float[Array, ""]):
-    """Bands `(d, e, f)` (`[t, t]`, `[t, t+1]`, `[t, t+2]`, each `[frames]`) of `c Σ_s k_s k_sᵀ`,
-    `k_s = (1, −2, 1)` on frames `s, s+1, s+2` weighted by the triple mask."""
-    z = jnp.zeros((n_frames,), m3.dtype)
-    d = z.at[2:].add(m3).at[1:-1].add(4.0 * m3).at[:-2].add(m3)
-    e = z.at[:-2].add(-2.0 * m3).at[1:-1].add(-2.0 * m3)
-    f = z.at[:-2].add(m3)
-    return c * d, c * e, c * f
-
-
-class Pentadiagonal(eqx.Module):
-    """`A⁻¹ v` for symmetric pentadiagonal `A` along axis 0 (frames), every other position
-    independent, by its `L D Lᵀ` factors (computed once; each solve two `lax.scan`s).
-
-    **Fields** (`[frames, ...]`): `l1` `L[t, t−1]`, `l2` `L[t, t−2]`, `dinv` `1 / D[t]`.
-    """
-
-    l1: Float[Array, "frames ..."]
-    l2: Float[Array, "frames ..."]
-    dinv: Float[Array, "frames ..."]
-
-    @classmethod
-    def factor(cls, d: Float[Array, "frames ..."], e: Float[Array, "frames ..."], f: Float[Array, "frames ..."]) -> Pentadiagonal:
-        """`d`: diagonal, `e[t] = A[t, t+1]`, `f[t] = A[t, t+2]` (the last one/two unused)."""
-        e_prev = jnp.concatenate([jnp.zeros_like(e[:1]), e[:-1]])  # A[t−1, t]
-        f_prev = jnp.concatenate([jnp.zeros_like(f[:2]), f[:-2]])  # A[t−2, t]
-
-        def step(carry, x):
-            d1, d2, l1_prev = carry  # D[t−1], D[t−2], L[t−1, t−2]
-            dt, et, ft = x
-            l2 = ft / d2
-            l1 = (et - l2 * l1_prev * d2) / d1
-            dnew = dt - l1 * l1 * d1 - l2 * l2 * d2
-            return (dnew, d1, l1), (l1, l2, dnew)
-
-        one = jnp.ones_like(d[0])
-        _, (l1, l2, dd) = jax.lax.scan(step, (one, one, jnp.zeros_like(one)), (d, e_prev, f_prev))
-        return cls(l1=l1, l2=l2, dinv=1.0 / dd)
-
-    def __call__(self, b: Float[Array, "frames ..."]) -> Float[Array, "frames ..."]:
-        def forward(carry, x):
-            y1, y2 = carry
-            bt, l1, l2 = x
-            y = bt - l1 * y1 - l2 * y2
-            return (y, y1), y
-
-        zero = jnp.zeros_like(b[0])
-        _, y = jax.lax.scan(forward, (zero, zero), (b, self.l1, self.l2))
-        z = y * self.dinv
-        # Lᵀ x = z: x[t] = z[t] − L[t+1, t] x[t+1] − L[t+2, t] x[t+2].
-        l1_next = jnp.concatenate([self.l1[1:], jnp.zeros_like(self.l1[:1])])
-        l2_next = jnp.concatenate([self.l2[2:], jnp.zeros_like(self.l2[:2])])
-        _, x = jax.lax.scan(forward, (zero, zero), (z, l1_next, l2_next), reverse=True)
-        return x
-
-
-class SchwarzPreconditioner(eqx.Module):
-    """`P⁻¹ r` by the sweep `x = T̂⁻¹ r; x += B̂⁻¹ (r − H̃ x); x += T̂⁻¹ (r − H̃ x)` (see
-    `ResidualProblem.model`). **Fields:** `tree` (`B̂`), `bands` (`T̂`), and `H̃ = B + A`:
-    `diag` `[frames, joints, 3]`, `springs` `[frames, bones, 3, 3]`, `stiffness` (of `A`), `m3`
-    (the triple mask), the bones' `children` and `parents` (static)."""
-
-    tree: TreePreconditioner
-    bands: Pentadiagonal
-    diag: Float[Array, "frames joints 3"]
-    springs: Float[Array, "frames bones 3 3"]
-    stiffness: Float[Array, ""]
-    m3: Float[Array, " triples"]
-    children: tuple[int, ...] = eqx.field(static=True)
-    parents: tuple[int, ...] = eqx.field(static=True)
-
-    def model_matvec(self, v: Float[Array, "frames joints 3"]) -> Float[Array, "frames joints 3"]:
-        """`H̃ v`."""
-        ci, pi = jnp.asarray(self.children), jnp.asarray(self.parents)
-        sd = jnp.sum(self.springs * (v[:, ci] - v[:, pi])[..., None, :], axis=-1)
-        out = self.diag * v + jnp.zeros_like(v).at[:, ci].add(sd).at[:, pi].add(-sd)
-        if v.shape[0] >= 3:
-            acc = self.m3[:, None, None] * (v[2:] - 2.0 * v[1:-1] + v[:-2])
-            kt = jnp.zeros_like(v).at[2:].add(acc).at[1:-1].add(-2.0 * acc).at[:-2].add(acc)
-            out = out + self.stiffness * kt
-        return out
-
-    def __call__(self, r: Float[Array, "frames joints 3"]) -> Float[Array, "frames joints 3"]:
-        x = self.bands(r)
-        x = x + self.tree(r - self.model_matvec(x))
-        return x + self.bands(r - self.model_matvec(x))
+        return TreePreconditioner.factor((diag + lam)[..., None] * eye[None, None], springs, self.data.children, self.data.parents), lam
 
 
 class _GNState(eqx.Module):
