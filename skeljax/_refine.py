@@ -219,6 +219,7 @@ class Refined:
     - `swapped`: bool `[frames, joints]`, joint-frames whose observation was taken from the
       mirror partner by the swap repair (all False without it); `swap_counts`: frames repaired
       per group (`"arms"`, `"legs"`, …, and `"body"` for whole-body flips).
+    - `linear_steps`: the structured solvers' CG iterations (`GaussNewtonCG`; 0 for the others).
     """
 
     clip: Clip
@@ -237,6 +238,7 @@ class Refined:
     seconds: float
     term_values: dict[str, float] = dataclasses.field(default_factory=dict)
     swapped: np.ndarray | None = None
+    linear_steps: int = 0
 
     @property
     def swap_counts(self) -> dict[str, int]:
@@ -283,6 +285,7 @@ def unpack(clip: Clip, out: RefinedArrays, n_frames: int | None = None, seconds:
         seconds=seconds,
         term_values={k: float(v) for k, v in out.solution.term_values.items()},
         swapped=swapped,
+        linear_steps=int(out.solution.linear_steps),
     )
 
 
