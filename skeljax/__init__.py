@@ -7,7 +7,12 @@ Single-Depth Camera", Sensors 2019. See README.md for the equations mapped to fu
 from . import search as search, synth as synth
 from ._batch import BatchFailure as BatchFailure, refine_batch as refine_batch
 from ._clip import INFERRED as INFERRED, NOT_TRACKED as NOT_TRACKED, TRACKED as TRACKED, Clip as Clip
-from ._errors import FormatError as FormatError, InputError as InputError, SkeljaxError as SkeljaxError
+from ._errors import (
+    ClusterError as ClusterError,
+    FormatError as FormatError,
+    InputError as InputError,
+    SkeljaxError as SkeljaxError,
+)
 from ._io import FORMATS as FORMATS, detect_format as detect_format, read as read, write as write
 from ._io.bvh import read_bvh as read_bvh
 from ._io.mcap import read_mcap as read_mcap, write_mcap as write_mcap

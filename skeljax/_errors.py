@@ -9,6 +9,10 @@ class SkeljaxError(Exception):
     """Root of every error skeljax raises on purpose."""
 
 
+class ClusterError(SkeljaxError, RuntimeError):
+    """A Dask cluster could not finish the work (no worker left, a task that kills workers)."""
+
+
 class InputError(SkeljaxError, ValueError):
     """Bad input data: the message names the file, and where known the line, frame and joint.
 

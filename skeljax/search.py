@@ -51,9 +51,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._batch import bucket_length, config_lanes, cpu_workers, solve_lanes, take_lane
+from ._cache import enable_compilation_cache
 from ._clip import NOT_TRACKED, TRACKED, Clip
 from ._config import WEIGHT_ALIASES, RefineConfig
 from ._refine import ClipArrays, pad_clips, refine_arrays
+from ._timegrid import to_time_grid
 from ._topology import Topology
 from ._trust import safe_norm
 
@@ -696,6 +698,118 @@ def _solve_chunk(lane_arrays, configs, lane_probes, sl: slice, topology, devices
     return out, (None if lane_probes is None else np.stack([d for _, d in outs]))
 
 
+def _on_time_grid(clips: Sequence[Clip], refs: list, config: RefineConfig) -> tuple[list[Clip], list]:
+    """With `config.time_grid`, the clips with irregular timestamps placed on their time grid
+    (`to_time_grid`, as `refine` and `refine_batch` do) and their references with them: a
+    reference row goes to its frame's slot (the first of repeated timestamps), absent slots are
+    NaN and so never scored. Regular clips (and every clip without `time_grid`) are unchanged."""
+    if not config.time_grid:
+        return list(clips), list(refs)
+    out_clips, out_refs = [], []
+    for clip, ref in zip(clips, refs, strict=True):
+        tg = to_time_grid(clip)
+        if tg.regular:
+            out_clips.append(clip)
+            out_refs.append(ref)
+            continue
+        out_clips.append(tg.clip)
+        if ref is not None:
+            first = np.ones(clip.n_frames, bool)
+            first[1:] = np.diff(tg.slot) != 0
+            placed = np.full((tg.clip.n_frames, *ref.shape[1:]), np.nan)
+            placed[tg.slot[first]] = ref[first]
+            ref = placed
+        out_refs.append(ref)
+    return out_clips, out_refs
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class _Bucket:
+    """The work of one (set of inputs, topology, length bucket): clips `columns` (indices into the
+    clips) padded to `length` frames, the criteria scored on them with their padded targets
+    (name → `([b, length, joints, 3], [b, length, joints])`) and the Hutchinson probes
+    (`[b, probes, length, joints, 3]` or None)."""
+
+    group: int
+    criteria: tuple[AbstractCriterion, ...]
+    topology: Topology
+    length: int
+    columns: np.ndarray
+    arrays: ClipArrays
+    targets: dict[str, tuple[np.ndarray, np.ndarray]]
+    probes: np.ndarray | None
+
+    def part(self, members: slice) -> tuple:
+        """`(arrays, targets, probes)` of `block_statistics` for clips `members` of this bucket."""
+        def cut(x):
+            return x[members] if eqx.is_array(x) else x
+
+        return (jax.tree.map(cut, self.arrays), {k: (t[members], m[members]) for k, (t, m) in self.targets.items()},
+                None if self.probes is None else self.probes[members])
+
+
+def block_statistics(
+    arrays: ClipArrays,
+    targets: dict[str, tuple[np.ndarray, np.ndarray]],
+    probes: np.ndarray | None,
+    weights: dict[str, np.ndarray],
+    criteria: Sequence[AbstractCriterion],
+    config: RefineConfig,
+    topology: Topology,
+    *,
+    chunk: int | None = None,
+    devices=None,
+    strategy: str = "vmap",
+) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Solve and score one block of a grid search: every (grid point, clip) pair of `b` padded
+    clips of one length bucket at `p` points (what one Dask task runs, or one bucket in-process).
+
+    **Arguments:** `arrays` (`[b, length, …]` padded clips), `targets` (criterion name →
+    `([b, length, joints, 3]` m, `[b, length, joints]` bool)), `probes` (`[b, probes, length,
+    joints, 3]` or None), `weights` (name → `[p]`, as `RefineConfig.with_weight` takes them),
+    `criteria` (scored on these solves), `config`, `topology`, `chunk` / `devices` / `strategy` as
+    in `grid`.
+
+    **Returns:** `(statistics, converged)`: name → `[p, b, k]` each criterion's per-lane
+    statistics (`AbstractCriterion.statistics`), and bool `[p, b]`.
+    """
+    b = arrays.positions.shape[0]
+    n_points = next(iter(weights.values())).size
+    # Lane k is grid point k // b, clip k % b.
+    lanes = n_points * b
+    lane_arrays = jax.tree.map(lambda x: np.concatenate([x] * n_points), arrays)
+    lane_probes = None if probes is None else np.concatenate([probes] * n_points)
+    configs = config_lanes(config, lanes)
+    for name, values in weights.items():
+        configs = configs.with_weight(name, np.repeat(np.asarray(values), b).astype(arrays.fps.dtype))
+    stats: dict[str, np.ndarray] = {}
+    ok = np.zeros((n_points, b), bool)
+    step = lanes if chunk is None else max(int(chunk), 1)
+    for lo in range(0, lanes, step):
+        sl = slice(lo, min(lo + step, lanes))
+        out, div = _solve_chunk(lane_arrays, configs, lane_probes, sl, topology, devices, strategy)
+        idx = np.arange(lanes)[sl]
+        point, member = idx // b, idx % b
+        base = Lanes(
+            positions=np.asarray(out.solution.y[0], dtype=np.float64),
+            observed=np.asarray(out.prepared.data.observed, dtype=np.float64),
+            valid=np.asarray(out.prepared.data.valid),
+            reliable=np.asarray(out.prepared.reliable),
+            frame_mask=np.asarray(lane_arrays.frame_mask[sl]),
+            energy=np.asarray(out.solution.energy_final, dtype=np.float64),
+            divergence=None if div is None else np.asarray(div, dtype=np.float64),
+            target=np.zeros(()), mask=np.zeros((), bool), topology=topology,
+        )
+        for c in criteria:
+            t, m = targets[c.name]
+            st = c.statistics(dataclasses.replace(base, target=t[member], mask=m[member]))
+            if c.name not in stats:
+                stats[c.name] = np.zeros((n_points, b, st.shape[-1]))
+            stats[c.name][point, member] = st
+        ok[point, member] = np.asarray(out.solution.converged)
+    return stats, ok
+
+
 def _evaluate(
     clips: Sequence[Clip],
     weights: dict[str, np.ndarray],
@@ -708,10 +822,12 @@ def _evaluate(
     chunk: int | None,
     devices,
     strategy: str = "vmap",
+    dask=None,
 ) -> dict:
     """Every criterion at the points `{name: values[p]}` (weights by name, as `with_weight` takes
     them): `{"values": {name: [points]}, "per_clip": {name: [points, clips]}, "baseline": {name:
-    float | None}, "converged": [points, clips]}` (convergence of the first criterion's solves)."""
+    float | None}, "converged": [points, clips]}` (convergence of the first criterion's solves).
+    With `dask` (a `distributed.Client`) the blocks are solved on its workers (`skeljax._dask`)."""
     config = RefineConfig() if config is None else config
     if strategy not in ("vmap", "loop", "threads"):
         raise ValueError(f"strategy must be 'vmap', 'loop' or 'threads', got {strategy!r}")
@@ -728,25 +844,23 @@ def _evaluate(
     for i, clip in enumerate(clips):
         if clip.n_frames == 0:
             raise ValueError(f"clip {i} has no frames")
+    clips, refs = _on_time_grid(clips, refs, config)
     n_points, n_clips = next(iter(weights.values())).size, len(clips)
     groups: dict[tuple, list[AbstractCriterion]] = {}
     for c in criteria:  # a criterion without inputs of its own (key None) joins the first criterion's solves
         groups.setdefault(c.share_key() or criteria[0].share_key() or ("observed",), []).append(c)
-    stats: dict[str, np.ndarray] = {}
     baseline: dict[str, float | None] = {}
-    converged = None
-    for members_c in groups.values():
+    buckets: list[_Bucket] = []
+    for g, members_c in enumerate(groups.values()):
         scored = {c.name: [c.scored(clip, refs[i], i, seed) for i, clip in enumerate(clips)] for c in members_c}
         inputs = [s.input for s in scored[members_c[0].name]]
         for c in members_c:
             baseline[c.name] = c.baseline(scored[c.name])
         n_probes = max(c.probes() for c in members_c)
-        ok = np.zeros((n_points, n_clips), bool)
-        buckets: dict[tuple[Topology, int], list[int]] = {}
+        by_bucket: dict[tuple[Topology, int], list[int]] = {}
         for i, clip in enumerate(inputs):
-            buckets.setdefault((clip.topology, bucket_length(clip.n_frames, bucket_sizes)), []).append(i)
-        for (topology, length), members in buckets.items():
-            b = len(members)
+            by_bucket.setdefault((clip.topology, bucket_length(clip.n_frames, bucket_sizes)), []).append(i)
+        for (topology, length), members in by_bucket.items():
             arrays = pad_clips([inputs[i] for i in members], length)
             padded = {}
             for c in members_c:
@@ -759,39 +873,23 @@ def _evaluate(
                     _rademacher((n_probes, length, topology.n_joints, 3), np.asarray(arrays.valid[k]), 7919 * seed + i)
                     for k, i in enumerate(members)
                 ]).astype(arrays.positions.dtype)
-            # Lane k is grid point k // b, clip k % b.
-            lanes = n_points * b
-            lane_arrays = jax.tree.map(lambda x: np.concatenate([x] * n_points), arrays)
-            lane_probes = None if probes is None else np.concatenate([probes] * n_points)
-            configs = config_lanes(config, lanes)
-            for name, values in weights.items():
-                configs = configs.with_weight(name, np.repeat(values, b).astype(arrays.fps.dtype))
-            step = lanes if chunk is None else max(int(chunk), 1)
-            for lo in range(0, lanes, step):
-                sl = slice(lo, min(lo + step, lanes))
-                out, div = _solve_chunk(lane_arrays, configs, lane_probes, sl, topology, devices, strategy)
-                idx = np.arange(lanes)[sl]
-                point, member = idx // b, idx % b
-                col = np.asarray(members)[member]
-                base = Lanes(
-                    positions=np.asarray(out.solution.y[0], dtype=np.float64),
-                    observed=np.asarray(out.prepared.data.observed, dtype=np.float64),
-                    valid=np.asarray(out.prepared.data.valid),
-                    reliable=np.asarray(out.prepared.reliable),
-                    frame_mask=np.asarray(lane_arrays.frame_mask[sl]),
-                    energy=np.asarray(out.solution.energy_final, dtype=np.float64),
-                    divergence=None if div is None else np.asarray(div, dtype=np.float64),
-                    target=np.zeros(()), mask=np.zeros((), bool), topology=topology,
-                )
-                for c in members_c:
-                    t, m = padded[c.name]
-                    st = c.statistics(dataclasses.replace(base, target=t[member], mask=m[member]))
-                    if c.name not in stats:
-                        stats[c.name] = np.zeros((n_points, n_clips, st.shape[-1]))
-                    stats[c.name][point, col] = st
-                ok[point, col] = np.asarray(out.solution.converged)
-        if converged is None:
-            converged = ok
+            buckets.append(_Bucket(g, tuple(members_c), topology, length, np.asarray(members), arrays, padded, probes))
+    if dask is None:
+        solved = [block_statistics(*bk.part(slice(None)), weights, bk.criteria, config, bk.topology,
+                                   chunk=chunk, devices=devices, strategy=strategy) for bk in buckets]
+    else:
+        from ._dask import search_on_cluster
+
+        solved = search_on_cluster(dask, buckets, weights, config, chunk=chunk, strategy=strategy)
+    stats: dict[str, np.ndarray] = {}
+    converged = np.zeros((n_points, n_clips), bool)
+    for bk, (st, ok) in zip(buckets, solved, strict=True):
+        for name, s in st.items():
+            if name not in stats:
+                stats[name] = np.zeros((n_points, n_clips, s.shape[-1]))
+            stats[name][:, bk.columns] = s
+        if bk.group == 0:
+            converged[:, bk.columns] = ok
     by_name = {c.name: c for c in criteria}
     return {
         "values": {k: by_name[k].value(s.sum(axis=1)) for k, s in stats.items()},
@@ -861,6 +959,7 @@ def grid(
     chunk: int | None = None,
     devices=None,
     strategy: str = "vmap",
+    dask=None,
 ) -> GridResult:
     """The paper's 2-D grid search over (λ1, λ2), as one batched computation per length bucket.
 
@@ -882,13 +981,21 @@ def grid(
       clip) pair), `"loop"` (one compiled solve per lane) or `"threads"` (those solves on one
       thread per CPU core). On a CPU the latter two are faster: a vmapped batch waits for its
       slowest lane (benchmarks/results/batch.md).
+    - `dask`: solve on a Dask cluster instead (a `distributed.Client`, or `local:N`,
+      `tcp://HOST:PORT`, a scheduler file as `skeljax batch --dask` takes; extra `skeljax[dask]`):
+      tasks of (length bucket × grid points × clips), each bucket's tasks kept on as few workers
+      as balance allows (each compiles it once); the same result as in-process. `devices` is then
+      ignored and `"threads"` / `"loop"` run as `"loop"` on each (one-thread) worker.
+
+    Clips with irregular timestamps are placed on their time grid first when
+    `config.time_grid` (as `refine` does; references follow their frames).
 
     **Returns:** a `GridResult` with `values` of shape `[len(lambda1s), len(lambda2s)]`.
     """
     return weight_grid(
         clips, {"lambda1": lambda1s, "lambda2": lambda2s}, criterion, references, config,
         holdout_fraction=holdout_fraction, seed=seed, bucket_sizes=bucket_sizes, chunk=chunk, devices=devices,
-        strategy=strategy,
+        strategy=strategy, dask=dask,
     )
 
 
@@ -905,6 +1012,7 @@ def ratio_grid(
     chunk: int | None = None,
     devices=None,
     strategy: str = "vmap",
+    dask=None,
 ) -> GridResult:
     """The 1-D search over λ2/λ1: λ1 stays at `config.lambda1`, λ2 = ratio · λ1.
 
@@ -919,7 +1027,7 @@ def ratio_grid(
     result = weight_grid(
         clips, {"lambda2": list(r * float(config.lambda1))}, criterion, references, config,
         holdout_fraction=holdout_fraction, seed=seed, bucket_sizes=bucket_sizes, chunk=chunk, devices=devices,
-        strategy=strategy,
+        strategy=strategy, dask=dask,
     )
     return dataclasses.replace(result, weights={"lambda1": result.lambda1, "lambda2": result.lambda2})
 
@@ -938,6 +1046,7 @@ def weight_grid(
     devices=None,
     strategy: str = "vmap",
     report: Sequence[AbstractCriterion | str] = (),
+    dask=None,
 ) -> GridResult:
     """A grid over any weights by name (the Cartesian product of `axes`), e.g.
     `{"lambda2": [0.5, 1, 2], "lambda_accel": [0.1, 0.2, 0.4]}` or a user term's own name.
@@ -950,6 +1059,7 @@ def weight_grid(
     """
     start = time.perf_counter()
     config = RefineConfig() if config is None else config
+    enable_compilation_cache()  # as refine_batch: a new process (a Dask worker) loads, not compiles
     if not axes:
         raise ValueError("weight_grid needs at least one axis")
     names = list(axes)
@@ -962,10 +1072,19 @@ def weight_grid(
     l1 = points.get("lambda1", np.full(size, float(config.weight("lambda1", 0.0))))
     l2 = points.get("lambda2", np.full(size, float(config.weight("lambda2", 0.0))))
     crit = _criteria(criterion, references, holdout_fraction, report)
-    evaluated = _evaluate(
-        clips, points, crit, references, config, seed=seed, bucket_sizes=bucket_sizes, chunk=chunk,
-        devices=devices, strategy=strategy,
-    )
+    if dask is None:
+        evaluated = _evaluate(
+            clips, points, crit, references, config, seed=seed, bucket_sizes=bucket_sizes, chunk=chunk,
+            devices=devices, strategy=strategy,
+        )
+    else:
+        from ._dask import connected
+
+        with connected(dask) as client:
+            evaluated = _evaluate(
+                clips, points, crit, references, config, seed=seed, bucket_sizes=bucket_sizes, chunk=chunk,
+                devices=devices, strategy=strategy, dask=client,
+            )
     return _grid_result(crit[0], l1, l2, mesh[0].shape, evaluated, len(clips), time.perf_counter() - start,
                         points, extra_point=True)
 
@@ -1048,6 +1167,7 @@ def criterion_and_grad(
     refs = [None] * len(clips) if references is None else [
         _reference_positions(r, c, i) for i, (r, c) in enumerate(zip(references, clips))
     ]
+    clips, refs = _on_time_grid(clips, refs, config)
     scored = [crit.scored(clip, refs[i], i, seed) for i, clip in enumerate(clips)]
 
     def one(s: Scored):

@@ -1,16 +1,23 @@
-"""`skeljax batch --dask`: on an embedded LocalCluster of 2 processes, the same outputs, report
-and exit codes as in-process; resumable; a worker that dies is survived, a file that keeps
-killing workers is reported failed."""
+"""`skeljax batch --dask` and `skeljax search --dask`: on an embedded LocalCluster of 2 processes,
+the same outputs, report, search table, JSON and picked config as in-process; resumable; a worker
+that dies is survived, a file that keeps killing workers is reported failed; the guards (no
+worker left, the extra not installed) say what happened."""
 
+import io
 import json
+import sys
+import types
 
 import numpy as np
 import pytest
 
 import skeljax
 from skeljax import synth
+from skeljax import _dask
+from skeljax._cli import main
 from skeljax._cli.batch import run_batch
-from skeljax._dask import CRASH_ENV
+from skeljax._cli.search import run_search
+from skeljax._dask import CRASH_ENV, INSTALL_HINT
 
 pytest.importorskip("distributed")
 
@@ -83,3 +90,125 @@ def test_a_bad_cluster_spec_is_a_usage_error(tmp_path):
         run_batch([src], tmp_path / "out", progress=False, dask="local:zero")
     with pytest.raises(skeljax.InputError, match="expected local:N, a scheduler address"):
         run_batch([src], tmp_path / "out", progress=False, dask="nowhere")
+
+
+def _search(tmp_path, name, files, refs, **kw):
+    """`skeljax search` over `files`: (printed table without the timing line, JSON, written config)."""
+    out, buf = tmp_path / f"{name}.json", io.StringIO()
+    cfg = tmp_path / f"{name}.toml"
+    run_search(files, references=refs, ratios=[2.0, 20.0, 200.0], accel_ratios=[0.5, 2.0], criterion="block_holdout",
+               output=out, widen=0, strategy="loop", write_config_to=cfg, out=buf, **kw)
+    table = [line for line in buf.getvalue().splitlines() if not line.startswith(("best:", "wrote"))]
+    return table, json.loads(out.read_text()), cfg.read_text()
+
+
+def test_dask_search_equals_in_process(tmp_path, client):
+    src = tmp_path / "in"
+    _dataset(src, n=3)
+    (src / "bad.npz").unlink()
+    files = sorted(src.glob("c*.npz"))
+    refs = []
+    for k, f in enumerate(files):  # ground truth of the same 40 frames, so mpjpe is reported too
+        clean, _ = synth.kinect_like_demo(seed=k, severity="moderate", seconds=1.5)
+        refs.append(tmp_path / f"{f.stem}_gt.npz")
+        skeljax.write(refs[-1], clean.frames(slice(0, 40)))
+    t_here, j_here, c_here = _search(tmp_path, "here", files, refs)
+    t_there, j_there, c_there = _search(tmp_path, "there", files, refs, dask=client)
+    assert t_there == t_here and c_there == c_here
+    assert j_here["engine"] == "in-process" and j_there["engine"] == "dask:client"
+    for data in (j_here, j_there):  # wall times and the engine are allowed to differ
+        for k in ("seconds", "engine"):
+            data.pop(k)
+        for r in data["rounds"]:
+            r.pop("seconds")
+    _assert_close(j_there, j_here)
+    assert "mpjpe" in j_there["all_values"] and all(v is not None for v in j_there["values"])
+
+
+def _assert_close(a, b, path="json"):
+    """Equal JSON, floats to 1e-6 relative."""
+    if isinstance(b, dict):
+        assert isinstance(a, dict) and a.keys() == b.keys(), path
+        for k in b:
+            _assert_close(a[k], b[k], f"{path}.{k}")
+    elif isinstance(b, list):
+        assert isinstance(a, list) and len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b)):
+            _assert_close(x, y, f"{path}[{i}]")
+    elif isinstance(b, float) and not isinstance(b, bool):
+        assert a == pytest.approx(b, rel=1e-6, abs=0), path
+    else:
+        assert a == b, path
+
+
+def test_place_keeps_a_bucket_on_one_worker_while_the_load_allows():
+    # Two buckets of equal cost over two workers: each stays whole on its own worker.
+    where = _dask.place(["a"] * 4 + ["b"] * 4, [1.0] * 8, ["w1", "w2"])
+    assert len(set(where[:4])) == 1 and len(set(where[4:])) == 1 and where[0] != where[4]
+    # One big bucket: split evenly, the small one fills the gap.
+    where = _dask.place(["big"] * 6 + ["small"] * 2, [1.0] * 8, ["w1", "w2"])
+    assert sorted(where[:6]).count("w1") in (3, 4) and where.count("w1") == 4 and where.count("w2") == 4
+
+
+class _FakeClient:
+    """A client whose scheduler has no worker (or `live`), and an embedded cluster of `planned`."""
+
+    def __init__(self, live=0, planned=None):
+        self.live, self.scaled = live, []
+        if planned is not None:
+            self.cluster = types.SimpleNamespace(worker_spec=dict.fromkeys(range(planned)), workers={},
+                                                 scale=self.scaled.append)
+
+    def scheduler_info(self):
+        return {"workers": {f"w{k}": {"name": k} for k in range(self.live)}}
+
+
+def _never_done(futures, timeout, return_when):
+    raise TimeoutError
+
+
+def test_no_worker_guard_gives_up_with_a_clear_message(monkeypatch):
+    monkeypatch.setattr(_dask, "POLL_SECONDS", 0.0)
+    fake = types.SimpleNamespace(wait=_never_done)
+    client = _FakeClient(live=0, planned=2)
+    with pytest.raises(_dask._NoWorkers, match=r"no Dask worker has been connected to the scheduler for 0 s"):
+        list(_dask._completed(client, ["f"], fake, grace=0.0))
+    # Meanwhile the embedded cluster was asked back to strength (nannies that gave up replaced).
+    assert client.scaled and set(client.scaled) == {2}
+
+
+def test_no_worker_left_fails_the_unfinished_files(tmp_path, monkeypatch):
+    from skeljax._cli.batch import BatchReport
+
+    def stuck(client, futures, distributed, grace=None):
+        raise _dask._NoWorkers("no Dask worker has been connected to the scheduler for 180 s")
+        yield
+
+    monkeypatch.setattr(_dask, "_completed", stuck)
+    client = types.SimpleNamespace(submit=lambda *a, **k: object())
+    report = BatchReport(path=tmp_path / "batch_report.json", output_dir=str(tmp_path), format="npz",
+                         strategy="dask:client", config={}, version="", total_files=2)
+    files = [tmp_path / "a.npz", tmp_path / "b.npz"]
+    _dask.run_on_cluster(client, files, {f: f for f in files}, "npz", skeljax.RefineConfig(), input_format=None,
+                         topology=None, files_per_task=1, report=report, on_task=lambda n: None)
+    assert [d["file"] for d in report.failed] == [str(f) for f in files]
+    assert all(d["stage"] == "worker" and "180 s" in d["reason"] for d in report.failed)
+
+
+def test_heal_leaves_a_full_or_external_cluster_alone():
+    full = _FakeClient(live=2, planned=2)
+    _dask._heal(full)
+    assert full.scaled == []
+    _dask._heal(_FakeClient(live=0))  # no cluster object: an external scheduler, nothing to do
+
+
+def test_without_the_extra_dask_says_how_to_install_it(tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "distributed", None)  # `import distributed` raises ImportError
+    src = tmp_path / "in"
+    _dataset(src, n=1)
+    with pytest.raises(skeljax.InputError, match=r"pip install 'skeljax\[dask\]'"):
+        run_batch([src], tmp_path / "out", progress=False, dask="local:1")
+    assert main(["batch", str(src), "-o", str(tmp_path / "out"), "--dask", "local:2", "-q"]) == 2
+    assert INSTALL_HINT in capsys.readouterr().err
+    assert main(["search", str(src / "c0.npz"), "-o", str(tmp_path / "s.json"), "--dask", "local:2"]) == 2
+    assert INSTALL_HINT in capsys.readouterr().err

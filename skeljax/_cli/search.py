@@ -3,6 +3,7 @@ the ready flags, JSON, plot, optionally the picked configuration as a file `--co
 
 from __future__ import annotations
 
+import contextlib
 import re
 import sys
 from pathlib import Path
@@ -237,6 +238,7 @@ def run_search(
     pair_by_position: bool = False,
     write_config_to=None,
     out=None,
+    dask=None,
 ) -> int:
     """`skeljax search`: a grid over λ2/λ1 × λ_accel/λ1 (λ1 fixed) over every body of `files`;
     prints a table and the picked flags, writes JSON to `output` and a plot next to it (`.png`),
@@ -247,7 +249,9 @@ def run_search(
     (`"block_holdout"`) without.
     `ratios`/`accel_ratios`: λ2/λ1 and λ_accel/λ1 values (`accel_ratios` of one value fixes it;
     default `DEFAULT_SEARCH_RATIOS` × `DEFAULT_ACCEL_RATIOS`). When the best sits on the grid's
-    edge the grid is widened there up to `widen` times. Returns 0.
+    edge the grid is widened there up to `widen` times. `dask`: solve on a Dask cluster (`local:N`,
+    `tcp://HOST:PORT`, a scheduler file or a `distributed.Client`, as `skeljax batch --dask`;
+    one connection for every widening round): the same table, JSON and picked config. Returns 0.
     """
     import numpy as np
 
@@ -260,8 +264,6 @@ def run_search(
         DEFAULT_ACCEL_RATIOS,
         DEFAULT_CRITERION,
         DEFAULT_SEARCH_RATIOS,
-        weight_grid,
-        widened,
     )
 
     out = sys.stdout if out is None else out
@@ -295,24 +297,13 @@ def run_search(
     ra = list(DEFAULT_ACCEL_RATIOS if accel_ratios is None else accel_ratios)
     if "acceleration" not in config.weight_names():
         ra = []
-    rounds = []
-    while True:
-        axes = {"lambda2": [r * l1 for r in r2]}
-        if len(ra) > 1:
-            axes["lambda_accel"] = [r * l1 for r in ra]
-        elif ra:
-            config = config.replace(lambda_accel=ra[0] * l1)
-        result = weight_grid(clips, axes, crit, refs or None, config, seed=seed, strategy=strategy)
-        rounds.append({"axes": {k: list(map(float, v)) for k, v in axes.items()}, "edges": result.edges(),
-                       "solves": result.solves, "seconds": result.seconds})
-        more = widened(result, axes) if result.selects and len(rounds) <= widen else None
-        if more is None:
-            break
-        print(f"best on the grid's edge ({', '.join(f'{k} {s}' for k, s in result.edges().items())}): widening",
-              file=out)
-        r2 = [v / l1 for v in more["lambda2"]]
-        if "lambda_accel" in more:
-            ra = [v / l1 for v in more["lambda_accel"]]
+    engine = "in-process" if dask is None else f"dask:{dask if isinstance(dask, str) else 'client'}"
+    with contextlib.ExitStack() as stack:
+        if dask is not None:
+            from .._dask import connected
+
+            dask = stack.enter_context(connected(dask))
+        result, rounds, config = _rounds(clips, refs, crit, config, l1, r2, ra, widen, seed, strategy, dask, out)
     _print_table(result, clips, crit, config, l1, out)
     picked = None
     if result.selects:
@@ -345,6 +336,7 @@ def run_search(
             "criterion_options": {k: v for k, v in _options(crit).items()},
             "holdout_fraction": holdout_fraction if criterion in ("holdout", "block_holdout") else None,
             "seed": seed,
+            "engine": engine,
             "rounds": rounds,
             "flags": _flags(result) if result.selects else None,
             "picked_config": picked.to_dict() if picked is not None else None,
@@ -356,6 +348,32 @@ def run_search(
         _plot(result, png)
         print(f"wrote {output} and {png}", file=out)
     return EXIT_OK
+
+
+def _rounds(clips, refs, crit, config, l1, r2, ra, widen, seed, strategy, dask, out):
+    """The grid search, widened where the best sits on the edge: `(result, rounds, config)`."""
+    from ..search import weight_grid, widened
+
+    rounds = []
+    while True:
+        axes = {"lambda2": [r * l1 for r in r2]}
+        if len(ra) > 1:
+            axes["lambda_accel"] = [r * l1 for r in ra]
+        elif ra:
+            config = config.replace(lambda_accel=ra[0] * l1)
+        result = weight_grid(clips, axes, crit, refs or None, config, seed=seed, strategy=strategy,
+                             dask=dask)
+        rounds.append({"axes": {k: list(map(float, v)) for k, v in axes.items()}, "edges": result.edges(),
+                       "solves": result.solves, "seconds": result.seconds})
+        more = widened(result, axes) if result.selects and len(rounds) <= widen else None
+        if more is None:
+            break
+        print(f"best on the grid's edge ({', '.join(f'{k} {s}' for k, s in result.edges().items())}): widening",
+              file=out)
+        r2 = [v / l1 for v in more["lambda2"]]
+        if "lambda_accel" in more:
+            ra = [v / l1 for v in more["lambda_accel"]]
+    return result, rounds, config
 
 
 def _criterion(crit_type, holdout_fraction, probes, block):
@@ -443,7 +461,7 @@ def run(args) -> int:
         criterion=args.criterion, output=args.output, topology=args.topology, input_format=args.input_format,
         config=config_from_args(args), strategy=args.strategy, holdout_fraction=args.holdout_fraction, seed=args.seed,
         probes=args.probes, block=args.block_frames, widen=args.widen, pair_by_position=args.pair_by_position,
-        write_config_to=args.write_config,
+        write_config_to=args.write_config, dask=args.dask,
     )
 
 
@@ -482,6 +500,9 @@ def register_parser(subparsers) -> None:
     p.add_argument("--block-frames", type=int, help="frames per hidden block of block_holdout (default 10)")
     p.add_argument("--probes", type=int, help="Hutchinson probes of gcv/sure (default 2)")
     p.add_argument("--seed", type=int, default=0, help="seed of the hidden subset and the probes")
+    p.add_argument("--dask", metavar="CLUSTER",
+                   help="solve on Dask: local:N (N worker processes here), tcp://HOST:PORT or a scheduler file; "
+                        "the same results (extra: skeljax[dask])")
     add_config_args(p)
     add_strategy_arg(p)
     p.set_defaults(func=run)
