@@ -185,7 +185,7 @@ def test_no_worker_left_fails_the_unfinished_files(tmp_path, monkeypatch):
         yield
 
     monkeypatch.setattr(_dask, "_completed", stuck)
-    client = types.SimpleNamespace(submit=lambda *a, **k: object())
+    client = types.SimpleNamespace(submit=lambda *a, **k: object(), scheduler_info=lambda: {"workers": {"w": {}}})
     report = BatchReport(path=tmp_path / "batch_report.json", output_dir=str(tmp_path), format="npz",
                          strategy="dask:client", config={}, version="", total_files=2)
     files = [tmp_path / "a.npz", tmp_path / "b.npz"]
