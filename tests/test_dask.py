@@ -12,8 +12,7 @@ import numpy as np
 import pytest
 
 import skeljax
-from skeljax import synth
-from skeljax import _dask
+from skeljax import _dask, synth
 from skeljax._cli import main
 from skeljax._cli.batch import run_batch
 from skeljax._cli.search import run_search
