@@ -211,3 +211,11 @@ def test_without_the_extra_dask_says_how_to_install_it(tmp_path, monkeypatch, ca
     assert INSTALL_HINT in capsys.readouterr().err
     assert main(["search", str(src / "c0.npz"), "-o", str(tmp_path / "s.json"), "--dask", "local:2"]) == 2
     assert INSTALL_HINT in capsys.readouterr().err
+
+
+def test_batch_tasks_group_files_of_similar_size(tmp_path):
+    sizes = {"a": 50, "b": 10, "c": 40, "d": 20, "e": 30}
+    for name, n in sizes.items():
+        (tmp_path / f"{name}.npz").write_bytes(b"x" * n)
+    groups = _dask.by_length(sorted(tmp_path.glob("*.npz")), 2)
+    assert [[p.stem for p in g] for g in groups] == [["b", "d"], ["e", "c"], ["a"]]
