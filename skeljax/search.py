@@ -54,6 +54,7 @@ from ._batch import bucket_length, config_lanes, cpu_workers, solve_lanes, take_
 from ._cache import enable_compilation_cache
 from ._clip import NOT_TRACKED, TRACKED, Clip
 from ._config import WEIGHT_ALIASES, RefineConfig
+from ._errors import InputError
 from ._refine import ClipArrays, pad_clips, refine_arrays
 from ._timegrid import to_time_grid
 from ._topology import Topology
@@ -702,12 +703,16 @@ def _on_time_grid(clips: Sequence[Clip], refs: list, config: RefineConfig) -> tu
     """With `config.time_grid`, the clips with irregular timestamps placed on their time grid
     (`to_time_grid`, as `refine` and `refine_batch` do) and their references with them: a
     reference row goes to its frame's slot (the first of repeated timestamps), absent slots are
-    NaN and so never scored. Regular clips (and every clip without `time_grid`) are unchanged."""
+    NaN and so never scored. Regular clips (and every clip without `time_grid`) are unchanged;
+    a timestamp before its predecessor's is an `InputError` (a `ValueError`) naming the frame."""
     if not config.time_grid:
         return list(clips), list(refs)
     out_clips, out_refs = [], []
     for clip, ref in zip(clips, refs, strict=True):
-        tg = to_time_grid(clip)
+        try:
+            tg = to_time_grid(clip)
+        except ValueError as e:  # a timestamp going back: the message names the file and frame
+            raise InputError(str(e)) from None
         if tg.regular:
             out_clips.append(clip)
             out_refs.append(ref)

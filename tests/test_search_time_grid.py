@@ -3,6 +3,7 @@
 its references following their frames."""
 
 import numpy as np
+import pytest
 
 import skeljax
 from skeljax import search, synth
@@ -35,3 +36,11 @@ def test_search_regrids_irregular_clips_and_their_references():
     c = search.weight_grid([irregular], AXES, references=[ref], config=skeljax.RefineConfig().replace(time_grid=False),
                            **kw)
     assert not np.allclose(c.all_values["mpjpe"], a.all_values["mpjpe"], rtol=1e-3)
+
+
+def test_a_timestamp_going_back_is_an_input_error_naming_the_frame():
+    irregular, ref, _, _ = _irregular()
+    t = irregular.timestamps.copy()
+    t[5] = t[3]  # frame 5 before frame 4
+    with pytest.raises(skeljax.InputError, match="frame 5"):
+        search.weight_grid([irregular.replace(timestamps=t)], AXES, references=[ref], criterion="mpjpe")
