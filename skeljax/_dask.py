@@ -14,8 +14,9 @@ retried forever.
 `skeljax search --dask` / `search.grid(…, dask=…)` (`search_on_cluster`): the client reads the
 clips and plans the search as in-process (`skeljax.search._Bucket`: one per set of inputs ×
 topology × length bucket); each bucket is cut into blocks of (grid points × clips) of about equal
-cost, about four per worker, and every block of one bucket is placed on as few workers as the
-balance allows, so that each worker compiles each of its buckets once. A worker returns only the
+cost, about four per worker, submitted bucket after bucket (each worker process compiles a
+bucket once at most; blocks are not pinned to workers: Dask strands a task pinned to a worker
+that dies). A worker returns only the
 criteria's additive statistics; the client assembles them exactly where the in-process loop
 puts them, so the result is the same.
 
@@ -131,27 +132,6 @@ def worker_count(client) -> int:
     return max(1, len(client.scheduler_info().get("workers", {})))
 
 
-def place(keys: list, costs: list[float], workers: list[str]) -> list[str]:
-    """A worker for each task: tasks of one key (a length bucket) go to the workers that already
-    hold that key while their load stays within 5 % of an even share, else to the least loaded
-    worker (largest keys first). Returns one worker address per task, in order."""
-    total = {}
-    for k, c in zip(keys, costs, strict=True):
-        total[k] = total.get(k, 0.0) + c
-    fair = sum(costs) / max(len(workers), 1)
-    load = dict.fromkeys(workers, 0.0)
-    holds: dict[str, set] = {w: set() for w in workers}
-    out = [""] * len(keys)
-    order = sorted(range(len(keys)), key=lambda i: (-total[keys[i]], str(keys[i]), i))
-    for i in order:
-        owners = [w for w in workers if keys[i] in holds[w] and load[w] + costs[i] <= 1.05 * fair]
-        w = min(owners or workers, key=lambda w: (load[w], w))
-        load[w] += costs[i]
-        holds[w].add(keys[i])
-        out[i] = w
-    return out
-
-
 def search_block_task(arrays, targets, probes, weights, criteria, config: dict, topology, chunk, strategy,
                       jax_flags: dict):
     """Run on a worker: `skeljax.search.block_statistics` of one block."""
@@ -169,7 +149,7 @@ def search_on_cluster(client, buckets, weights: dict, config, *, chunk, strategy
                       tasks_per_worker: int = 4) -> list[tuple[dict, Any]]:
     """The search's buckets (`skeljax.search._Bucket`) solved on the cluster: each cut into blocks
     of grid points × clips (about `tasks_per_worker` blocks per worker in all, by cost = lanes ×
-    frames), placed by `place`. Returns per bucket `block_statistics`'s `(statistics, converged)`
+    frames), submitted bucket after bucket. Returns per bucket `block_statistics`'s `(statistics, converged)`
     over all its points and clips, as in-process. A block that kills workers repeatedly, or a
     cluster left without workers, is a `ClusterError`."""
     import math
@@ -192,17 +172,13 @@ def search_on_cluster(client, buckets, weights: dict, config, *, chunk, strategy
         for pts in np.array_split(np.arange(n_points), n_p):
             for mem in np.array_split(np.arange(b), n_m):
                 blocks.append((k, pts, slice(int(mem[0]), int(mem[-1]) + 1)))
-    keys = [(buckets[k].group, buckets[k].topology.name, buckets[k].length) for k, _, _ in blocks]
-    block_costs = [float(len(pts) * (m.stop - m.start) * buckets[k].length) for k, pts, m in blocks]
-    workers = sorted(client.scheduler_info().get("workers", {})) or [None]
-    where = place(keys, block_costs, workers)
+    # Submitted bucket after bucket, without worker restrictions (see `run_on_cluster`).
     futures = {}
-    for i, ((k, pts, mem), w) in enumerate(zip(blocks, where)):
+    for i, (k, pts, mem) in enumerate(blocks):
         bk = buckets[k]
         futures[client.submit(
             search_block_task, *bk.part(mem), {n: np.asarray(v)[pts] for n, v in weights.items()}, bk.criteria,
             config_dict, bk.topology, chunk, worker_strategy, flags, pure=False,
-            workers=None if w is None else [w], allow_other_workers=True,
         )] = i
     out: list[tuple[dict, Any]] = []
     for bk in buckets:
@@ -267,8 +243,8 @@ def _size(path: Path) -> int:
 
 def by_length(files: list[Path], per_task: int) -> list[list[Path]]:
     """Tasks of `per_task` files in the order of their size on disk (a proxy for their frames,
-    hence their length bucket, read without opening them), so that consecutive tasks, which
-    `run_on_cluster` places on the same worker, hold clips of the same buckets."""
+    hence their length bucket, known without opening them): a task holds clips of one or two
+    neighbouring buckets, and the buckets come one after another."""
     order = sorted(files, key=lambda f: (_size(f), str(f)))
     return [order[i : i + per_task] for i in range(0, len(order), per_task)]
 
@@ -277,25 +253,24 @@ def run_on_cluster(
     client, todo: list[Path], targets: dict[Path, Path], fmt_name: str, config, *, input_format: str | None,
     topology: str | None, files_per_task: int, report, on_task: Callable[[int], None],
 ) -> None:
-    """Submit `todo` in tasks of `files_per_task` files (`by_length`: similar sizes together), the
-    i-th of T tasks placed on worker ⌊i·W/T⌋ (movable: a free worker steals from a busy one), so
-    each worker refines a run of neighbouring length buckets and compiles few of them; merge each
-    finished task's partial report into `report` and call `on_task(files_finished)`."""
+    """Submit `todo` in tasks of `files_per_task` files (`by_length`: similar sizes together, in
+    that order, so the buckets come one after another); merge each finished task's partial report
+    into `report` and call `on_task(files_finished)`."""
     distributed = _distributed()
     flags = _jax_flags()
     config_dict = config.to_dict()
 
-    def submit(group: list[Path], worker: str | None = None):
+    def submit(group: list[Path]):
         return client.submit(
             refine_files_task, [str(f) for f in group], [str(targets[f]) for f in group], fmt_name, config_dict,
             input_format, topology, flags, pure=False,
-            workers=None if worker is None else [worker], allow_other_workers=True,
         )
 
+    # No worker restrictions: Dask never moves a task restricted to a worker that died, even a
+    # loose restriction, to the worker that replaces it (`no-worker` for ever, seen in the
+    # worker-death test), so tasks are only ordered, not placed.
     groups = by_length(todo, files_per_task)
-    workers = sorted(client.scheduler_info().get("workers", {}))
-    futures = {submit(g, workers[i * len(workers) // len(groups)] if workers else None): g
-               for i, g in enumerate(groups)}
+    futures = {submit(g): g for g in groups}
     finished = 0
     suspects: list[Path] = []
 

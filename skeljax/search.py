@@ -988,8 +988,8 @@ def grid(
       slowest lane (benchmarks/results/batch.md).
     - `dask`: solve on a Dask cluster instead (a `distributed.Client`, or `local:N`,
       `tcp://HOST:PORT`, a scheduler file as `skeljax batch --dask` takes; extra `skeljax[dask]`):
-      tasks of (length bucket × grid points × clips), each bucket's tasks kept on as few workers
-      as balance allows (each compiles it once); the same result as in-process. `devices` is then
+      tasks of (length bucket × grid points × clips), submitted bucket after bucket (a worker
+      compiles each bucket once at most); the same result as in-process. `devices` is then
       ignored and `"threads"` / `"loop"` run as `"loop"` on each (one-thread) worker.
 
     Clips with irregular timestamps are placed on their time grid first when

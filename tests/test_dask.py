@@ -140,15 +140,6 @@ def _assert_close(a, b, path="json"):
         assert a == b, path
 
 
-def test_place_keeps_a_bucket_on_one_worker_while_the_load_allows():
-    # Two buckets of equal cost over two workers: each stays whole on its own worker.
-    where = _dask.place(["a"] * 4 + ["b"] * 4, [1.0] * 8, ["w1", "w2"])
-    assert len(set(where[:4])) == 1 and len(set(where[4:])) == 1 and where[0] != where[4]
-    # One big bucket: split evenly, the small one fills the gap.
-    where = _dask.place(["big"] * 6 + ["small"] * 2, [1.0] * 8, ["w1", "w2"])
-    assert sorted(where[:6]).count("w1") in (3, 4) and where.count("w1") == 4 and where.count("w2") == 4
-
-
 class _FakeClient:
     """A client whose scheduler has no worker (or `live`), and an embedded cluster of `planned`."""
 
