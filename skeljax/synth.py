@@ -29,6 +29,8 @@ from ._clip import INFERRED, NOT_TRACKED, TRACKED, Clip
 from ._topology import Topology, _role, get_topology
 
 __all__ = [
+    "FAILURES",
+    "FAILURE_KINDS",
     "SEVERITIES",
     "SWAP_KINDS",
     "Corrupted",
@@ -39,6 +41,7 @@ __all__ = [
     "noise_model",
     "place_in_camera",
     "resample",
+    "run_lengths",
 ]
 
 
@@ -392,8 +395,25 @@ class NoiseModel:
     plus a fixed offset in a random direction with a length uniform in `untracked_error`), or NaN
     with probability `nan_prob`.
 
-    Order: breathing and jitter, then swaps, then outliers; occlusions replace the result of all
-    three on the joint-frames they hit (those are then only in the occlusion masks).
+    **Misplaced limbs** (tracking failures reported *tracked*, state 2; each event lasts a
+    log-uniform integer number of frames in `failure_frames`, so short and long stretches are
+    equally common per octave; `Corrupted.failure_kind` says which kind hit a joint-frame, with
+    the codes of `FAILURE_KINDS`):
+
+    - *collapse* (`collapse_rate` per second): one arm's wrist and the joints below it snap onto
+      the other hand — each takes its mirror partner's (noisy) position plus one fixed offset in a
+      random direction with a length uniform in `collapse_offset` (the two hands reported together);
+    - *snap* (`snap_rate`): one arm's wrist chain drops onto the body — translated rigidly so
+      that the wrist lies at the same-side hip plus a fixed offset of length uniform in
+      `snap_offset` (a hand hidden behind the torso reported at hip height);
+    - *mirror* (`mirror_rate`): one limb chain (an elbow or a knee and the joints below it, as
+      for occlusions) placed at its mirror image across the body's sagittal plane (through the
+      midpoint of the limb group's top pair, normal to the left-minus-right direction of that
+      pair), while the other limb stays.
+
+    Order: breathing and jitter, then swaps, then outliers, then misplaced limbs; occlusions
+    replace the result of all four on the joint-frames they hit (those are then only in the
+    occlusion masks).
     """
 
     jitter_sigma: float = 0.0006
@@ -419,10 +439,17 @@ class NoiseModel:
     untracked_prob: float = 0.4
     untracked_error: tuple[float, float] = (0.2, 0.6)
     nan_prob: float = 0.0
+    collapse_rate: float = 0.0
+    snap_rate: float = 0.0
+    mirror_rate: float = 0.0
+    failure_frames: tuple[int, int] = (1, 60)
+    collapse_offset: tuple[float, float] = (0.02, 0.08)
+    snap_offset: tuple[float, float] = (0.02, 0.10)
 
     def __post_init__(self):
         for name in ("jitter_sigma", "jitter_lateral", "breathing_sigma", "outlier_rate", "swap_rate",
-                     "limb_swap_rate", "body_swap_rate", "occlusion_rate", "inferred_drift"):
+                     "limb_swap_rate", "body_swap_rate", "occlusion_rate", "inferred_drift",
+                     "collapse_rate", "snap_rate", "mirror_rate"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"NoiseModel.{name} must be ≥ 0, got {getattr(self, name)}")
         for name in ("jitter_tau", "breathing_tau"):
@@ -431,7 +458,8 @@ class NoiseModel:
         for name in ("jitter_white", "untracked_prob", "nan_prob"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"NoiseModel.{name} must be in [0, 1], got {getattr(self, name)}")
-        for name in ("outlier_frames", "swap_frames", "limb_swap_frames", "body_swap_frames", "outlier_magnitude", "occlusion_seconds", "untracked_error"):
+        for name in ("outlier_frames", "swap_frames", "limb_swap_frames", "body_swap_frames", "outlier_magnitude", "occlusion_seconds", "untracked_error",
+                     "failure_frames", "collapse_offset", "snap_offset"):
             lo, hi = getattr(self, name)
             if not 0 < lo <= hi:
                 raise ValueError(f"NoiseModel.{name} must be (low, high) with 0 < low ≤ high, got {(lo, hi)}")
@@ -462,14 +490,25 @@ SEVERITIES: dict[str, NoiseModel] = {
 }
 
 
+# Tracking failures (issue #15): the moderate noise plus misplaced limbs reported tracked (each
+# kind at 0.15 events per second, 1–60 frames) and long occlusions (0.3 per second, 0.5–2 s).
+# Not in SEVERITIES, so that the benchmarks looping over those keep their meaning.
+FAILURES = NoiseModel(
+    collapse_rate=0.15, snap_rate=0.15, mirror_rate=0.15, occlusion_rate=0.3, occlusion_seconds=(0.5, 2.0),
+)
+
+
 def noise_model(severity: str | NoiseModel) -> NoiseModel:
-    """The preset `SEVERITIES[severity]` ("mild", "moderate", "severe"), or `severity` itself."""
+    """The preset `SEVERITIES[severity]` ("mild", "moderate", "severe"), `FAILURES` ("failures"),
+    or `severity` itself."""
     if isinstance(severity, NoiseModel):
         return severity
+    if severity == "failures":
+        return FAILURES
     try:
         return SEVERITIES[severity]
     except KeyError:
-        raise ValueError(f"unknown severity {severity!r}; expected one of {', '.join(SEVERITIES)}") from None
+        raise ValueError(f"unknown severity {severity!r}; expected one of {', '.join(SEVERITIES)}, failures") from None
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -485,6 +524,9 @@ class Corrupted:
       1 arm, 2 leg, 3 whole body; the last event wins where events overlap).
     - `inferred`: bool `[frames, joints]`, occluded joint-frames reported inferred (state 1).
     - `not_tracked`: bool `[frames, joints]`, occluded joint-frames reported not tracked (state 0).
+    - `failure_kind`: int8 `[frames, joints]`, misplaced-limb failures reported tracked
+      (`FAILURE_KINDS`: 0 none, 1 collapse onto the other hand, 2 snap onto the body, 3 mirrored;
+      the last event wins where events overlap); `misplaced` is `failure_kind > 0`.
     - `jitter`: float `[frames, joints, 3]`, the jitter displacement, metres.
     - `breathing`: float `[frames, joints, 3]`, the breathing displacement, metres.
     - `model`: the `NoiseModel` used; `seed`: the seed.
@@ -500,11 +542,26 @@ class Corrupted:
     model: NoiseModel
     seed: int
     swap_kind: np.ndarray | None = None
+    failure_kind: np.ndarray | None = None
+
+    @property
+    def misplaced(self) -> np.ndarray:
+        """Joint-frames holding a misplaced limb reported tracked (`failure_kind > 0`)."""
+        if self.failure_kind is None:
+            return np.zeros(self.outlier.shape, bool)
+        return self.failure_kind > 0
 
     @property
     def gross(self) -> np.ndarray:
-        """Joint-frames hit by any gross error (outlier, swap or occlusion)."""
-        return self.outlier | self.swapped | self.inferred | self.not_tracked
+        """Joint-frames hit by any gross error (outlier, swap, misplaced limb or occlusion)."""
+        return self.outlier | self.swapped | self.misplaced | self.inferred | self.not_tracked
+
+    @property
+    def stretch_length(self) -> np.ndarray:
+        """int `[frames, joints]`: the length in frames of the run of consecutive grossly
+        corrupted frames (`gross`, any kind) that each joint-frame belongs to; 0 where clean.
+        This is the stretch a repair has to bridge (adjacent events of one joint merge)."""
+        return run_lengths(self.gross)
 
     @property
     def states(self) -> np.ndarray:
@@ -552,6 +609,42 @@ def _limbs(topology: Topology) -> list[list[tuple[int, int]]]:
 
 # Codes of `Corrupted.swap_kind`.
 SWAP_KINDS: dict[int, str] = {0: "none", 1: "arm", 2: "leg", 3: "body"}
+# Codes of `Corrupted.failure_kind` (misplaced limbs reported tracked).
+FAILURE_KINDS: dict[int, str] = {0: "none", 1: "collapse", 2: "snap", 3: "mirror"}
+
+
+def run_lengths(mask: np.ndarray) -> np.ndarray:
+    """int `[frames, joints]`: for each True entry of a bool `[frames, joints]` mask, the length
+    of the run of consecutive True frames (along axis 0) holding it; 0 where False."""
+    mask = np.asarray(mask, bool)
+    out = np.zeros(mask.shape, np.int32)
+    for j in range(mask.shape[1]):
+        m = np.concatenate([[False], mask[:, j], [False]])
+        edges = np.flatnonzero(m[1:] != m[:-1])
+        for a, b in zip(edges[0::2], edges[1::2]):
+            out[a:b, j] = b - a
+    return out
+
+
+def _descendants(topology: Topology, j: int) -> list[int]:
+    """`j` and every joint below it, parents first."""
+    out = [j]
+    for k in out:
+        out.extend(c for c, p in enumerate(topology.parents) if p == k)
+    return out
+
+
+def _mirror_of(topology: Topology) -> np.ndarray:
+    """int `[joints]`: each joint's symmetric partner (itself where it has none)."""
+    m = np.arange(topology.n_joints)
+    for a, b in topology.symmetric:
+        m[topology.index[a]], m[topology.index[b]] = topology.index[b], topology.index[a]
+    return m
+
+
+def _log_uniform_frames(rng: np.random.Generator, lo: int, hi: int) -> int:
+    """An integer in `[lo, hi]`, log-uniform (as many 1–2-frame events as 30–60-frame ones per octave)."""
+    return int(min(max(math.floor(math.exp(rng.uniform(math.log(lo), math.log(hi + 1)))), lo), hi))
 
 
 def _whole_limbs(topology: Topology) -> list[tuple[int, list[tuple[int, int]]]]:
@@ -599,8 +692,8 @@ def corrupt(clip: Clip, model: NoiseModel | str = "moderate", seed: int = 0) -> 
     fps = clip.fps
     seconds = n_frames / fps
     # Spawned children depend only on their index: streams added later leave the first ones alone.
-    rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(7)]
-    r_breath, r_jitter, r_swap, r_outlier, r_occl, r_limb, r_body = rngs
+    rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(10)]
+    r_breath, r_jitter, r_swap, r_outlier, r_occl, r_limb, r_body, r_collapse, r_snap, r_mirror = rngs
 
     # Breathing: distal joint of each bone displaced along the bone, ∝ |cos θ| to the optical axis.
     breathing = np.zeros_like(x)
@@ -677,12 +770,18 @@ def corrupt(clip: Clip, model: NoiseModel | str = "moderate", seed: int = 0) -> 
                 noisy[start:stop, j] += d
                 outlier[start:stop, j] = True
 
-    # Occlusion episodes: a limb chain inferred (frozen or drifting), its distal joints maybe lost.
-    chains = []
+    chains = []  # limb chains below the elbows and knees, parents first
     for pairs in limbs:
         for side in (0, 1):
             chain = sorted((p[side] for p in pairs), key=lambda j: _chain_depth(topo, j))
             chains.append(chain)
+
+    # Misplaced limbs, still reported tracked: a hand onto the other, onto the body, mirrored.
+    failure = np.zeros((n_frames, n_joints), dtype=np.int8)
+    if n_frames and (model.collapse_rate > 0 or model.snap_rate > 0 or model.mirror_rate > 0):
+        failure = _misplace(noisy, base, topo, model, seconds, chains, (r_collapse, r_snap, r_mirror))
+
+    # Occlusion episodes: a limb chain inferred (frozen or drifting), its distal joints maybe lost.
     if chains and n_frames:
         for _ in range(r_occl.poisson(model.occlusion_rate * seconds)):
             chain = chains[r_occl.integers(len(chains))]
@@ -724,7 +823,58 @@ def corrupt(clip: Clip, model: NoiseModel | str = "moderate", seed: int = 0) -> 
         model=model,
         seed=seed,
         swap_kind=np.where(swapped & tracked, swap_kind, 0).astype(np.int8),
+        failure_kind=np.where(tracked, failure, 0).astype(np.int8),
     )
+
+
+def _random_offset(rng: np.random.Generator, lengths: tuple[float, float]) -> np.ndarray:
+    d = rng.standard_normal(3)
+    return d * rng.uniform(*lengths) / np.linalg.norm(d)
+
+
+def _misplace(noisy: np.ndarray, base: np.ndarray, topo: Topology, model: NoiseModel, seconds: float,
+              chains: list[list[int]], rngs: tuple[np.random.Generator, ...]) -> np.ndarray:
+    """Apply the misplaced-limb events of `model` to `noisy` `[frames, joints, 3]` in place (see
+    `NoiseModel`); returns their `failure_kind` codes `[frames, joints]` (last event wins)."""
+    n_frames = noisy.shape[0]
+    failure = np.zeros(noisy.shape[:2], dtype=np.int8)
+    mirror = _mirror_of(topo)
+    r_collapse, r_snap, r_mirror = rngs
+    wrists = [(topo.index[a], topo.index[b]) for a, b in topo.symmetric if _role(a) == "wrist"]
+    arms = [_descendants(topo, w) for w in wrists[0]] if wrists else []
+    hips = [(topo.index[a], topo.index[b]) for a, b in topo.symmetric if _role(a) == "hip"]
+    root = topo.parents.index(-1)
+
+    def span(rng):
+        start = int(rng.integers(n_frames))
+        return slice(start, min(start + _log_uniform_frames(rng, *model.failure_frames), n_frames))
+
+    for _ in range(r_collapse.poisson(model.collapse_rate * seconds) if arms else 0):
+        chain = arms[int(r_collapse.integers(2))]
+        sl, d = span(r_collapse), _random_offset(r_collapse, model.collapse_offset)
+        noisy[sl, chain] = noisy[sl][:, mirror[chain]] + d
+        failure[sl, chain] = 1
+    for _ in range(r_snap.poisson(model.snap_rate * seconds) if arms else 0):
+        side = int(r_snap.integers(2))
+        chain, hip = arms[side], hips[0][side] if hips else root
+        sl, d = span(r_snap), _random_offset(r_snap, model.snap_offset)
+        noisy[sl, chain] = noisy[sl][:, chain] - noisy[sl, chain[0]][:, None] + (base[sl, hip] + d)[:, None]
+        failure[sl, chain] = 2
+    for _ in range(r_mirror.poisson(model.mirror_rate * seconds) if chains else 0):
+        chain = chains[int(r_mirror.integers(len(chains)))]
+        top = chain[0]  # the limb group's top joint: the highest ancestor with a partner
+        while topo.parents[top] >= 0 and mirror[topo.parents[top]] != topo.parents[top]:
+            top = topo.parents[top]
+        if mirror[top] == top:
+            top = topo.parents[chain[0]]
+        sl = span(r_mirror)
+        a, b = base[sl, top], base[sl, mirror[top]]
+        normal = (a - b) / np.maximum(np.linalg.norm(a - b, axis=-1, keepdims=True), 1e-9)
+        p = noisy[sl][:, chain]
+        h = np.sum((p - ((a + b) / 2)[:, None]) * normal[:, None], axis=-1, keepdims=True)
+        noisy[sl, chain] = p - 2 * h * normal[:, None]
+        failure[sl, chain] = 3
+    return failure
 
 
 def kinect_like_demo(
