@@ -46,8 +46,20 @@ with test seed `1000 · s + i` (s the severity index, i the segment index) — r
 
 Ratios are method / raw (lower is better).
 
+**Split by failure kind and stretch length** (issue #15; `split` in the JSON, one table per
+severity in the Markdown): the mean error over the joint-frames of each kind — `clean` (no gross
+error), `outlier`, `swap <arm|leg|body>` (`Corrupted.swap_kind`), `occlusion inferred` /
+`occlusion not tracked`, `misplaced <collapse|snap|mirror>` (`Corrupted.failure_kind`) — and over
+the grossly corrupted joint-frames by the length of their stretch (`Corrupted.stretch_length`:
+1–4, 5–15, 16–60, > 60 frames), for raw, every skeljax configuration and the best tuned filter
+(lowest MPJPE of the `<name> tuned` rows), with ratios to raw. The `failures` severity
+(`synth.FAILURES`: moderate noise, misplaced limbs 1–60 frames, long occlusions) is run after the
+three presets and is not part of `overall` (which keeps its meaning: the presets pooled).
+`--set mocap_extra` evaluates on the 40 held-out Bandai Namco clips instead of `mocap`;
+`--severities failures` runs a subset.
+
 Run: `python benchmarks/accuracy.py [--quick] [--configs benchmarks/variants/*.toml '{"lambda_accel": 0.5}' ...]
-[--data ../shared/data] [--out benchmarks/results]`.
+[--severities mild moderate severe failures] [--set mocap|mocap_extra] [--data ../shared/data] [--out benchmarks/results]`.
 """
 
 from __future__ import annotations
@@ -88,6 +100,24 @@ BUCKETS = (32, 64, 128, 256, 384, 600)
 TUNE_SEED_OFFSET = 500
 METRICS = ("mpjpe_mm", "mpjpe_corrupted_mm", "p95_mm", "limb_cv_pct", "lr_asym_pct", "length_err_pct", "accel_err")
 DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+ALL_SEVERITIES = (*synth.SEVERITIES, "failures")
+STRETCH_BINS = ((1, 4), (5, 15), (16, 60), (61, 10**9))
+
+
+def categories(cor: synth.Corrupted) -> dict[str, np.ndarray]:
+    """Bool `[frames, joints]` masks of the split: each failure kind, and the gross joint-frames
+    by the length of their stretch (module docstring)."""
+    swap_kind = cor.swap_kind if cor.swap_kind is not None else np.zeros(cor.outlier.shape, np.int8)
+    failure_kind = cor.failure_kind if cor.failure_kind is not None else np.zeros(cor.outlier.shape, np.int8)
+    out = {"clean": ~cor.gross, "outlier": cor.outlier}
+    out.update({f"swap {name}": swap_kind == k for k, name in synth.SWAP_KINDS.items() if k})
+    out["occlusion inferred"] = cor.inferred
+    out["occlusion not tracked"] = cor.not_tracked
+    out.update({f"misplaced {name}": failure_kind == k for k, name in synth.FAILURE_KINDS.items() if k})
+    length = cor.stretch_length
+    for lo, hi in STRETCH_BINS:
+        out[f"stretch {lo}-{hi}" if hi < 10**9 else f"stretch >{lo - 1}"] = (length >= lo) & (length <= hi)
+    return out
 
 
 @dataclasses.dataclass
@@ -96,11 +126,11 @@ class Segment:
     clean: skeljax.Clip
 
 
-def load_segments(data: Path, quick: bool = False) -> list[Segment]:
+def load_segments(data: Path, quick: bool = False, which: str = "mocap") -> list[Segment]:
     """Ground-truth segments in camera coordinates (see the module docstring)."""
-    paths = sorted((data / "mocap").rglob("*.bvh"))
+    paths = sorted((data / which).rglob("*.bvh"))
     if not paths:
-        raise SystemExit(f"no .bvh files under {data / 'mocap'}")
+        raise SystemExit(f"no .bvh files under {data / which}")
     segments = []
     for i, path in enumerate(paths):
         clip = synth.resample(read_bvh(path, "kinect_v2_21"), FPS)
@@ -152,13 +182,21 @@ class Pool:
 
     def __init__(self):
         self.errors, self.gross_errors = [], []
+        self.split_sum: dict[str, float] = {}
+        self.split_count: dict[str, int] = {}
         self.weighted = {k: 0.0 for k in ("limb_cv", "lr_asym", "length_err", "accel")}
         self.frames = 0
         self.seconds = 0.0
 
-    def add(self, estimate, clean: skeljax.Clip, gross: np.ndarray, seconds: float = 0.0):
+    def add(self, estimate, clean: skeljax.Clip, gross: np.ndarray, seconds: float = 0.0,
+            split: dict[str, np.ndarray] | None = None):
         topo = clean.topology
         err = joint_errors(estimate, clean.positions)
+        for key, mask in (split or {}).items():
+            e = err[mask]
+            e = e[np.isfinite(e)]
+            self.split_sum[key] = self.split_sum.get(key, 0.0) + float(e.sum())
+            self.split_count[key] = self.split_count.get(key, 0) + int(e.size)
         self.errors.append(err[np.isfinite(err)])
         g = err[gross]
         self.gross_errors.append(g[np.isfinite(g)])
@@ -185,6 +223,8 @@ class Pool:
             "length_err_pct": 100 * self.weighted["length_err"] / self.frames,
             "accel_err": self.weighted["accel"] / self.frames,
             "seconds": self.seconds,
+            "split": {k: {"mm": 1e3 * self.split_sum[k] / n if n else float("nan"), "joint_frames": n}
+                      for k, n in self.split_count.items()},
         }
 
     @staticmethod
@@ -197,6 +237,9 @@ class Pool:
                 out.weighted[k] += p.weighted[k]
             out.frames += p.frames
             out.seconds += p.seconds
+            for k, v in p.split_sum.items():
+                out.split_sum[k] = out.split_sum.get(k, 0.0) + v
+                out.split_count[k] = out.split_count.get(k, 0) + p.split_count[k]
         return out
 
 
@@ -222,20 +265,23 @@ def tune_pooled(name: str, pairs: list[tuple[np.ndarray, np.ndarray]]) -> tuple[
 
 
 def run(data: Path = DEFAULT_DATA, quick: bool = False, extra: list[str] = (), log=print,
-        severities: list[str] | None = None, max_segments: int | None = None) -> dict:
+        severities: list[str] | None = None, max_segments: int | None = None, which: str = "mocap",
+        paper: bool = True) -> dict:
     """The whole benchmark; returns the JSON-ready result (`severities`, `max_segments`: subsets
-    for notebooks)."""
+    for notebooks; `which`: the data set under `data`)."""
     t_start = time.perf_counter()
-    segments = load_segments(data, quick)[:max_segments]
+    segments = load_segments(data, quick, which)[:max_segments]
     log(f"{len(segments)} segments, {sum(s.clean.n_frames for s in segments)} frames at {FPS:g} Hz")
     configs = {"skeljax paper": RefineConfig.paper(), "skeljax default": RefineConfig()}
+    if not paper:
+        del configs["skeljax paper"]
     configs.update(parse_config(t) for t in extra)
     filters = list(baselines.BASELINES)
-    severities = list(synth.SEVERITIES) if severities is None else list(severities)
+    severities = list(ALL_SEVERITIES) if severities is None else list(severities)
     results, pools_by_method, tuned, seeds = {}, {}, {}, {}
-    for s_idx, severity in enumerate(severities):
+    for severity in severities:
         t_sev = time.perf_counter()
-        test_seeds = [1000 * s_idx + i for i in range(len(segments))]
+        test_seeds = [1000 * ALL_SEVERITIES.index(severity) + i for i in range(len(segments))]
         seeds[severity] = {"test": test_seeds, "tune": [s + TUNE_SEED_OFFSET for s in test_seeds]}
         cors = [synth.corrupt(seg.clean, severity, seed) for seg, seed in zip(segments, test_seeds)]
         tune_cors = [synth.corrupt(seg.clean, severity, seed + TUNE_SEED_OFFSET)
@@ -249,11 +295,12 @@ def run(data: Path = DEFAULT_DATA, quick: bool = False, extra: list[str] = (), l
             tuned[severity][f] = {"params": params, "tune_mpjpe_mm": 1e3 * err}
         for seg, cor in zip(segments, cors):
             clean, noisy, gross = seg.clean, cor.clip, cor.gross
+            split = categories(cor)
             pools["ground truth"].add(clean.positions, clean, gross)
-            pools["raw"].add(noisy.positions, clean, gross)
+            pools["raw"].add(noisy.positions, clean, gross, split=split)
             for name, cfg in configs.items():
                 r = refine_padded(noisy, cfg)
-                pools[name].add(r.positions, clean, gross, r.seconds)
+                pools[name].add(r.positions, clean, gross, r.seconds, split=split)
             for f in filters:
                 fn = baselines.BASELINES[f]
                 t0 = time.perf_counter()
@@ -261,18 +308,23 @@ def run(data: Path = DEFAULT_DATA, quick: bool = False, extra: list[str] = (), l
                 pools[f].add(out, clean, gross, time.perf_counter() - t0)
                 t0 = time.perf_counter()
                 out = fn(noisy.positions, FPS, **tuned[severity][f]["params"])
-                pools[f + " tuned"].add(out, clean, gross, time.perf_counter() - t0)
+                pools[f + " tuned"].add(out, clean, gross, time.perf_counter() - t0, split=split)
         results[severity] = {m: p.summary() for m, p in pools.items()}
         pools_by_method[severity] = pools
         log(f"{severity}: {time.perf_counter() - t_sev:.1f} s")
         log(format_table(results[severity], f"severity {severity}"))
-    methods = list(pools_by_method[severities[0]])
-    results["overall"] = {m: Pool.merge([pools_by_method[s][m] for s in severities]).summary() for m in methods}
-    log(format_table(results["overall"], "overall (all severities pooled)"))
-    for table in results.values():
+    presets = [s for s in severities if s in synth.SEVERITIES]
+    if presets:
+        methods = list(pools_by_method[presets[0]])
+        results["overall"] = {m: Pool.merge([pools_by_method[s][m] for s in presets]).summary() for m in methods}
+        log(format_table(results["overall"], "overall (all severities pooled)"))
+    split_tables = {}
+    for title, table in results.items():
         raw = table["raw"]
         for row in table.values():
             row["ratio_to_raw"] = {k: row[k] / raw[k] if raw[k] else float("nan") for k in METRICS}
+        split_tables[title] = split_table(table, list(configs))
+        log(format_split(split_tables[title], f"{title}: error by failure kind and stretch length"))
     return {
         "quick": quick,
         "segments": [{"name": s.name, "frames": s.clean.n_frames} for s in segments],
@@ -283,9 +335,11 @@ def run(data: Path = DEFAULT_DATA, quick: bool = False, extra: list[str] = (), l
                   f"{TUNE_SEED_OFFSET} (independent noise realisation)",
         "tuned_params": tuned,
         "configs": {name: config_fields(cfg) for name, cfg in configs.items()},
-        "noise_models": {s: dataclasses.asdict(m) for s, m in synth.SEVERITIES.items()},
+        "noise_models": {s: dataclasses.asdict(synth.noise_model(s)) for s in ALL_SEVERITIES},
         "versions": versions(),
         "results": results,
+        "split": split_tables,
+        "data_set": which,
         "wall_seconds": time.perf_counter() - t_start,
     }
 
@@ -302,6 +356,40 @@ def versions() -> dict:
 
 
 HEADERS = ("MPJPE mm", "gross mm", "P95 mm", "limb CV %", "L/R asym %", "length err %", "accel m/s²")
+
+
+def split_table(table: dict, configs: list[str]) -> dict:
+    """`{category: {method: {"mm", "ratio_to_raw", "joint_frames"}}}` for raw, the skeljax
+    configurations and the best tuned filter (`best tuned filter` names which)."""
+    tuned = [m for m in table if m.endswith(" tuned") and table[m]["split"]]
+    best = min(tuned, key=lambda m: table[m]["mpjpe_mm"]) if tuned else None
+    methods = ["raw", *configs] + ([best] if best else [])
+    out = {"best tuned filter": best, "methods": methods, "categories": {}}
+    for key, cell in table["raw"]["split"].items():
+        if not cell["joint_frames"]:
+            continue
+        raw = cell["mm"]
+        out["categories"][key] = {m: {"mm": table[m]["split"][key]["mm"], "ratio_to_raw": table[m]["split"][key]["mm"] / raw if raw else float("nan"),
+                                      "joint_frames": table[m]["split"][key]["joint_frames"]} for m in methods}
+    return out
+
+
+def format_split(split: dict, title: str, markdown: bool = False) -> str:
+    methods = split["methods"]
+    names = [m if m != split["best tuned filter"] else f"{m} (best filter)" for m in methods]
+    if markdown:
+        lines = [f"### {title}", "", "| joint-frames | n | " + " | ".join(f"{m} mm (/ raw)" for m in names) + " |",
+                 "|---|---:|" + "---:|" * len(methods)]
+        for key, row in split["categories"].items():
+            n = row["raw"]["joint_frames"]
+            cells = [f"{row[m]['mm']:.1f}" + ("" if m == "raw" else f" ({row[m]['ratio_to_raw']:.3f})") for m in methods]
+            lines.append(f"| {key} | {n} | " + " | ".join(cells) + " |")
+        return "\n".join(lines) + "\n"
+    lines = [title, f"{'joint-frames':<24}{'n':>8}" + "".join(f"{m[:26]:>28}" for m in names)]
+    for key, row in split["categories"].items():
+        cells = "".join(f"{row[m]['mm']:>16.1f} ({row[m]['ratio_to_raw']:.3f})" + " " * 3 for m in methods)
+        lines.append(f"{key:<24}{row['raw']['joint_frames']:>8}" + cells)
+    return "\n".join(lines) + "\n"
 
 
 def format_table(table: dict, title: str, markdown: bool = False) -> str:
@@ -333,7 +421,7 @@ def write_markdown(result: dict, path: Path, command: str) -> None:
         f"jax {v['jax']}, optimistix {v['optimistix']}, numpy {v['numpy']}, float64.",
         "",
         f"{len(result['segments'])} segments ({sum(s['frames'] for s in result['segments'])} frames at 30 Hz) from "
-        "`../shared/data/mocap`, placed 2.5 m in front of a virtual Kinect at 0.9 m height, yaw cycling 0°, +30°, "
+        f"`../shared/data/{result.get('data_set', 'mocap')}`, placed 2.5 m in front of a virtual Kinect at 0.9 m height, yaw cycling 0°, +30°, "
         "−30°; corrupted with `synth.corrupt` per severity (test seeds 1000·severity + segment; filters tuned on "
         f"seed + {TUNE_SEED_OFFSET}). See the docstring of `benchmarks/accuracy.py` for every choice.",
         "",
@@ -344,6 +432,11 @@ def write_markdown(result: dict, path: Path, command: str) -> None:
     ]
     for title, table in result["results"].items():
         lines.append(format_table(table, title, markdown=True))
+    lines += ["## Error by failure kind and stretch length", "",
+              "Mean per-joint error (mm) over the joint-frames of each kind, and over the grossly corrupted "
+              "joint-frames by the length of their stretch; in brackets the ratio to raw.", ""]
+    for title, split in result.get("split", {}).items():
+        lines.append(format_split(split, title, markdown=True))
     lines += ["## Tuned filter parameters", "", "| severity | filter | parameters | tuning MPJPE mm |", "|---|---|---|---:|"]
     for sev, d in result["tuned_params"].items():
         for f, t in d.items():
@@ -373,12 +466,19 @@ def main(argv=None) -> int:
                    help="extra RefineConfig variants side by side: TOML/JSON files (rows named after the "
                         "file, e.g. benchmarks/variants/*.toml) or JSON objects of fields, e.g. "
                         "'{\"lambda_accel\": 0.5}' (rows \"skeljax {...}\")")
+    p.add_argument("--severities", nargs="+", default=None, choices=ALL_SEVERITIES,
+                   help="severities to run (default: all, `failures` last)")
+    p.add_argument("--set", dest="which", default="mocap", choices=("mocap", "mocap_extra"),
+                   help="ground-truth clips: mocap (default) or the held-out mocap_extra")
+    p.add_argument("--skip-paper", action="store_true", help="leave out the paper preset's row (faster)")
+    p.add_argument("--stem", default=None, help="output file stem (default accuracy[_quick])")
     p.add_argument("--no-write", action="store_true", help="print only")
     args = p.parse_args(argv)
-    result = run(args.data, args.quick, args.configs)
+    result = run(args.data, args.quick, args.configs, severities=args.severities, which=args.which,
+                 paper=not args.skip_paper)
     if not args.no_write:
         args.out.mkdir(parents=True, exist_ok=True)
-        stem = "accuracy_quick" if args.quick else "accuracy"
+        stem = args.stem or ("accuracy_quick" if args.quick else "accuracy")
         (args.out / f"{stem}.json").write_text(json.dumps(_json_safe(result), indent=1))
         write_markdown(result, args.out / f"{stem}.md", "python benchmarks/accuracy.py " + " ".join(
             a if " " not in a else repr(a) for a in (argv if argv is not None else sys.argv[1:])))

@@ -72,6 +72,11 @@ from ._stream import (
     StreamFrame as StreamFrame,
     StreamOptions as StreamOptions,
 )
+from ._repetition import (
+    AbstractFill as AbstractFill,
+    FillResult as FillResult,
+    RepetitionFill as RepetitionFill,
+)
 from ._swaps import (
     AbstractSwapRepair as AbstractSwapRepair,
     SwapResult as SwapResult,

@@ -35,6 +35,7 @@ from jaxtyping import Array, Float
 
 from . import _energy as E
 from ._energy import AbstractTerm, _scalar, length_term
+from ._repetition import AbstractFill, RepetitionFill
 from ._swaps import AbstractSwapRepair, ViterbiSwaps
 from ._weighting import AbstractWeighting, PaperWeighting, TrustedWeighting
 
@@ -139,6 +140,9 @@ class RefineConfig(eqx.Module):
       input's frames). Default `True`; `False` treats rows as evenly spaced, as the paper does.
     - `swaps`: the left/right swap repair run before trust detection (`skeljax._swaps`; default
       `ViterbiSwaps()`, measured in benchmarks/results/swaps.md), or `None` for none (the paper).
+    - `fill`: a stage filling unreliable limb stretches before the solve (`skeljax._repetition`:
+      `RepetitionFill()`, from the best-matching reliable cycle of the same clip), or `None`
+      (default, and the paper: measured in benchmarks/results/accuracy_failures.md).
 
     Flat keywords change the parts by name: `RefineConfig(lambda2=4.0, sigma=2.0, rtol=1e-8)`;
     see `replace`. Continuous parameters are array leaves, so a grid of them can be `vmap`-ed.
@@ -152,6 +156,7 @@ class RefineConfig(eqx.Module):
     max_steps: int = eqx.field(static=True)
     time_grid: bool = eqx.field(static=True)
     swaps: AbstractSwapRepair | None
+    fill: AbstractFill | None
 
     def __init__(
         self,
@@ -163,6 +168,7 @@ class RefineConfig(eqx.Module):
         max_steps: int = 3000,
         time_grid: bool = True,
         swaps: AbstractSwapRepair | None | bool = True,
+        fill: AbstractFill | None | bool = None,
         **changes,
     ):
         if isinstance(solver, str):  # a name, as `replace` takes it
@@ -176,6 +182,7 @@ class RefineConfig(eqx.Module):
         self.max_steps = int(max_steps)
         self.time_grid = bool(time_grid)
         self.swaps = _swaps_part(swaps)
+        self.fill = _fill_part(fill)
         if changes:
             changed = _replace(self, changes)
             for f in dataclasses.fields(self):
@@ -198,6 +205,8 @@ class RefineConfig(eqx.Module):
             raise ValueError(f"max_steps must be ≥ 1, got {self.max_steps}")
         if self.swaps is not None and not isinstance(self.swaps, AbstractSwapRepair):
             raise ValueError(f"swaps must be an AbstractSwapRepair or None, got {type(self.swaps).__name__}")
+        if self.fill is not None and not isinstance(self.fill, AbstractFill):
+            raise ValueError(f"fill must be an AbstractFill or None, got {type(self.fill).__name__}")
 
     # -- presets ---------------------------------------------------------------------
     @classmethod
@@ -212,6 +221,7 @@ class RefineConfig(eqx.Module):
             reference=ReferenceLengthOptions(init_frames=30, literal_eq4=True, tracking_in_eq1=False, angle_in_eq3=False),
             trust=TrustOptions(bone_tolerance=0.10, bone_tolerance_min=0.0),
             swaps=None,
+            fill=None,
         )
         return _replace(base, changes) if changes else base
 
@@ -291,6 +301,7 @@ class RefineConfig(eqx.Module):
             "max_steps": self.max_steps,
             "time_grid": self.time_grid,
             "swaps": to_dict(self.swaps) if self.swaps is not None else False,
+            "fill": to_dict(self.fill) if self.fill is not None else False,
         }
 
     def to_json(self) -> str:
@@ -340,6 +351,13 @@ class RefineConfig(eqx.Module):
             elif value is not None and not isinstance(value, bool):
                 raise ValueError(f"swaps must be true, false or a table of fields, got {value!r}")
             parts["swaps"] = _swaps_part(value)
+        if "fill" in data:
+            value = data.pop("fill")
+            if isinstance(value, Mapping):
+                value = from_dict({"type": "RepetitionFill", **value}, "fill")
+            elif value is not None and not isinstance(value, bool):
+                raise ValueError(f"fill must be true, false or a table of fields, got {value!r}")
+            parts["fill"] = _fill_part(value)
         if isinstance(data.get("solver"), Mapping):
             parts["solver"] = from_dict(data.pop("solver"), "solver")
         if parts:
@@ -371,6 +389,15 @@ def _swaps_part(value) -> AbstractSwapRepair | None:
     return value
 
 
+def _fill_part(value) -> AbstractFill | None:
+    """`fill=` as given: a fill stage, `None`/`False` (off) or `True` (`RepetitionFill()`)."""
+    if value is True:
+        return RepetitionFill()
+    if value is False or value is None:
+        return None
+    return value
+
+
 def _field_names(obj) -> list[str]:
     return [f.name for f in dataclasses.fields(obj)]
 
@@ -380,6 +407,8 @@ def _replace(config: RefineConfig, changes: Mapping[str, Any]) -> RefineConfig:
     direct = {k: changes.pop(k) for k in ("terms", "weighting", "reference", "trust", "max_steps", "time_grid") if k in changes}
     if "swaps" in changes:
         direct["swaps"] = _swaps_part(changes.pop("swaps"))
+    if "fill" in changes:
+        direct["fill"] = _fill_part(changes.pop("fill"))
     if isinstance(changes.get("solver"), optx.AbstractMinimiser):
         direct["solver"] = changes.pop("solver")
     if "terms" in direct:
@@ -423,7 +452,7 @@ def _replace(config: RefineConfig, changes: Mapping[str, Any]) -> RefineConfig:
             set(_field_names(out.weighting) + _field_names(out.reference) + _field_names(out.trust) + out.weight_names())
             | set(WEIGHT_ALIASES) | set(_ADDABLE) | {"terms", "weighting", "reference", "trust", "solver", "max_steps", "time_grid", "rtol", "atol"}
             | set(swap_fields) | set(WEIGHT_ALIASES) | set(_ADDABLE)
-            | {"terms", "weighting", "reference", "trust", "solver", "max_steps", "rtol", "atol", "swaps"}
+            | {"terms", "weighting", "reference", "trust", "solver", "max_steps", "rtol", "atol", "swaps", "fill"}
         )
         raise ValueError(
             f"unknown configuration field(s) {sorted(unknown)} for {type(out.weighting).__name__}; valid: {', '.join(valid)}"
@@ -452,11 +481,12 @@ def _replace(config: RefineConfig, changes: Mapping[str, Any]) -> RefineConfig:
 
 @functools.cache
 def _builtin_classes() -> dict[str, type]:
+    from . import _repetition as R
     from . import _swaps as S
     from . import _weighting as W
 
     classes: dict[str, type] = {}
-    for module in (E, W, S):
+    for module in (E, W, S, R):
         for name, obj in vars(module).items():
             if isinstance(obj, type) and issubclass(obj, eqx.Module) and not name.startswith("_"):
                 classes[name] = obj

@@ -94,7 +94,8 @@ class Prepared(eqx.Module):
     """What trust detection and prediction produce, before the solve (all `[frames, joints]`-shaped
     unless stated): the initial guess `y0`, the energy's `data`, `reliable`, `reference_lengths`
     `[groups]`, `prediction` `[frames, joints, 3]`, `adequate`, `k`, `swapped` (joint-frames
-    whose observation the swap repair took from the mirror partner; `None` without the stage)."""
+    whose observation the swap repair took from the mirror partner; `None` without the stage),
+    `filled` (joint-frames whose prediction the fill stage, `config.fill`, supplied; `None` without)."""
 
     y0: tuple[Float[Array, "frames joints 3"], Float[Array, " lengths"]]
     data: EnergyArgs
@@ -104,6 +105,7 @@ class Prepared(eqx.Module):
     adequate: Bool[Array, "frames joints"]
     k: Int[Array, "frames joints"]
     swapped: Bool[Array, "frames joints"] | None = None
+    filled: Bool[Array, "frames joints"] | None = None
 
 
 def prepare(
@@ -167,17 +169,24 @@ def prepare(
     m = frame_mask.astype(x.dtype)
     w = weights.obs_weight.astype(x.dtype) * m[:, None]
     u = weights.pred_weight.astype(x.dtype) * m[:, None]
+    prediction, filled = weights.prediction, None
+    if config.fill is not None:  # failed limb stretches filled from elsewhere in the clip (not in the paper)
+        fill = config.fill(x, reliable, frame_mask, topology)
+        filled = fill.filled
+        prediction = jnp.where(filled[..., None], fill.positions.astype(x.dtype), prediction)
+        u = jnp.where(filled, config.fill.weight.astype(x.dtype), u)
+        w = jnp.where(filled, jnp.minimum(w, config.fill.observation_weight.astype(x.dtype)), w)
     # Unreliable joints start at their prediction (Algorithm 1, step 3).
-    x0 = jnp.where(reliable[..., None], x, weights.prediction)
+    x0 = jnp.where(reliable[..., None], x, prediction)
     data = EnergyArgs(
-        observed=x, obs_weight=w, predicted=weights.prediction, pred_weight=u, anchor=x0, frame_mask=m,
+        observed=x, obs_weight=w, predicted=prediction, pred_weight=u, anchor=x0, frame_mask=m,
         valid=valid, reliable=reliable, reference_lengths=ref, fps=jnp.asarray(arrays.fps, x.dtype),
         parents=tuple(p for p, _ in topology.bones), children=tuple(c for _, c in topology.bones),
         group=topology.bone_group,
     )
     return Prepared(
         y0=initial_unknowns(config.terms, x0, data), data=data, reliable=reliable, reference_lengths=ref,
-        prediction=weights.prediction, adequate=weights.adequate, k=weights.k, swapped=swapped,
+        prediction=prediction, adequate=weights.adequate, k=weights.k, swapped=swapped, filled=filled,
     )
 
 

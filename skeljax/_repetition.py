@@ -1,0 +1,282 @@
+"""Repetition within the clip: fill a limb's failed stretch from a matching reliable cycle.
+
+Rehabilitation exercises, walks and waves repeat. Where trust detection (Sec. 4.3) marks a limb
+chain unreliable for a stretch of frames, smoothing and bone lengths cannot say where a moving
+arm was for a second; another repetition of the same motion elsewhere in the clip can. This
+stage (not in the paper) runs after trust detection and before the solve:
+
+1. **Chains**: each side of each group of symmetric pairs (`swap_groups`: an arm from the
+   shoulder down, a leg from the hip down, …). A chain has *failed* at a frame where any of its
+   joints is unreliable; a *stretch* is a maximal run of failed frames.
+2. **Body frame**: per frame, an orthonormal frame `R(t)` at the root (left-minus-right of the
+   groups' top pairs, the root-to-shoulders direction made orthogonal to it, and their cross
+   product), from the reliable observations bridged linearly over gaps. Poses are compared in
+   it, so a repetition performed facing another way still matches.
+3. **Matching**: for a stretch `[s, e)` and an offset `d`, the cost is the mean squared distance
+   between the body-frame, root-relative positions of the joints reliable at both `τ` and
+   `τ + d`, over the window `τ ∈ [s − margin, e + margin)`: the rest of the body during the
+   stretch and the chain itself around it. Offsets whose source `[s + d, e + d)` holds a failed
+   frame of the chain, whose window is covered by less than `min_coverage` of the target's
+   reliable joint-frames, or whose RMS cost exceeds `max_cost` are refused; the best remaining
+   offset wins (a stretch longer than `max_frames`, or without an acceptable offset, is left to
+   the solve).
+4. **Transplant**: the chain's unreliable joints take the source frame's parent-relative
+   vectors, rotated from the source's body frame into the target's (`R(t) R(t + d)ᵀ`) and
+   chained from the nearest reliable ancestor; the mismatch against the reliable observations
+   just before and just after the stretch is blended in linearly (so the fill meets them).
+
+The fill enters the energy as the prediction of those joint-frames (`PredictionTerm`'s `p`) with
+weight `u = weight`, and as their initial guess. Everything is a pure function of arrays
+(jittable, `vmap`-able; O(frames² · joints) for the matching); padded frames are never sources.
+"""
+
+from __future__ import annotations
+
+import abc
+import functools
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from ._energy import _scalar
+from ._swaps import swap_groups
+from ._topology import Topology, _role
+from ._trust import bridge_gaps
+
+
+class FillResult(eqx.Module):
+    """What a fill stage produced.
+
+    **Fields:** `positions` `[frames, joints, 3]` (metres; the fill on `filled` joint-frames, the
+    input elsewhere); `filled` bool `[frames, joints]` (unreliable joints, and the joints of their
+    chain below them); `offset` int `[frames, chains]`, the source
+    offset `d` (frames) used for each chain's stretch (0 where none); `cost` `[frames, chains]`, its
+    RMS matching cost (metres; `inf` where none).
+    """
+
+    positions: Float[Array, "frames joints 3"]
+    filled: Bool[Array, "frames joints"]
+    offset: Int[Array, "frames chains"]
+    cost: Float[Array, "frames chains"]
+
+
+class AbstractFill(eqx.Module):
+    """A stage filling unreliable limb stretches before the solve (`RefineConfig.fill`; `None`
+    there switches it off). `__call__(positions, reliable, frame_mask, topology)` returns a
+    `FillResult`; the fill is the prediction of the filled joint-frames, with weight `weight`,
+    and their observation weight is capped at `observation_weight`."""
+
+    weight: eqx.AbstractVar[Float[Array, ""]]
+    observation_weight: eqx.AbstractVar[Float[Array, ""]]
+
+    @abc.abstractmethod
+    def __call__(
+        self,
+        positions: Float[Array, "frames joints 3"],
+        reliable: Bool[Array, "frames joints"],
+        frame_mask: Bool[Array, " frames"],
+        topology: Topology,
+    ) -> FillResult:
+        raise NotImplementedError
+
+
+@functools.cache
+def limb_chains(topology: Topology) -> tuple[tuple[int, ...], ...]:
+    """The joints of each side of each `swap_groups` group (parents first): the left arm, the
+    right arm, the left leg, …"""
+    out = []
+    for g in swap_groups(topology):
+        for side in (0, 1):
+            out.append(tuple(pair[side] for pair in g.pairs))
+    return tuple(out)
+
+
+def body_frames(
+    positions: Float[Array, "frames joints 3"], topology: Topology
+) -> tuple[Float[Array, "frames 3 3"], Float[Array, "frames 3"]]:
+    """Per-frame orthonormal body frame `R` (columns: lateral left-minus-right of the groups' top
+    pairs, up from the root to the arm groups' tops, forward) and origin (the root), from
+    gap-free `positions` `[frames, joints, 3]` (metres). Without arm groups, camera +y is up."""
+    groups = swap_groups(topology)
+    root = topology.parents.index(-1)
+    origin = positions[:, root]
+    lateral = jnp.zeros_like(origin)
+    for g in groups:
+        a, b = g.pairs[0]
+        lateral = lateral + positions[:, a] - positions[:, b]
+    if not groups:
+        lateral = lateral + jnp.asarray([1.0, 0.0, 0.0], positions.dtype)
+    arm_tops = [j for g in groups if _role(topology.joints[g.pairs[0][0]]) == "shoulder" for j in g.pairs[0]]
+    if arm_tops:
+        up = jnp.mean(positions[:, jnp.asarray(arm_tops)], axis=1) - origin
+    else:
+        up = jnp.broadcast_to(jnp.asarray([0.0, 1.0, 0.0], positions.dtype), origin.shape)
+
+    def unit(v):
+        return v / jnp.sqrt(jnp.sum(v * v, axis=-1, keepdims=True) + 1e-12)
+
+    lateral = unit(lateral)
+    up = unit(up - jnp.sum(up * lateral, axis=-1, keepdims=True) * lateral)
+    forward = jnp.cross(lateral, up)
+    return jnp.stack([lateral, up, forward], axis=-1), origin
+
+
+def stretch_bounds(failed: Bool[Array, "frames chains"]) -> tuple[Int[Array, "frames chains"], Int[Array, "frames chains"]]:
+    """For each failed frame, the start `s` and end `e` (exclusive) of its run of failed frames
+    (elsewhere `s = e =` the frame)."""
+    n = failed.shape[0]
+    t = jnp.broadcast_to(jnp.arange(n)[:, None], failed.shape)
+    s = jax.lax.cummax(jnp.where(failed, -1, t), axis=0) + 1
+    e = jax.lax.cummin(jnp.where(failed, n, t), axis=0, reverse=True)
+    return jnp.where(failed, s, t), jnp.where(failed, e, t)
+
+
+def _diagonals(a: Float[Array, "frames frames"]) -> Float[Array, "frames offsets"]:
+    """`out[τ, k] = a[τ, τ + d_k]` for the offsets `d_k = frames − 1 − k` (`k < 2·frames − 1`),
+    0 where `τ + d_k` is outside the clip. Built by padding and reshaping only (a skew), with no
+    frames²-sized index constant for XLA to fold at compile time."""
+    n = a.shape[0]
+    padded = jnp.concatenate([a[:, ::-1], jnp.zeros_like(a)], axis=1).reshape(-1)
+    return padded[: n * (2 * n - 1)].reshape(n, 2 * n - 1)
+
+
+class RepetitionFill(AbstractFill):
+    """Fill each failed limb stretch from the best-matching reliable stretch of the same clip
+    (module docstring: chains, body frame, matching, transplant).
+
+    **Fields:** `weight` (u on the filled joint-frames, 1.0); `observation_weight` (the cap on
+    their w, 0.1: a misplaced limb below a flagged joint may pass the tests itself); `max_cost` (m, RMS matching cost
+    above which a stretch is not filled, 0.08); `min_coverage` (0.6: the share of the target
+    window's reliable joint-frames a source must also have reliable); `margin` (static, frames of
+    context each side, 8); `max_frames` (static, longest stretch filled, 90).
+    """
+
+    weight: Float[Array, ""] = eqx.field(default=1.0, converter=_scalar)
+    observation_weight: Float[Array, ""] = eqx.field(default=0.1, converter=_scalar)
+    max_cost: Float[Array, ""] = eqx.field(default=0.08, converter=_scalar)
+    min_coverage: Float[Array, ""] = eqx.field(default=0.6, converter=_scalar)
+    margin: int = eqx.field(default=8, static=True)
+    max_frames: int = eqx.field(default=90, static=True)
+
+    def __check_init__(self):
+        if self.margin < 0 or self.max_frames < 1:
+            raise ValueError(f"RepetitionFill: margin must be ≥ 0 and max_frames ≥ 1, got {self.margin}, {self.max_frames}")
+
+    def __call__(self, positions, reliable, frame_mask, topology):
+        """Fill the failed stretches of every limb chain (see the class docstring)."""
+        chains = limb_chains(topology)
+        n, n_joints = reliable.shape
+        dtype = positions.dtype
+        # A chain joint hanging from an unreliable joint of its chain is suspect too (a limb
+        # misplaced rigidly keeps the bone lengths below its break: only the break is flagged).
+        reliable = reliable & frame_mask[:, None]
+        for chain in chains:
+            for j in chain[1:]:
+                p = topology.parents[j]
+                if p in chain:
+                    reliable = reliable.at[:, j].set(reliable[:, j] & reliable[:, p])
+        if not chains or n < 2:
+            return FillResult(positions, jnp.zeros_like(reliable), jnp.zeros((n, len(chains)), jnp.int32),
+                              jnp.full((n, len(chains)), jnp.inf, dtype))
+        bridged, has = bridge_gaps(positions, reliable)
+        rot, origin = body_frames(bridged, topology)
+        local = jnp.einsum("fji,fkj->fki", rot, bridged - origin[:, None])  # Rᵀ (x − o)
+
+        # Pairwise pose distances over joints reliable in both frames: [frames, frames].
+        m = reliable.astype(dtype)
+        mf = (m[..., None] * local).reshape(n, -1)
+        sq = m * jnp.sum(local * local, axis=-1)
+        dist = sq @ m.T + m @ sq.T - 2.0 * mf @ mf.T
+        count = m @ m.T
+        offsets = (n - 1) - jnp.arange(2 * n - 1)
+        c_dist = jnp.concatenate([jnp.zeros((1, 2 * n - 1), dtype), jnp.cumsum(_diagonals(dist), 0)], 0)
+        c_count = jnp.concatenate([jnp.zeros((1, 2 * n - 1), dtype), jnp.cumsum(_diagonals(count), 0)], 0)
+        c_self = jnp.concatenate([jnp.zeros((1,), dtype), jnp.cumsum(jnp.sum(m, axis=1))])
+
+        # Chain membership: chain_of[c, j] (static numpy), failed [frames, chains].
+        chain_of = np.zeros((len(chains), n_joints), bool)
+        for c, chain in enumerate(chains):
+            chain_of[c, list(chain)] = True
+        failed = jnp.any(~reliable[:, None, :] & jnp.asarray(chain_of)[None], axis=-1) & frame_mask[:, None]
+        s, e = stretch_bounds(failed)
+        a = jnp.clip(s - self.margin, 0, n)
+        b = jnp.clip(e + self.margin, 0, n)
+        total = c_dist[b] - c_dist[a]  # [frames, chains, offsets]
+        cnt = c_count[b] - c_count[a]
+        cover = cnt / jnp.maximum(c_self[b] - c_self[a], 1.0)[..., None]
+        cost = jnp.sqrt(jnp.maximum(total, 0.0) / jnp.maximum(cnt, 1.0))
+        # A source stretch must be real frames with the chain reliable (no failed or padded frame).
+        bad = jnp.concatenate([jnp.zeros((1, len(chains)), jnp.int32),
+                               jnp.cumsum((failed | ~frame_mask[:, None]).astype(jnp.int32), 0)])
+        lo, hi = s[..., None] + offsets, e[..., None] + offsets
+        inside = (lo >= 0) & (hi <= n)
+        col = jnp.arange(len(chains))[None, :, None]
+        src_bad = bad[jnp.clip(hi, 0, n), col] - bad[jnp.clip(lo, 0, n), col]
+        ok = inside & (src_bad == 0) & (offsets != 0) & (cover >= self.min_coverage) & (cost <= self.max_cost)
+        cost = jnp.where(ok, cost, jnp.inf)
+        k = jnp.argmin(cost, axis=-1)
+        cost = jnp.take_along_axis(cost, k[..., None], axis=-1)[..., 0]
+        accept = failed & jnp.isfinite(cost) & (e - s <= self.max_frames)
+        offset = jnp.where(accept, offsets[k], 0).astype(jnp.int32)
+        cost = jnp.where(accept, cost, jnp.inf)
+
+        fill = _transplant(bridged, reliable, rot, chains, topology, offset, s, e)
+        member = np.full(n_joints, -1)
+        for c, chain in enumerate(chains):
+            member[list(chain)] = c
+        joints = np.nonzero(member >= 0)[0]
+        take = accept[:, member[joints]] & ~reliable[:, joints] & has[joints][None, :]
+        filled = jnp.zeros_like(reliable).at[:, joints].set(take)
+        positions = positions.at[:, joints].set(jnp.where(take[..., None], fill[:, joints], positions[:, joints]))
+        return FillResult(positions, filled, offset, cost)
+
+
+def _transplant(
+    bridged: Float[Array, "frames joints 3"],
+    reliable: Bool[Array, "frames joints"],
+    rot: Float[Array, "frames 3 3"],
+    chains: tuple[tuple[int, ...], ...],
+    topology: Topology,
+    offset: Int[Array, "frames chains"],
+    s: Int[Array, "frames chains"],
+    e: Int[Array, "frames chains"],
+) -> Float[Array, "frames joints 3"]:
+    """Every chain's positions at every frame `t` rebuilt from frame `t + offset[t, c]`: each
+    unreliable joint = its parent's (rebuilt) position + the source's parent-relative vector
+    rotated by `R(t) R(t + d)ᵀ`, plus a correction blended linearly over the stretch `[s, e)` from
+    the mismatch of that vector against the observed one at `s − 1` to the mismatch at `e` (each
+    end where both of the bone's joints are reliable there), so that the fill meets the
+    observations around it. Joints in no chain keep `bridged`."""
+    n, n_joints = reliable.shape
+    member = np.full(n_joints, -1)
+    for c, chain in enumerate(chains):
+        member[list(chain)] = c
+    joints = np.nonzero(member >= 0)[0]
+    cj = member[joints]  # chain of each chain joint
+    parents = np.asarray(topology.parents)[joints]
+    bone = bridged - bridged[:, np.maximum(np.asarray(topology.parents), 0)]  # [frames, joints, 3]
+    t = jnp.arange(n)[:, None]
+
+    def vector(at):
+        """`[frames, chain joints, 3]`: the source bone vectors turned into frame `at`'s body frame."""
+        src = jnp.clip(at + offset, 0, n - 1)  # [frames, chains]
+        turn = jnp.einsum("fcij,fckj->fcik", rot[at], rot[src])  # R(at) R(src)ᵀ
+        v = bone[src[:, cj], joints[None, :]]  # [frames, chain joints, 3]
+        return jnp.einsum("fcij,fcj->fci", turn[:, cj], v)
+
+    def mismatch(at, ok):
+        ac = at[:, cj]
+        seen = ok[:, cj] & reliable[ac, joints[None, :]] & reliable[ac, parents[None, :]]
+        return jnp.where(seen[..., None], bone[ac, joints[None, :]] - vector(at), 0.0)
+
+    before, after = jnp.clip(s - 1, 0, n - 1), jnp.clip(e, 0, n - 1)
+    alpha = ((t - s + 1) / jnp.maximum(e - s + 1, 1)).astype(bridged.dtype)[:, cj, None]
+    step = vector(jnp.broadcast_to(t, s.shape)) + (1 - alpha) * mismatch(before, s >= 1) + alpha * mismatch(after, e <= n - 1)
+    keep = reliable[:, joints]
+    out = bridged
+    for _ in range(max(len(c) for c in chains)):  # chain depth: each pass settles one more level
+        out = out.at[:, joints].set(jnp.where(keep[..., None], bridged[:, joints], out[:, parents] + step))
+    return out
