@@ -837,6 +837,7 @@ def _misplace(noisy: np.ndarray, base: np.ndarray, topo: Topology, model: NoiseM
     """Apply the misplaced-limb events of `model` to `noisy` `[frames, joints, 3]` in place (see
     `NoiseModel`); returns their `failure_kind` codes `[frames, joints]` (last event wins)."""
     n_frames = noisy.shape[0]
+    before = noisy.copy()  # collapses and mirrors read this: overlapping events stay what they say
     failure = np.zeros(noisy.shape[:2], dtype=np.int8)
     mirror = _mirror_of(topo)
     r_collapse, r_snap, r_mirror = rngs
@@ -852,7 +853,7 @@ def _misplace(noisy: np.ndarray, base: np.ndarray, topo: Topology, model: NoiseM
     for _ in range(r_collapse.poisson(model.collapse_rate * seconds) if arms else 0):
         chain = arms[int(r_collapse.integers(2))]
         sl, d = span(r_collapse), _random_offset(r_collapse, model.collapse_offset)
-        noisy[sl, chain] = noisy[sl][:, mirror[chain]] + d
+        noisy[sl, chain] = before[sl][:, mirror[chain]] + d
         failure[sl, chain] = 1
     for _ in range(r_snap.poisson(model.snap_rate * seconds) if arms else 0):
         side = int(r_snap.integers(2))
@@ -870,7 +871,7 @@ def _misplace(noisy: np.ndarray, base: np.ndarray, topo: Topology, model: NoiseM
         sl = span(r_mirror)
         a, b = base[sl, top], base[sl, mirror[top]]
         normal = (a - b) / np.maximum(np.linalg.norm(a - b, axis=-1, keepdims=True), 1e-9)
-        p = noisy[sl][:, chain]
+        p = before[sl][:, chain]
         h = np.sum((p - ((a + b) / 2)[:, None]) * normal[:, None], axis=-1, keepdims=True)
         noisy[sl, chain] = p - 2 * h * normal[:, None]
         failure[sl, chain] = 3
