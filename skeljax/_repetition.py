@@ -108,7 +108,7 @@ def body_frames(
         a, b = g.pairs[0]
         lateral = lateral + positions[:, a] - positions[:, b]
     if not groups:
-        lateral = lateral + jnp.asarray([1.0, 0.0, 0.0], positions.dtype)
+        lateral = lateral + jnp.asarray([[1.0, 0.0, 0.0]], positions.dtype)
     arm_tops = [j for g in groups if _role(topology.joints[g.pairs[0][0]]) == "shoulder" for j in g.pairs[0]]
     if arm_tops:
         up = jnp.mean(positions[:, jnp.asarray(arm_tops)], axis=1) - origin
@@ -211,11 +211,11 @@ class RepetitionFill(AbstractFill):
         # A source stretch must be real frames with the chain reliable (no failed or padded frame).
         bad = jnp.concatenate([jnp.zeros((1, len(chains)), jnp.int32),
                                jnp.cumsum((failed | ~frame_mask[:, None]).astype(jnp.int32), 0)])
-        lo, hi = s[..., None] + offsets, e[..., None] + offsets
+        lo, hi = s[..., None] + offsets[None, None, :], e[..., None] + offsets[None, None, :]
         inside = (lo >= 0) & (hi <= n)
         col = jnp.arange(len(chains))[None, :, None]
         src_bad = bad[jnp.clip(hi, 0, n), col] - bad[jnp.clip(lo, 0, n), col]
-        ok = inside & (src_bad == 0) & (offsets != 0) & (cover >= self.min_coverage) & (cost <= self.max_cost)
+        ok = inside & (src_bad == 0) & (offsets != 0)[None, None, :] & (cover >= self.min_coverage) & (cost <= self.max_cost)
         cost = jnp.where(ok, cost, jnp.inf)
         k = jnp.argmin(cost, axis=-1)
         cost = jnp.take_along_axis(cost, k[..., None], axis=-1)[..., 0]

@@ -1,0 +1,132 @@
+"""Repetition within the clip (`RepetitionFill`, `RefineConfig.fill`)."""
+
+import tomllib
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import skeljax
+from skeljax import synth
+from skeljax._repetition import _diagonals, limb_chains, stretch_bounds
+
+N = 150  # every fill call below has this many frames: one compilation
+
+
+@pytest.fixture(scope="module")
+def periodic():
+    """An exactly periodic motion: 45 frames of the demo and back again (period 90), tiled."""
+    demo = synth.place_in_camera(synth.demo_motion(seconds=3.0, fps=30.0, seed=0), distance=2.5)
+    half = demo.positions[:45]
+    cycle = np.concatenate([half, half[::-1]])
+    return demo.replace(positions=np.concatenate([cycle, cycle])[:N], states=np.full((N, 21), 2, np.int8))
+
+
+@pytest.fixture(scope="module")
+def fill_fn():
+    fill = skeljax.RepetitionFill()
+    return eqx.filter_jit(lambda x, r, m, topo: fill(x, r, m, topo))
+
+
+def _gap(clip, start, stop, joints):
+    x = clip.positions.copy()
+    reliable = np.ones(x.shape[:2], bool)
+    reliable[start:stop, joints] = False
+    x[start:stop, joints] += np.array([0.4, -0.3, 0.2])  # garbage where unreliable
+    return x, reliable
+
+
+def test_planted_gap_in_periodic_motion_is_filled_from_another_cycle(periodic, fill_fn):
+    topo = periodic.topology
+    arm = [topo.index[n] for n in ("ElbowLeft", "WristLeft", "HandLeft")]
+    x, reliable = _gap(periodic, 100, 130, arm)
+    out = fill_fn(jnp.asarray(x), jnp.asarray(reliable), jnp.ones(N, bool), topo)
+    filled = np.asarray(out.filled)
+    assert filled[100:130][:, arm].all() and filled.sum() == 30 * len(arm)
+    err = np.linalg.norm(np.asarray(out.positions) - periodic.positions, axis=-1)
+    assert err[100:130][:, arm].max() < 1e-6  # an exact repetition 90 frames earlier
+    chain = limb_chains(topo).index(tuple(topo.index[n] for n in ("ShoulderLeft", "ElbowLeft", "WristLeft", "HandLeft")))
+    assert (np.asarray(out.offset)[100:130, chain] == -90).all()
+    # Linear interpolation from the true ends is far worse on this moving arm.
+    t = np.arange(100, 130)
+    lin = periodic.positions[99] + (t - 99)[:, None, None] / 31 * (periodic.positions[130] - periodic.positions[99])
+    assert np.linalg.norm(lin - periodic.positions[100:130], axis=-1)[:, arm].mean() > 0.02
+    np.testing.assert_array_equal(np.asarray(out.positions)[~filled], x[~filled])
+
+
+def test_fill_moves_rigidly_with_the_clip(periodic, fill_fn):
+    topo = periodic.topology
+    arm = [topo.index[n] for n in ("WristRight", "HandRight")]
+    x, reliable = _gap(periodic, 20, 45, arm)
+    a = np.deg2rad(40.0)
+    rot = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    shift = np.array([0.3, 0.1, 0.5])
+    one = fill_fn(jnp.asarray(x), jnp.asarray(reliable), jnp.ones(N, bool), topo)
+    two = fill_fn(jnp.asarray(x @ rot.T + shift), jnp.asarray(reliable), jnp.ones(N, bool), topo)
+    np.testing.assert_allclose(np.asarray(two.positions), np.asarray(one.positions) @ rot.T + shift, atol=1e-9)
+    assert np.asarray(one.filled)[20:45][:, arm].all()
+
+
+def test_no_op_where_everything_is_reliable(periodic, fill_fn):
+    topo = periodic.topology
+    x = periodic.positions
+    out = fill_fn(jnp.asarray(x), jnp.ones((N, 21), bool), jnp.ones(N, bool), topo)
+    assert not np.asarray(out.filled).any()
+    np.testing.assert_array_equal(np.asarray(out.positions), x)
+    assert np.isinf(np.asarray(out.cost)).all() and not np.asarray(out.offset).any()
+
+
+def test_sources_are_reliable_real_frames(periodic, fill_fn):
+    topo = periodic.topology
+    arm = [topo.index[n] for n in ("WristLeft", "HandLeft")]
+    chain = limb_chains(topo).index(tuple(topo.index[n] for n in ("ShoulderLeft", "ElbowLeft", "WristLeft", "HandLeft")))
+    x, reliable = _gap(periodic, 100, 130, arm)
+    reliable[10:40, arm] = False  # the exact repetition is broken too
+    mask = np.ones(N, bool)
+    mask[140:] = False  # and the clip's end is padding
+    out = fill_fn(jnp.asarray(x), jnp.asarray(reliable), jnp.asarray(mask), topo)
+    filled, offset = np.asarray(out.filled), np.asarray(out.offset)[:, chain]
+    assert not filled[140:].any() and (filled[:, arm] | reliable[:, arm]).all() or filled.sum() < 2 * 60
+    usable = reliable[:, arm].all(1) & mask
+    for t in np.nonzero(filled[:, arm[0]])[0]:
+        assert offset[t] != 0 and usable[t + offset[t]]
+    assert (np.asarray(out.cost)[filled[:, arm[0]], chain] <= 0.08).all()
+
+
+def test_stretch_bounds_and_diagonals():
+    failed = jnp.asarray(np.array([[0, 1], [1, 1], [1, 0], [0, 0], [1, 1]], bool))
+    s, e = stretch_bounds(failed)
+    np.testing.assert_array_equal(np.asarray(s), [[0, 0], [1, 0], [1, 2], [3, 3], [4, 4]])
+    np.testing.assert_array_equal(np.asarray(e), [[0, 2], [3, 2], [3, 2], [3, 3], [5, 5]])
+    a = np.arange(16.0).reshape(4, 4)
+    d = np.asarray(_diagonals(jnp.asarray(a)))
+    for k in range(7):
+        off = 3 - k
+        want = [a[t, t + off] if 0 <= t + off < 4 else 0.0 for t in range(4)]
+        np.testing.assert_array_equal(d[:, k], want)
+
+
+def test_config_round_trip():
+    assert skeljax.RefineConfig().fill is None  # off by default (measured: README)
+    assert skeljax.RefineConfig.paper().fill is None
+    config = skeljax.RefineConfig(fill=skeljax.RepetitionFill(max_cost=0.12, margin=5, weight=2.0))
+    d = config.to_dict()
+    assert d["fill"] == {"type": "RepetitionFill", "weight": 2.0, "observation_weight": 0.1, "max_cost": 0.12,
+                         "min_coverage": 0.6, "margin": 5, "max_frames": 90}
+    back = skeljax.RefineConfig.from_dict(d)
+    assert isinstance(back.fill, skeljax.RepetitionFill) and back.to_dict() == d
+    assert skeljax.RefineConfig.from_json(config.to_json()).to_dict() == d
+    assert skeljax.RefineConfig.from_dict({"fill": True}).fill == skeljax.RepetitionFill()
+    assert skeljax.RefineConfig.from_dict({"fill": False}).fill is None
+    assert skeljax.RefineConfig().replace(fill=True).fill is not None
+    toml = tomllib.loads('preset = "paper"\n[fill]\nmax_cost = 0.1\nmax_frames = 60\n')
+    c = skeljax.RefineConfig.from_dict(toml)
+    assert c.fill.max_frames == 60 and float(c.fill.max_cost) == pytest.approx(0.1)
+    assert c.swaps is None  # the paper base, with the fill added
+    with pytest.raises(ValueError, match="fill"):
+        skeljax.RefineConfig.from_dict({"fill": 3})
+    with pytest.raises(ValueError, match="no field"):
+        skeljax.RefineConfig.from_dict({"fill": {"max_kost": 1}})
+    with pytest.raises(ValueError, match="margin"):
+        skeljax.RepetitionFill(margin=-1)
