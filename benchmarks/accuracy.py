@@ -90,6 +90,7 @@ from skeljax import baselines, synth
 from skeljax._io.bvh import read_bvh
 from skeljax._metrics import bone_lengths, joint_errors, limb_bone_cv, lr_asymmetry, acceleration_error
 from skeljax import ClipArrays, RefineConfig, refine_arrays
+from skeljax._cache import enable_compilation_cache
 from skeljax._refine import unpack
 
 FPS = 30.0
@@ -270,6 +271,7 @@ def run(data: Path = DEFAULT_DATA, quick: bool = False, extra: list[str] = (), l
     """The whole benchmark; returns the JSON-ready result (`severities`, `max_segments`: subsets
     for notebooks; `which`: the data set under `data`)."""
     t_start = time.perf_counter()
+    enable_compilation_cache()  # reruns and parallel runs share compiled programs
     segments = load_segments(data, quick, which)[:max_segments]
     log(f"{len(segments)} segments, {sum(s.clean.n_frames for s in segments)} frames at {FPS:g} Hz")
     configs = {"skeljax paper": RefineConfig.paper(), "skeljax default": RefineConfig()}
@@ -433,8 +435,8 @@ def write_markdown(result: dict, path: Path, command: str) -> None:
     for title, table in result["results"].items():
         lines.append(format_table(table, title, markdown=True))
     lines += ["## Error by failure kind and stretch length", "",
-              "Mean per-joint error (mm) over the joint-frames of each kind, and over the grossly corrupted "
-              "joint-frames by the length of their stretch; in brackets the ratio to raw.", ""]
+              ("Mean per-joint error (mm) over the joint-frames of each kind, and over the grossly corrupted "
+               "joint-frames by the length of their stretch; in brackets the ratio to raw."), ""]
     for title, split in result.get("split", {}).items():
         lines.append(format_split(split, title, markdown=True))
     lines += ["## Tuned filter parameters", "", "| severity | filter | parameters | tuning MPJPE mm |", "|---|---|---|---:|"]

@@ -149,14 +149,14 @@ class RepetitionFill(AbstractFill):
 
     **Fields:** `weight` (u on the filled joint-frames, 1.0); `observation_weight` (the cap on
     their w, 0.1: a misplaced limb below a flagged joint may pass the tests itself); `max_cost` (m, RMS matching cost
-    above which a stretch is not filled, 0.08); `min_coverage` (0.6: the share of the target
+    above which a stretch is not filled, 0.15: picked on the `mocap` clips, 0.08 and 0.15 tried); `min_coverage` (0.6: the share of the target
     window's reliable joint-frames a source must also have reliable); `margin` (static, frames of
     context each side, 8); `max_frames` (static, longest stretch filled, 90).
     """
 
     weight: Float[Array, ""] = eqx.field(default=1.0, converter=_scalar)
     observation_weight: Float[Array, ""] = eqx.field(default=0.1, converter=_scalar)
-    max_cost: Float[Array, ""] = eqx.field(default=0.08, converter=_scalar)
+    max_cost: Float[Array, ""] = eqx.field(default=0.15, converter=_scalar)
     min_coverage: Float[Array, ""] = eqx.field(default=0.6, converter=_scalar)
     margin: int = eqx.field(default=8, static=True)
     max_frames: int = eqx.field(default=90, static=True)

@@ -91,7 +91,7 @@ def test_sources_are_reliable_real_frames(periodic, fill_fn):
     usable = reliable[:, arm].all(1) & mask
     for t in np.nonzero(filled[:, arm[0]])[0]:
         assert offset[t] != 0 and usable[t + offset[t]]
-    assert (np.asarray(out.cost)[filled[:, arm[0]], chain] <= 0.08).all()
+    assert (np.asarray(out.cost)[filled[:, arm[0]], chain] <= 0.15).all()
 
 
 def test_stretch_bounds_and_diagonals():
