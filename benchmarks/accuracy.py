@@ -59,7 +59,11 @@ three presets and is not part of `overall` (which keeps its meaning: the presets
 `--severities failures` runs a subset.
 
 Run: `python benchmarks/accuracy.py [--quick] [--configs benchmarks/variants/*.toml '{"lambda_accel": 0.5}' ...]
-[--severities mild moderate severe failures] [--set mocap|mocap_extra] [--data ../shared/data] [--out benchmarks/results]`.
+[--severities mild moderate severe failures] [--set mocap|mocap_extra] [--skip-paper] [--stem NAME]
+[--data ../shared/data] [--out benchmarks/results]`. The failure-kind results in the README:
+`--set mocap --severities failures --skip-paper --configs '{"fill": true}' --stem accuracy_failures_dev`
+(development clips, where the fill's parameters were picked) and the same with `--set mocap_extra
+--stem accuracy_failures` (held out).
 """
 
 from __future__ import annotations

@@ -18,8 +18,8 @@ stage (not in the paper) runs after trust detection and before the solve:
    stretch and the chain itself around it. Offsets whose source `[s + d, e + d)` holds a failed
    frame of the chain, whose window is covered by less than `min_coverage` of the target's
    reliable joint-frames, or whose RMS cost exceeds `max_cost` are refused; the best remaining
-   offset wins (a stretch longer than `max_frames`, or without an acceptable offset, is left to
-   the solve).
+   offset wins (a stretch shorter than `min_frames` or longer than `max_frames`, or without an
+   acceptable offset, is left to the solve).
 4. **Transplant**: the chain's unreliable joints take the source frame's parent-relative
    vectors, rotated from the source's body frame into the target's (`R(t) R(t + d)ᵀ`) and
    chained from the nearest reliable ancestor; the mismatch against the reliable observations
@@ -150,7 +150,9 @@ class RepetitionFill(AbstractFill):
     **Fields:** `weight` (u on the filled joint-frames, 1.0); `observation_weight` (the cap on
     their w, 0.1: a misplaced limb below a flagged joint may pass the tests itself); `max_cost` (m, RMS matching cost
     above which a stretch is not filled, 0.15: picked on the `mocap` clips, 0.08 and 0.15 tried); `min_coverage` (0.6: the share of the target
-    window's reliable joint-frames a source must also have reliable); `margin` (static, frames of
+    window's reliable joint-frames a source must also have reliable); `min_frames` (5: shorter
+    stretches, mostly false alarms of the jump test or short outliers, are left to the
+    predictions, which bridge them better); `margin` (static, frames of
     context each side, 8); `max_frames` (static, longest stretch filled, 90).
     """
 
@@ -158,6 +160,7 @@ class RepetitionFill(AbstractFill):
     observation_weight: Float[Array, ""] = eqx.field(default=0.1, converter=_scalar)
     max_cost: Float[Array, ""] = eqx.field(default=0.15, converter=_scalar)
     min_coverage: Float[Array, ""] = eqx.field(default=0.6, converter=_scalar)
+    min_frames: Float[Array, ""] = eqx.field(default=5, converter=_scalar)
     margin: int = eqx.field(default=8, static=True)
     max_frames: int = eqx.field(default=90, static=True)
 
@@ -219,7 +222,8 @@ class RepetitionFill(AbstractFill):
         cost = jnp.where(ok, cost, jnp.inf)
         k = jnp.argmin(cost, axis=-1)
         cost = jnp.take_along_axis(cost, k[..., None], axis=-1)[..., 0]
-        accept = failed & jnp.isfinite(cost) & (e - s <= self.max_frames)
+        length = e - s
+        accept = failed & jnp.isfinite(cost) & (length <= self.max_frames) & (length >= self.min_frames)
         offset = jnp.where(accept, offsets[k], 0).astype(jnp.int32)
         cost = jnp.where(accept, cost, jnp.inf)
 

@@ -113,7 +113,7 @@ def test_config_round_trip():
     config = skeljax.RefineConfig(fill=skeljax.RepetitionFill(max_cost=0.12, margin=5, weight=2.0))
     d = config.to_dict()
     assert d["fill"] == {"type": "RepetitionFill", "weight": 2.0, "observation_weight": 0.1, "max_cost": 0.12,
-                         "min_coverage": 0.6, "margin": 5, "max_frames": 90}
+                         "min_coverage": 0.6, "min_frames": 5.0, "margin": 5, "max_frames": 90}
     back = skeljax.RefineConfig.from_dict(d)
     assert isinstance(back.fill, skeljax.RepetitionFill) and back.to_dict() == d
     assert skeljax.RefineConfig.from_json(config.to_json()).to_dict() == d
