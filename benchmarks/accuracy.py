@@ -271,12 +271,12 @@ def tune_pooled(name: str, pairs: list[tuple[np.ndarray, np.ndarray]]) -> tuple[
 
 def run(data: Path = DEFAULT_DATA, quick: bool = False, extra: list[str] = (), log=print,
         severities: list[str] | None = None, max_segments: int | None = None, which: str = "mocap",
-        paper: bool = True) -> dict:
+        paper: bool = True, stride: int = 1) -> dict:
     """The whole benchmark; returns the JSON-ready result (`severities`, `max_segments`: subsets
     for notebooks; `which`: the data set under `data`)."""
     t_start = time.perf_counter()
     enable_compilation_cache()  # reruns and parallel runs share compiled programs
-    segments = load_segments(data, quick, which)[:max_segments]
+    segments = load_segments(data, quick, which)[::stride][:max_segments]
     log(f"{len(segments)} segments, {sum(s.clean.n_frames for s in segments)} frames at {FPS:g} Hz")
     configs = {"skeljax paper": RefineConfig.paper(), "skeljax default": RefineConfig()}
     if not paper:
@@ -476,12 +476,13 @@ def main(argv=None) -> int:
                    help="severities to run (default: all, `failures` last)")
     p.add_argument("--set", dest="which", default="mocap", choices=("mocap", "mocap_extra"),
                    help="ground-truth clips: mocap (default) or the held-out mocap_extra")
+    p.add_argument("--stride", type=int, default=1, help="every k-th segment only (a shorter held-out run)")
     p.add_argument("--skip-paper", action="store_true", help="leave out the paper preset's row (faster)")
     p.add_argument("--stem", default=None, help="output file stem (default accuracy[_quick])")
     p.add_argument("--no-write", action="store_true", help="print only")
     args = p.parse_args(argv)
     result = run(args.data, args.quick, args.configs, severities=args.severities, which=args.which,
-                 paper=not args.skip_paper)
+                 paper=not args.skip_paper, stride=args.stride)
     if not args.no_write:
         args.out.mkdir(parents=True, exist_ok=True)
         stem = args.stem or ("accuracy_quick" if args.quick else "accuracy")
