@@ -78,6 +78,11 @@ from ._solve import (
     initial_unknowns as initial_unknowns,
     solve as solve,
 )
+from ._repetition import (
+    AbstractFill as AbstractFill,
+    FillResult as FillResult,
+    RepetitionFill as RepetitionFill,
+)
 from ._swaps import (
     AbstractSwapRepair as AbstractSwapRepair,
     SwapResult as SwapResult,
