@@ -5,6 +5,17 @@ Single-Depth Camera", Sensors 2019. See README.md for the equations mapped to fu
 """
 
 from . import search as search, synth as synth
+from ._anatomy import (
+    BodyLayout as BodyLayout,
+    JointLimitTerm as JointLimitTerm,
+    PosePrior as PosePrior,
+    PosePriorTerm as PosePriorTerm,
+    TorsoTerm as TorsoTerm,
+    body_frame as body_frame,
+    body_layout as body_layout,
+    fit_pose_prior as fit_pose_prior,
+    pose_features as pose_features,
+)
 from ._batch import BatchFailure as BatchFailure, refine_batch as refine_batch
 from ._clip import INFERRED as INFERRED, NOT_TRACKED as NOT_TRACKED, TRACKED as TRACKED, Clip as Clip
 from ._errors import FormatError as FormatError, InputError as InputError, SkeljaxError as SkeljaxError

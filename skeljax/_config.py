@@ -33,6 +33,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float
 
+from . import _anatomy as A
 from . import _energy as E
 from ._energy import AbstractTerm, _scalar, length_term
 from ._swaps import AbstractSwapRepair, ViterbiSwaps
@@ -94,7 +95,8 @@ WEIGHT_ALIASES: dict[str, tuple[str, ...]] = {
     "lambda_accel": ("acceleration",),
     "lambda_vel": ("velocity",),
 }
-_ADDABLE = {"acceleration": E.AccelerationTerm, "velocity": E.VelocityTerm, "damping": E.DampingTerm}
+_ADDABLE = {"acceleration": E.AccelerationTerm, "velocity": E.VelocityTerm, "damping": E.DampingTerm,
+            "joint_limits": A.JointLimitTerm, "torso": A.TorsoTerm}
 
 
 def default_terms(
@@ -456,7 +458,7 @@ def _builtin_classes() -> dict[str, type]:
     from . import _weighting as W
 
     classes: dict[str, type] = {}
-    for module in (E, W, S):
+    for module in (E, W, S, A):
         for name, obj in vars(module).items():
             if isinstance(obj, type) and issubclass(obj, eqx.Module) and not name.startswith("_"):
                 classes[name] = obj

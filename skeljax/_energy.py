@@ -51,6 +51,9 @@ class EnergyArgs(eqx.Module):
     - `reference_lengths`: `[groups]` eq. 1–5 estimates.
     - `fps`: frames per second (scalar).
     - `parents`, `children`, `group`: bone index tuples (static); `n_groups`.
+    - `joint_names`, `symmetric_joints`: the topology's joint names and its symmetric pairs as
+      `(left, right)` joint indices (static; empty when unknown): what anatomical terms
+      (`skeljax._anatomy`) read to find hinges and the torso.
     """
 
     observed: Float[Array, "frames joints 3"]
@@ -66,6 +69,8 @@ class EnergyArgs(eqx.Module):
     parents: tuple[int, ...] = eqx.field(static=True)
     children: tuple[int, ...] = eqx.field(static=True)
     group: tuple[int, ...] = eqx.field(static=True)
+    joint_names: tuple[str, ...] = eqx.field(static=True, default=())
+    symmetric_joints: tuple[tuple[int, int], ...] = eqx.field(static=True, default=())
 
     @property
     def n_groups(self) -> int:

@@ -173,7 +173,8 @@ def prepare(
         observed=x, obs_weight=w, predicted=weights.prediction, pred_weight=u, anchor=x0, frame_mask=m,
         valid=valid, reliable=reliable, reference_lengths=ref, fps=jnp.asarray(arrays.fps, x.dtype),
         parents=tuple(p for p, _ in topology.bones), children=tuple(c for _, c in topology.bones),
-        group=topology.bone_group,
+        group=topology.bone_group, joint_names=topology.joints,
+        symmetric_joints=tuple((topology.index[a], topology.index[b]) for a, b in topology.symmetric),
     )
     return Prepared(
         y0=initial_unknowns(config.terms, x0, data), data=data, reliable=reliable, reference_lengths=ref,
