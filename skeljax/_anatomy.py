@@ -276,6 +276,22 @@ class JointLimitTerm(AbstractTerm):
                             jnp.deg2rad(self.hyperextension_deg))
         return jnp.sqrt(data.frame_mask)[:, None, None] * r
 
+    def curvature(self, y, data):
+        # Gauss–Newton diagonal, approximately: an active hinge's residual moves by ~1 per metre of
+        # its distal joint and by ~l/|u| per metre of its proximal joint (the hinge takes both).
+        x = y[0]
+        layout = _data_layout(data, x.shape[1])
+        out = jnp.zeros_like(x)
+        if not layout.hinges:
+            return out
+        h = np.asarray([t[:3] for t in layout.hinges])
+        active = jnp.any(self.residuals(y, data) > 0, axis=-1).astype(x.dtype)
+        group = jnp.asarray(data.group)[jnp.asarray([t[3] for t in layout.hinges])]
+        ratio = data.reference_lengths[group][None, :] / _norm(x[:, h[:, 1]] - x[:, h[:, 0]])
+        out = out.at[:, h[:, 2]].add(2.0 * active[..., None])
+        out = out.at[:, h[:, 1]].add((2.0 * active * (1.0 + ratio) ** 2)[..., None])
+        return out.at[:, h[:, 0]].add((2.0 * active * ratio**2)[..., None])
+
 
 class TorsoTerm(AbstractTerm):
     """No limb through the torso: `weight · Σ_t Σ_points depth²` with the penetration depths of
@@ -293,6 +309,23 @@ class TorsoTerm(AbstractTerm):
             return _empty(x, 1)
         r = torso_residuals(x, layout, self.width_scale, self.depth_ratio)
         return jnp.sqrt(data.frame_mask)[:, None, None] * r
+
+    def curvature(self, y, data):
+        # Gauss–Newton diagonal, approximately: a point inside moves its depth by ~1 per metre
+        # (a segment's midpoint by 1/2 per metre of either end); the torso's joints are left out.
+        x = y[0]
+        layout = _data_layout(data, x.shape[1])
+        out = jnp.zeros_like(x)
+        if not layout.has_frame or not layout.torso_points:
+            return out
+        active = (self.residuals(y, data)[..., 0] > 0).astype(x.dtype)
+        n = len(layout.torso_points)
+        out = out.at[:, np.asarray(layout.torso_points)].add(2.0 * active[:, :n, None])
+        if layout.torso_segments:
+            s = np.asarray(layout.torso_segments)
+            half = 0.5 * active[:, n:, None]
+            out = out.at[:, s[:, 0]].add(half).at[:, s[:, 1]].add(half)
+        return out
 
 
 def _array(x) -> Array:
@@ -380,13 +413,29 @@ class PosePriorTerm(AbstractTerm):
     weight: Float[Array, ""] = eqx.field(default=1e-4, converter=_scalar)
     name: str = eqx.field(default="pose_prior", static=True)
 
-    def residuals(self, y, data):
-        x = y[0]
+    def _check(self, data: EnergyArgs) -> None:
         if tuple(data.joint_names) != self.prior.joints or data.children != tuple(c for _, c in self.prior.bones):
             raise ValueError(f"pose prior fitted on joints {list(self.prior.joints)}; this clip's are "
                              f"{list(data.joint_names)}: fit one on this topology (fit_pose_prior)")
+
+    def residuals(self, y, data):
+        x = y[0]
+        self._check(data)
         features = pose_features(x, self.prior.layout, self.prior.bones)
         return jnp.sqrt(data.frame_mask)[:, None] * self.prior.mahalanobis_residuals(features)
+
+    def curvature(self, y, data):
+        # Gauss–Newton diagonal, approximately: a bone's unit direction moves by ~1/|bone| per metre
+        # of either end, weighted by the mean precision of its three features (body frame ignored).
+        x = y[0]
+        self._check(data)
+        p = self.prior
+        w = p.components
+        precision = jnp.sum(w * w / p.scales[:, None] ** 2, axis=0) + (1.0 - jnp.sum(w * w, axis=0)) / p.residual_scale**2
+        b = np.asarray(p.bones)
+        per_bone = jnp.mean(precision.reshape(-1, 3), axis=-1)[None, :] / _norm(x[:, b[:, 1]] - x[:, b[:, 0]]) ** 2
+        c = 2.0 * (data.frame_mask[:, None] * per_bone)[..., None]
+        return jnp.zeros_like(x).at[:, b[:, 1]].add(c).at[:, b[:, 0]].add(c)
 
 
 # ---------------------------------------------------------------------------------------

@@ -140,6 +140,7 @@ def test_gradients_are_finite_at_degenerate_poses(demo, prior):
         for x in _degenerate_poses(demo):
             g = jax.grad(lambda x, term=term: term.energy((x, data.reference_lengths), data))(jnp.asarray(x))
             assert np.isfinite(np.asarray(g)).all(), type(term).__name__
+            assert np.isfinite(np.asarray(term.curvature((jnp.asarray(x), data.reference_lengths), data))).all()
 
 
 def test_gradients_match_finite_differences(demo, data, prior):
@@ -157,6 +158,9 @@ def test_gradients_match_finite_differences(demo, data, prior):
             h = 1e-6
             fd = (f(y + h * v) - f(y - h * v)) / (2 * h)
             np.testing.assert_allclose(float(jnp.vdot(g, v)), float(fd), rtol=1e-5, atol=1e-12)
+        # The preconditioner hint: finite, non-negative, non-zero where the term is active.
+        hint = np.asarray(term.curvature((y, data.reference_lengths), data))
+        assert np.isfinite(hint).all() and (hint >= 0).all() and hint.max() > 0
 
 
 def test_invariant_under_rigid_motion(demo, data, prior):
