@@ -137,10 +137,11 @@ def _terms(prior):
 def test_gradients_are_finite_at_degenerate_poses(demo, prior):
     data = eqx.filter_jit(prepare)(clip_arrays(demo.frames(slice(0, 4))), RefineConfig(), demo.topology).data
     for term in _terms(prior):
+        grad = jax.jit(jax.grad(lambda x, term=term: term.energy((x, data.reference_lengths), data)))
+        curvature = jax.jit(lambda x, term=term: term.curvature((x, data.reference_lengths), data))
         for x in _degenerate_poses(demo):
-            g = jax.grad(lambda x, term=term: term.energy((x, data.reference_lengths), data))(jnp.asarray(x))
-            assert np.isfinite(np.asarray(g)).all(), type(term).__name__
-            assert np.isfinite(np.asarray(term.curvature((jnp.asarray(x), data.reference_lengths), data))).all()
+            assert np.isfinite(np.asarray(grad(jnp.asarray(x)))).all(), type(term).__name__
+            assert np.isfinite(np.asarray(curvature(jnp.asarray(x)))).all(), type(term).__name__
 
 
 def test_gradients_match_finite_differences(demo, data, prior):
