@@ -33,6 +33,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float
 
+from . import _anatomy as A
 from . import _energy as E
 from ._energy import AbstractTerm, _scalar, length_term
 from ._solve import GaussNewtonCG
@@ -96,7 +97,8 @@ WEIGHT_ALIASES: dict[str, tuple[str, ...]] = {
     "lambda_accel": ("acceleration",),
     "lambda_vel": ("velocity",),
 }
-_ADDABLE = {"acceleration": E.AccelerationTerm, "velocity": E.VelocityTerm, "damping": E.DampingTerm}
+_ADDABLE = {"acceleration": E.AccelerationTerm, "velocity": E.VelocityTerm, "damping": E.DampingTerm,
+            "joint_limits": A.JointLimitTerm, "torso": A.TorsoTerm}
 
 
 def default_terms(
@@ -487,7 +489,7 @@ def _builtin_classes() -> dict[str, type]:
     from . import _weighting as W
 
     classes: dict[str, type] = {}
-    for module in (E, W, S, R):
+    for module in (E, W, S, R, A):
         for name, obj in vars(module).items():
             if isinstance(obj, type) and issubclass(obj, eqx.Module) and not name.startswith("_"):
                 classes[name] = obj
