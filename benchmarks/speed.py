@@ -78,6 +78,8 @@ def run_case(case: dict) -> dict:
 
     import skeljax
 
+    if case["kind"] == "batch":
+        return _batch_case(case)
     n = case["frames"]
     clean, noisy = make_clip(n)
     out = dict(case)
@@ -94,8 +96,6 @@ def run_case(case: dict) -> dict:
             out[name] = {"run_s": float(np.median(times)), "fps": n / float(np.median(times))}
         return out
     rss0 = _rss_mb()
-    if case["kind"] == "batch":
-        return _batch_case(case)
     if case["kind"] == "skeljax":
         if case["solver"] == "optimum":  # the converged float64 optimum every row is compared with
             config = skeljax.RefineConfig(solver=skeljax.GaussNewtonCG(rtol=0.0, atol=1e-11, cg_rtol=1e-6,
@@ -260,9 +260,10 @@ def label(c: dict) -> str:
 
 def format_tables(results: list[dict], markdown: bool = False) -> str:
     lines = []
-    sizes = sorted({r["frames"] for r in results if r.get("kind") != "batch"})
+    results = [r for r in results if r.get("kind") != "batch"]
+    sizes = sorted({r["frames"] for r in results})
     for n in sizes:
-        rows = [r for r in results if r["frames"] == n and r["kind"] != "batch"]
+        rows = [r for r in results if r["frames"] == n]
         base = next((r for r in rows if r["kind"] == "skeljax" and r["solver"] == "lbfgs" and r["dtype"] == "float64"
                      and "run_s" in r), None)
         head = ("case", "compile s", "run s", "frames/s", "× lbfgs64", "steps", "CG", "peak MB", "energy", "MPJPE mm",
