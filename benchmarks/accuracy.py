@@ -62,7 +62,7 @@ Run: `python benchmarks/accuracy.py [--quick] [--configs benchmarks/variants/*.t
 [--severities mild moderate severe failures] [--set mocap|mocap_extra] [--skip-paper] [--stem NAME]
 [--data ../shared/data] [--out benchmarks/results]`. The failure-kind results in the README:
 `--set mocap --severities failures --skip-paper --configs '{"fill": true}' --stem accuracy_failures_dev`
-(development clips, where the fill's parameters were picked) and the same with `--set mocap_extra
+(development clips, where the fill's parameters were picked; the final run is `--stem accuracy_failures_dev2` with `'{"fill": {"min_frames": 1}}'` beside it) and the same with `--set mocap_extra --stride 4
 --stem accuracy_failures` (held out).
 """
 
