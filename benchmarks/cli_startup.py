@@ -151,7 +151,7 @@ def _batch_only(args) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         env = dict(os.environ, OPENBLAS_NUM_THREADS="1", SKELJAX_CACHE_DIR=str(tmp / "cache"))
-        env.pop("SKELJAX_PROGRAM_CACHE", None)
+        env["SKELJAX_PROGRAM_CACHE"] = "on"  # opt-in since the merge
         # As an installed package has: bytecode (a session that sets PYTHONDONTWRITEBYTECODE recompiles
         # skeljax's sources in every process, 0.5-1 s measured under load).
         env.pop("PYTHONDONTWRITEBYTECODE", None)
@@ -197,7 +197,7 @@ def main(argv=None) -> int:
         tmp = Path(tmp)
         src = _input(args.file, tmp)
         env = dict(os.environ, OPENBLAS_NUM_THREADS="1", SKELJAX_CACHE_DIR=str(tmp / "cache"))
-        env.pop("SKELJAX_PROGRAM_CACHE", None)
+        env["SKELJAX_PROGRAM_CACHE"] = "on"  # opt-in since the merge
         # As an installed package has: bytecode (a session that sets PYTHONDONTWRITEBYTECODE recompiles
         # skeljax's sources in every process, 0.5-1 s measured under load).
         env.pop("PYTHONDONTWRITEBYTECODE", None)

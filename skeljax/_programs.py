@@ -160,13 +160,24 @@ class Program:
     """A loaded executable of `fn(*args)` for one key: call it with arguments of the same structure,
     shapes and dtypes as those it was compiled for; returns the output pytree."""
 
-    def __init__(self, compiled, template):
+    def __init__(self, compiled, template, recompile: Callable | None = None):
         self.compiled = compiled
         self.template = template
+        # For a program loaded from disk: its first call is checked, and compiled afresh if it
+        # fails (XLA CPU executables deserialised here were seen to miss kernels at run time).
+        self.recompile = recompile
 
     def __call__(self, *args):
         leaves = jax.tree.leaves(eqx.filter(args, eqx.is_array))
-        return _fill(self.template, self.compiled(*leaves))
+        if self.recompile is None:
+            return _fill(self.template, self.compiled(*leaves))
+        try:
+            out = jax.block_until_ready(self.compiled(*leaves))
+        except jax.errors.JaxRuntimeError:
+            self.compiled = self.recompile()
+            out = self.compiled(*leaves)
+        self.recompile = None
+        return _fill(self.template, out)
 
 
 def compile_program(fn: Callable, *args) -> tuple[Program, Any]:
@@ -230,6 +241,8 @@ class ProgramStore:
             program = self._memory.get(key)
             if program is None:
                 program = self._load(key)
+                if program is not None:
+                    program.recompile = lambda: self._recompile(key, fn, args)
             if program is None:
                 start = time.perf_counter()
                 program, compiled = compile_program(fn, *args)
@@ -238,6 +251,17 @@ class ProgramStore:
                 self._save(key, compiled, program.template)
             self._memory[key] = program
             return program
+
+    def _recompile(self, key: str, fn: Callable, args) -> Any:
+        """A loaded program failed to run: drop its file and compile it here (not saved again)."""
+        self.stats.rejected += 1
+        with contextlib.suppress(OSError):
+            self.path(key).unlink()
+        start = time.perf_counter()
+        _, compiled = compile_program(fn, *args)
+        self.stats.compiled += 1
+        self.stats.compile_seconds += time.perf_counter() - start
+        return compiled
 
     def _load(self, key: str) -> Program | None:
         path = self.path(key)
@@ -304,14 +328,16 @@ _store: list[ProgramStore | None] = []
 
 def program_store() -> ProgramStore | None:
     """The process's `ProgramStore` in `<cache_dir()>/programs`, or `None` when switched off:
-    `SKELJAX_CACHE_DIR=off`, `skeljax --no-cache`, or `SKELJAX_PROGRAM_CACHE=off` (this store
-    only; JAX's compilation cache stays on)."""
+    `SKELJAX_PROGRAM_CACHE` unset or `off` (the default: the store is opt-in,
+    `SKELJAX_PROGRAM_CACHE=on`), `SKELJAX_CACHE_DIR=off` or `skeljax --no-cache`."""
     from ._cache import cache_dir, cache_disabled
 
     with _store_lock:
         if not _store:
             root = cache_dir()
-            off = os.environ.get("SKELJAX_PROGRAM_CACHE", "on").strip().lower() in _OFF
+            # Opt-in: in the test suite a loaded executable failed at run time ("Function … not
+            # found"); loaded programs are now checked on first call, but the default stays off.
+            off = os.environ.get("SKELJAX_PROGRAM_CACHE", "off").strip().lower() in _OFF
             _store.append(None if root is None or off or cache_disabled() else ProgramStore(root / "programs"))
         return _store[0]
 

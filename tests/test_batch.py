@@ -193,7 +193,7 @@ def test_second_batch_compiles_nothing(data):
     assert all(isinstance(r, skeljax.Refined) for r in results)
 
 
-@pytest.mark.parametrize("strategy", ["loop", "threads", "vmap"])
+@pytest.mark.parametrize("strategy", ["loop", "threads", pytest.param("vmap", marks=pytest.mark.slow)])
 def test_a_failing_clip_is_isolated(data, strategy):
     clips, single = data
     pos = clips[1].positions.copy()

@@ -101,6 +101,7 @@ def _search(tmp_path, name, files, refs, **kw):
     return table, json.loads(out.read_text()), cfg.read_text()
 
 
+@pytest.mark.slow  # heavy (≥ 35 s on 2 cores): `pytest -m slow`
 def test_dask_search_equals_in_process(tmp_path, client):
     src = tmp_path / "in"
     _dataset(src, n=3)

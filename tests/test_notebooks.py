@@ -13,7 +13,8 @@ pytest.importorskip("ipykernel")
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 
 
-@pytest.mark.parametrize("name", ["paper_figures.py", "accuracy.py", "energy_variants.py"])
+@pytest.mark.parametrize("name", ["paper_figures.py", pytest.param("accuracy.py", marks=pytest.mark.slow),
+                                  pytest.param("energy_variants.py", marks=pytest.mark.slow)])
 def test_notebook_executes(name, shared_data, tmp_path, monkeypatch):
     monkeypatch.setenv("SKELJAX_DATA", str(shared_data))
     monkeypatch.setenv("SKELJAX_ROOT", str(NOTEBOOKS.parent))

@@ -53,7 +53,7 @@ def test_cache_directory_selection(monkeypatch, env, expected):
 def fresh_store(monkeypatch, tmp_path):
     """`program_store()` re-read from the environment, with the cache in `tmp_path`."""
     monkeypatch.setenv("SKELJAX_CACHE_DIR", str(tmp_path / "cache"))
-    monkeypatch.delenv("SKELJAX_PROGRAM_CACHE", raising=False)
+    monkeypatch.setenv("SKELJAX_PROGRAM_CACHE", "on")  # opt-in
     reset_program_store()
     yield tmp_path / "cache"
     reset_program_store()
@@ -67,7 +67,10 @@ def test_program_store_sits_in_the_cache_directory_and_switches_off(fresh_store,
         monkeypatch.setenv("SKELJAX_PROGRAM_CACHE", off)
         reset_program_store()
         assert program_store() is None
-    monkeypatch.delenv("SKELJAX_PROGRAM_CACHE")
+    monkeypatch.delenv("SKELJAX_PROGRAM_CACHE")  # the default: off
+    reset_program_store()
+    assert program_store() is None
+    monkeypatch.setenv("SKELJAX_PROGRAM_CACHE", "on")
     monkeypatch.setenv("SKELJAX_CACHE_DIR", "off")
     reset_program_store()
     assert program_store() is None

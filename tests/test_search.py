@@ -240,6 +240,7 @@ def test_criteria_by_name_and_report_only():
         search.as_criterion("bogus")
 
 
+@pytest.mark.slow  # heavy (≥ 35 s on 2 cores): `pytest -m slow`
 def test_influence_trace_through_the_solve_matches_finite_differences(pair):
     _, clip = pair
     arrays = skeljax.ClipArrays.from_clip(clip)

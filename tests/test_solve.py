@@ -135,6 +135,7 @@ def test_gauss_newton_generic_path_for_a_users_term(clip32):
     assert int(b.steps) <= 2 * int(a.steps) and int(b.linear_steps) <= 2 * int(a.linear_steps)
 
 
+@pytest.mark.slow  # heavy (≥ 35 s on 2 cores): `pytest -m slow`
 def test_gauss_newton_derivatives_through_the_solve_match_finite_differences(clip32):
     terms, p = clip32
     v = jnp.asarray(np.random.default_rng(0).normal(size=p.y0[0].shape))

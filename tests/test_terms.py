@@ -149,6 +149,7 @@ def test_huber_data_term_resists_gross_outliers():
     assert e_robust <= e_plain + 1e-6
 
 
+@pytest.mark.slow  # heavy (≥ 35 s on 2 cores): `pytest -m slow`
 def test_length_variants():
     clean, clip = noisy_clip(24, sigma=0.01)
     topo = clip.topology
@@ -243,6 +244,7 @@ weight = 0.25
         RefineConfig.from_dict({"terms": [{"type": "ObservationTerm", "wieght": 1.0}]})
 
 
+@pytest.mark.slow  # heavy (≥ 35 s on 2 cores): `pytest -m slow`
 def test_user_term_runs_through_refine_batch_grid_and_tune():
     # 24 frames = a bucket length: refine and the batch loop share one compiled program, and the
     # 2-lane vmapped batch and the 2-point grid share another.
