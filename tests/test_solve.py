@@ -9,6 +9,9 @@ import numpy as np
 import optimistix as optx
 import pytest
 from helpers import noisy_clip
+from test_terms import (
+    UserVelocity,  # a user's term: residuals only (no curvature, no springs)
+)
 
 import skeljax
 from skeljax import GaussNewtonCG, RefineConfig, TreePreconditioner, solve
@@ -78,17 +81,6 @@ def test_tree_preconditioner_solves_the_block_system(n_frames):
     np.testing.assert_allclose(np.asarray(precond(jnp.asarray(v))).reshape(n_frames, 24), expected, rtol=1e-9, atol=1e-10)
 
 
-class _UserVelocity(skeljax.AbstractTerm):
-    """A user's term: residuals only (no curvature, no springs)."""
-
-    weight: jax.Array = eqx.field(default=0.5, converter=jnp.asarray)
-    name: str = eqx.field(default="user_velocity", static=True)
-
-    def residuals(self, y, data):
-        m = data.frame_mask[1:] * data.frame_mask[:-1]
-        return jnp.sqrt(m)[:, None, None] * (y[0][1:] - y[0][:-1])
-
-
 @pytest.fixture(scope="module")
 def clip32():
     _, clip = noisy_clip(32, sigma=0.03)
@@ -127,7 +119,7 @@ def test_gauss_newton_reaches_the_lbfgs_optimum_in_few_steps(clip32):
 def test_gauss_newton_generic_path_for_a_users_term(clip32):
     terms, p = clip32
     builtin = (*terms[:3], skeljax.VelocityTerm(0.5), skeljax.DampingTerm())
-    user = (*terms[:3], _UserVelocity(0.5), skeljax.DampingTerm())
+    user = (*terms[:3], UserVelocity(0.5), skeljax.DampingTerm())
     a = _solve(builtin, p.y0, p.data, GaussNewtonCG())
     b = _solve(user, p.y0, p.data, GaussNewtonCG())
     assert bool(a.converged) and bool(b.converged)
