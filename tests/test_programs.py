@@ -156,7 +156,33 @@ def _fn(x, y):
     return _Out(value=jnp.sin(x) + y.sum(), scaled=2 * x, label="out")
 
 
+
+# Loading an executable into a process that has already compiled others was seen to fail at run
+# time in the full suite (XLA CPU: "Function broadcast_add_fusion not found"; the store then
+# recompiles). What the store is for is a *new* process loading what an earlier one saved, so the
+# two tests of loading run in a fresh interpreter of their own.
+_ISOLATED = "SKELJAX_TEST_PROGRAMS_ISOLATED"
+
+
+def _in_fresh_process(test_name: str) -> bool:
+    """True inside the fresh process (run the body); else run `test_name` there and check it."""
+    if os.environ.get(_ISOLATED) == test_name:
+        return True
+    import subprocess
+
+    env = dict(os.environ, **{_ISOLATED: test_name})
+    proc = subprocess.run(  # noqa: PLW1510 (the return code is asserted below)
+        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", f"{__file__}::{test_name}"],
+        env=env, capture_output=True, text=True, timeout=600, cwd=os.path.dirname(__file__),
+    )
+    assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-2000:]
+    assert "1 passed" in proc.stdout
+    return False
+
+
 def test_programs_load_from_disk_and_a_corrupt_entry_recompiles(tmp_path):
+    if not _in_fresh_process("test_programs_load_from_disk_and_a_corrupt_entry_recompiles"):
+        return
     x, y = np.linspace(0, 1, 5), np.arange(3.0)
     key = program_key("fn", x, y)
     first = ProgramStore(tmp_path)
@@ -200,6 +226,8 @@ def test_the_store_prunes_least_recently_used_files(tmp_path):
 def test_batch_logs_programs_buckets_and_rates_and_a_new_process_loads_them(fresh_store, short, capsys):
     """One compilation: `skeljax batch` twice (the second time as a new process would: a new
     store, loading from disk), then `refine` with other weights sharing the program."""
+    if not _in_fresh_process("test_batch_logs_programs_buckets_and_rates_and_a_new_process_loads_them"):
+        return
     from skeljax._cli.batch import run_batch
 
     src = fresh_store.parent / "in"
