@@ -16,6 +16,14 @@ payload (a pickle); they are written to a temporary name and renamed (safe with 
 processes). A file that does not verify or does not load is ignored (and replaced after the
 program compiles): a corrupt entry costs a compilation, never an error. The files are executable
 code: the directory is the user's own, like JAX's cache (never load one from elsewhere).
+
+Only a *freshly compiled* executable is saved. On XLA:CPU (jaxlib 0.10.2) serialising an
+executable that was itself deserialised drops kernels: the copy loads, then fails at run time
+with `NOT_FOUND: Function reduce_add_fusion not found` (`benchmarks/program_store_repro.py`). JAX's
+persistent compilation cache hands back exactly such an executable on a hit, so a program whose
+compilation JAX's cache served (`/jax/compilation_cache/cache_hits`, counted per thread) is
+compiled once more with that cache bypassed before it is saved. A loaded program's first call
+is still checked, and compiled afresh on failure (an entry written by an older skeljax).
 """
 
 from __future__ import annotations
@@ -40,8 +48,8 @@ import equinox as eqx
 import jax
 import numpy as np
 
-FORMAT = "skeljax-program-1"
-_MAGIC = b"SKELJAX-PROGRAM 1\n"
+FORMAT = "skeljax-program-2"  # 2: entries of format 1 may hold re-serialised (broken) executables
+_MAGIC = b"SKELJAX-PROGRAM 2\n"
 # Where a configuration's classes and functions may come from (their versions are in the key).
 _KNOWN_PACKAGES = ("skeljax", "optimistix", "equinox", "lineax", "jax", "jaxlib", "numpy", "builtins")
 _OFF = {"", "0", "off", "none", "false", "no"}
@@ -180,9 +188,52 @@ class Program:
         return _fill(self.template, out)
 
 
-def compile_program(fn: Callable, *args) -> tuple[Program, Any]:
+_CACHE_HIT = "/jax/compilation_cache/cache_hits"
+_hits = threading.local()
+_listening: list[bool] = []
+_listen_lock = threading.Lock()
+_bypass_lock = threading.Lock()
+_FRESH_OPTIONS = {"xla_dump_hlo_as_text": False}  # the default, so the same code
+
+
+def _count_hit(event: str, **_) -> None:
+    if event == _CACHE_HIT:
+        _hits.count = getattr(_hits, "count", 0) + 1
+
+
+def _jax_cache_hits() -> int:
+    """JAX persistent-cache hits in this thread so far (JAX records the event in the compiling
+    thread; the listener is registered once per process)."""
+    with _listen_lock:
+        if not _listening:
+            jax.monitoring.register_event_listener(_count_hit)
+            _listening.append(True)
+    return getattr(_hits, "count", 0)
+
+
+@contextlib.contextmanager
+def _without_jax_cache():
+    """JAX's persistent compilation cache switched off while the body compiles (one at a time:
+    it is process-wide; another thread compiling meanwhile compiles instead of loading)."""
+    from jax.experimental.compilation_cache import compilation_cache as jax_cache
+
+    with _bypass_lock:
+        was = jax.config.jax_enable_compilation_cache
+        jax.config.update("jax_enable_compilation_cache", False)
+        jax_cache.reset_cache()  # JAX remembers whether the cache is used: look again
+        try:
+            yield
+        finally:
+            jax.config.update("jax_enable_compilation_cache", was)
+            jax_cache.reset_cache()
+
+
+def compile_program(fn: Callable, *args, fresh: bool = False) -> tuple[Program, Any]:
     """Trace, lower and compile `fn(*args)` (array leaves traced, the rest static). Returns the
-    `Program` and the `jax.stages.Compiled` (to serialise)."""
+    `Program` and the `jax.stages.Compiled` to serialise, or `None` in its place where `fresh`
+    and no freshly compiled executable could be had (see the module's docstring: an executable
+    served by JAX's persistent cache must not be serialised). With `fresh`, a cache hit is
+    compiled once more, that cache bypassed; the `Program` keeps the first executable."""
     dynamic, static = eqx.partition(args, eqx.is_array)
     leaves, treedef = jax.tree.flatten(dynamic)
     templates = []
@@ -192,8 +243,20 @@ def compile_program(fn: Callable, *args) -> tuple[Program, Any]:
         templates.append(_template(out))
         return jax.tree.leaves(eqx.filter(out, eqx.is_array))
 
-    compiled = jax.jit(flat).lower(*leaves).compile()
-    return Program(compiled, templates[0]), compiled
+    lowered = jax.jit(flat).lower(*leaves)
+    before = _jax_cache_hits() if fresh else 0
+    compiled = lowered.compile()
+    program = Program(compiled, templates[0])
+    if not fresh or _jax_cache_hits() == before:
+        return program, compiled
+    with _without_jax_cache():
+        before = _jax_cache_hits()
+        # JAX keeps each lowering's executable in memory and would hand back the first: an
+        # option that changes no code (dumping is off) makes it another compilation.
+        again = lowered.compile(compiler_options=_FRESH_OPTIONS)
+        if _jax_cache_hits() != before:  # served from JAX's cache after all: do not save it
+            return program, None
+    return program, again
 
 
 @dataclasses.dataclass
@@ -245,10 +308,11 @@ class ProgramStore:
                     program.recompile = lambda: self._recompile(key, fn, args)
             if program is None:
                 start = time.perf_counter()
-                program, compiled = compile_program(fn, *args)
+                program, compiled = compile_program(fn, *args, fresh=True)
                 self.stats.compiled += 1
                 self.stats.compile_seconds += time.perf_counter() - start
-                self._save(key, compiled, program.template)
+                if compiled is not None:
+                    self._save(key, compiled, program.template)
             self._memory[key] = program
             return program
 
@@ -280,7 +344,7 @@ class ProgramStore:
             from jax.experimental import serialize_executable
 
             compiled = serialize_executable.deserialize_and_load(entry["executable"], entry["in_tree"], entry["out_tree"])
-        except Exception:  # a corrupt or foreign entry: compile instead (and overwrite it)
+        except Exception:  # noqa: BLE001 (a corrupt or foreign entry: compile instead, and overwrite it)
             self.stats.rejected += 1
             return None
         self.stats.loaded += 1
@@ -303,7 +367,7 @@ class ProgramStore:
             tmp.write_bytes(_MAGIC + hashlib.sha256(payload).hexdigest().encode() + b"\n" + payload)
             os.replace(tmp, self.path(key))
             self.prune()
-        except Exception:  # a backend that cannot serialise, a full disk: the program still runs
+        except Exception:  # noqa: BLE001 (a backend that cannot serialise, a full disk: the program still runs)
             return
 
     def prune(self) -> None:
@@ -327,17 +391,15 @@ _store: list[ProgramStore | None] = []
 
 
 def program_store() -> ProgramStore | None:
-    """The process's `ProgramStore` in `<cache_dir()>/programs`, or `None` when switched off:
-    `SKELJAX_PROGRAM_CACHE` unset or `off` (the default: the store is opt-in,
-    `SKELJAX_PROGRAM_CACHE=on`), `SKELJAX_CACHE_DIR=off` or `skeljax --no-cache`."""
+    """The process's `ProgramStore` in `<cache_dir()>/programs` (on by default), or `None` when
+    switched off: `SKELJAX_PROGRAM_CACHE=off` (or `0`, `no`, empty), `SKELJAX_CACHE_DIR=off` or
+    `skeljax --no-cache`."""
     from ._cache import cache_dir, cache_disabled
 
     with _store_lock:
         if not _store:
             root = cache_dir()
-            # Opt-in: in the test suite a loaded executable failed at run time ("Function … not
-            # found"); loaded programs are now checked on first call, but the default stays off.
-            off = os.environ.get("SKELJAX_PROGRAM_CACHE", "off").strip().lower() in _OFF
+            off = os.environ.get("SKELJAX_PROGRAM_CACHE", "on").strip().lower() in _OFF
             _store.append(None if root is None or off or cache_disabled() else ProgramStore(root / "programs"))
         return _store[0]
 

@@ -2,6 +2,10 @@ import os
 
 # Deterministic single-threaded BLAS (see ../shared/notes: a first solve took 10x longer without).
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+# The program store (on by default) keys programs by a hash of skeljax's sources: after every edit
+# each program would be compiled afresh (it never saves what JAX's cache served). The suite uses
+# JAX's cache alone; tests/test_programs.py switches the store on where it tests it.
+os.environ.setdefault("SKELJAX_PROGRAM_CACHE", "off")
 
 from pathlib import Path
 

@@ -53,7 +53,7 @@ def test_cache_directory_selection(monkeypatch, env, expected):
 def fresh_store(monkeypatch, tmp_path):
     """`program_store()` re-read from the environment, with the cache in `tmp_path`."""
     monkeypatch.setenv("SKELJAX_CACHE_DIR", str(tmp_path / "cache"))
-    monkeypatch.setenv("SKELJAX_PROGRAM_CACHE", "on")  # opt-in
+    monkeypatch.setenv("SKELJAX_PROGRAM_CACHE", "on")  # conftest switches it off for the suite
     reset_program_store()
     yield tmp_path / "cache"
     reset_program_store()
@@ -67,9 +67,9 @@ def test_program_store_sits_in_the_cache_directory_and_switches_off(fresh_store,
         monkeypatch.setenv("SKELJAX_PROGRAM_CACHE", off)
         reset_program_store()
         assert program_store() is None
-    monkeypatch.delenv("SKELJAX_PROGRAM_CACHE")  # the default: off
+    monkeypatch.delenv("SKELJAX_PROGRAM_CACHE")  # the default: on
     reset_program_store()
-    assert program_store() is None
+    assert program_store() is not None
     monkeypatch.setenv("SKELJAX_PROGRAM_CACHE", "on")
     monkeypatch.setenv("SKELJAX_CACHE_DIR", "off")
     reset_program_store()
@@ -205,6 +205,36 @@ def test_programs_load_from_disk_and_a_corrupt_entry_recompiles(tmp_path):
         np.testing.assert_allclose(store.get(key, _fn, x, y)(x, y).value, out.value)
         assert store.stats.rejected == 1 and store.stats.compiled == 1
         assert ProgramStore(tmp_path)._load(key) is not None  # rewritten whole
+
+
+def test_a_compilation_served_by_jax_cache_is_compiled_afresh_before_it_is_saved(tmp_path):
+    """XLA:CPU drops kernels when it serialises an executable it deserialised (what JAX's cache
+    returns on a hit): the copy loads, then fails with "Function reduce_add_fusion not found"
+    (`benchmarks/program_store_repro.py`). The store must save a fresh compilation instead."""
+    if not _in_fresh_process("test_a_compilation_served_by_jax_cache_is_compiled_afresh_before_it_is_saved"):
+        return
+    from jax.experimental.compilation_cache import compilation_cache as jax_cache
+
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path / "jax"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    jax_cache.reset_cache()
+    x, y = np.linspace(0, 1, 5), np.arange(3.0)
+    key = program_key("fn", x, y)
+    ProgramStore(tmp_path / "a").get(key, _fn, x, y)  # fills JAX's cache
+    hits = _programs._jax_cache_hits()
+    entries = sorted((tmp_path / "jax").iterdir())
+    store = ProgramStore(tmp_path / "b")
+    program = store.get(key, _fn, x, y)  # JAX's cache serves it, then a fresh compilation is saved
+    assert _programs._jax_cache_hits() == hits + 1 and store.path(key).is_file()
+    assert sorted((tmp_path / "jax").iterdir()) == entries  # the bypassed compilation wrote nothing there
+    assert jax.config.jax_enable_compilation_cache  # switched back on
+    np.testing.assert_array_equal(program(x, y).value, jax.jit(_fn)(x, y).value)
+    loaded = ProgramStore(tmp_path / "b")
+    out = loaded.get(key, _fn, x, y)(x + 1, y)  # what a new process does
+    assert loaded.stats.loaded == 1 and loaded.stats.rejected == 0 and loaded.stats.compiled == 0
+    np.testing.assert_array_equal(out.value, jax.jit(_fn)(x + 1, y).value)
+    np.testing.assert_array_equal(out.scaled, 2 * (x + 1))
 
 
 def test_the_store_prunes_least_recently_used_files(tmp_path):

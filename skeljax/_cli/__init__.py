@@ -45,8 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--no-cache", dest="no_cache", action="store_true",
                         help="do not keep compiled programs on disk (default: JAX's cache in $SKELJAX_CACHE_DIR, "
                              "else $XDG_CACHE_HOME/skeljax/jax, else ~/.cache/skeljax/jax, and whole executables "
-                             "in its programs/ folder with SKELJAX_PROGRAM_CACHE=on (opt-in); SKELJAX_CACHE_DIR=off "
-                             "switches both off)")
+                             "in its programs/ folder, SKELJAX_PROGRAM_CACHE=off for JAX's cache alone; "
+                             "SKELJAX_CACHE_DIR=off switches both off)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
 
