@@ -9,13 +9,18 @@ launch to exit, in one session side by side:
 - `warm, JAX cache only`: later runs with `SKELJAX_PROGRAM_CACHE=off` (JAX's compilation cache:
   the program is still traced and lowered to find its entry);
 - `warm cache`: later runs with both (the default: the executable is loaded from the program
-  store, `skeljax/_programs.py`, without tracing). The two warm rows alternate.
+  store, `skeljax/_programs.py`, without tracing). The two warm rows alternate;
+- `JAX cache warm, store empty`: the program store emptied, JAX's cache kept (a first run with the
+  store after runs without it): JAX's cache serves the compilation, and the store compiles it
+  once more with that cache bypassed before saving it (a re-serialised executable would miss
+  kernels: `benchmarks/program_store_repro.py`); then `warm cache, after that` loads it.
 
 Then (`--profile`, default on) where the time of one warm run goes, measured in a fresh process
 per mode by timers and `jax.monitoring` events: importing JAX, equinox + optimistix, skeljax and
 its CLI; reading; tracing, lowering, compiling, loading from JAX's cache or from the program
 store; the solve itself (the same call again, warm); writing. And the import of `ml_dtypes`
-alone (its 0.7 release registers its NumPy ufunc loops in ~2–3 s on this machine).
+alone (its 0.7 release registers its NumPy ufunc loops in ~2–3 s on this machine), and
+`python -X importtime -c "import skeljax._cli"` summed by top-level package (self times).
 
 Run: `python benchmarks/cli_startup.py [--file F] [--repeats 3] [--quick] [--out benchmarks/results]`.
 Default file: the first NTU recording in `../shared/data/kinect_v2/ntu` (or a built-in synthetic
@@ -113,6 +118,24 @@ def _import_seconds(module: str, env: dict) -> float:
                                 check=True).stdout)
 
 
+def _import_breakdown(env: dict, top: int = 8) -> dict[str, float]:
+    """Seconds of `import skeljax._cli` by top-level package (`-X importtime` self times)."""
+    proc = subprocess.run([sys.executable, "-X", "importtime", "-c", "import skeljax._cli"], env=env,
+                          capture_output=True, text=True, check=True)
+    totals: dict[str, float] = {}
+    for line in proc.stderr.splitlines():
+        parts = line.split("|")
+        if not line.startswith("import time:") or len(parts) != 3 or "self" in parts[0]:
+            continue
+        package = parts[2].strip().split(".")[0]
+        totals[package] = totals.get(package, 0.0) + int(parts[0].split(":")[1]) / 1e6
+    ranked = sorted(totals.items(), key=lambda kv: -kv[1])
+    out = dict(ranked[:top])
+    out["others"] = sum(v for _, v in ranked[top:])
+    out["total"] = sum(totals.values())
+    return out
+
+
 def _batch_runs(inputs: list[Path], env: dict, tmp: Path) -> list[dict]:
     """`skeljax batch INPUTS` with an empty cache, then again (outputs overwritten): wall time,
     the report's rates and the progress lines' first second."""
@@ -151,7 +174,7 @@ def _batch_only(args) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         env = dict(os.environ, OPENBLAS_NUM_THREADS="1", SKELJAX_CACHE_DIR=str(tmp / "cache"))
-        env["SKELJAX_PROGRAM_CACHE"] = "on"  # opt-in since the merge
+        env.pop("SKELJAX_PROGRAM_CACHE", None)  # the default: on
         # As an installed package has: bytecode (a session that sets PYTHONDONTWRITEBYTECODE recompiles
         # skeljax's sources in every process, 0.5-1 s measured under load).
         env.pop("PYTHONDONTWRITEBYTECODE", None)
@@ -197,13 +220,14 @@ def main(argv=None) -> int:
         tmp = Path(tmp)
         src = _input(args.file, tmp)
         env = dict(os.environ, OPENBLAS_NUM_THREADS="1", SKELJAX_CACHE_DIR=str(tmp / "cache"))
-        env["SKELJAX_PROGRAM_CACHE"] = "on"  # opt-in since the merge
+        env.pop("SKELJAX_PROGRAM_CACHE", None)  # the default: on
         # As an installed package has: bytecode (a session that sets PYTHONDONTWRITEBYTECODE recompiles
         # skeljax's sources in every process, 0.5-1 s measured under load).
         env.pop("PYTHONDONTWRITEBYTECODE", None)
         jax_only = dict(env, SKELJAX_PROGRAM_CACHE="off")
         refine = ["refine", str(src), "-o", str(tmp / "out.npz")]
-        rows = {"no cache": [], "cold cache": [], "warm, JAX cache only": [], "warm cache": []}
+        rows = {"no cache": [], "cold cache": [], "warm, JAX cache only": [], "warm cache": [],
+                "JAX cache warm, store empty": [], "warm cache, after that": []}
         for _ in range(repeats):
             rows["no cache"].append(_run(["--no-cache", *refine], env))
         rows["cold cache"].append(_run(refine, env))
@@ -211,6 +235,10 @@ def main(argv=None) -> int:
         for _ in range(repeats):
             rows["warm, JAX cache only"].append(_run(refine, jax_only))
             rows["warm cache"].append(_run(refine, env))
+        for entry in (tmp / "cache" / "programs").glob("*.bin"):
+            entry.unlink()
+        rows["JAX cache warm, store empty"].append(_run(refine, env))
+        rows["warm cache, after that"].append(_run(refine, env))
         if args.profile:
             profiles["JAX cache only"] = _profile(src, jax_only, tmp)
             profiles["JAX cache + program store"] = _profile(src, env, tmp)
@@ -219,6 +247,7 @@ def main(argv=None) -> int:
             inputs = args.batch or [DEFAULT_DATA / "kinect_v2" / "ntu", DEFAULT_DATA / "kinect_v2" / "labanotation"]
             batch = _batch_runs(inputs, dict(env, SKELJAX_CACHE_DIR=str(tmp / "batch_cache")), tmp)
         imports = {"ml_dtypes": _import_seconds("ml_dtypes", env), "jax": _import_seconds("jax", env)}
+        breakdown = _import_breakdown(env)
         entries = sum(1 for _ in (tmp / "cache").rglob("*") if _.is_file())
     base = statistics.median(rows["no cache"])
     table = [
@@ -240,6 +269,8 @@ def main(argv=None) -> int:
         for stage in profiles[names[0]]:
             prof.append(f"| {stage} | " + " | ".join(f"{profiles[n][stage]:.2f}" for n in names) + " |")
         text += "\n\n" + "\n".join(prof)
+    text += ("\n\n| `import skeljax._cli` (`-X importtime`, self times) | s |\n|---|---:|\n"
+             + "\n".join(f"| {name} | {sec:.2f} |" for name, sec in breakdown.items()))
     if batch:
         text += "\n\n" + _batch_table(batch)
     text += (f"\n\nImport alone in a fresh process: ml_dtypes {ml_dtypes} {imports['ml_dtypes']:.2f} s, "
@@ -251,7 +282,7 @@ def main(argv=None) -> int:
         args.out.mkdir(parents=True, exist_ok=True)
         meta = {
             "file": src.name, "repeats": repeats, "seconds": rows, "cache_entries": entries,
-            "profile": profiles, "batch": batch, "import_seconds": imports, "ml_dtypes": ml_dtypes, "load_average": load,
+            "profile": profiles, "batch": batch, "import_seconds": imports, "import_breakdown": breakdown, "ml_dtypes": ml_dtypes, "load_average": load,
             "platform": platform.platform(), "cpus": os.cpu_count(), "jax": jax.__version__,
         }
         (args.out / "cli_startup.json").write_text(json.dumps(meta, indent=1))

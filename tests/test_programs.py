@@ -157,10 +157,11 @@ def _fn(x, y):
 
 
 
-# Loading an executable into a process that has already compiled others was seen to fail at run
-# time in the full suite (XLA CPU: "Function broadcast_add_fusion not found"; the store then
-# recompiles). What the store is for is a *new* process loading what an earlier one saved, so the
-# two tests of loading run in a fresh interpreter of their own.
+# What the store is for is a *new* process loading what an earlier one saved, and the tests below
+# point JAX's persistent cache at their own directory (process-wide settings): each runs in a
+# fresh interpreter of its own. (The run-time failure once blamed on loading into a process that
+# had compiled other programs was a re-serialised executable served by JAX's cache: see
+# `test_a_compilation_served_by_jax_cache_is_compiled_afresh_before_it_is_saved`.)
 _ISOLATED = "SKELJAX_TEST_PROGRAMS_ISOLATED"
 
 
