@@ -238,6 +238,38 @@ def test_a_compilation_served_by_jax_cache_is_compiled_afresh_before_it_is_saved
     np.testing.assert_array_equal(out.scaled, 2 * (x + 1))
 
 
+def test_threads_compiling_jax_cache_hits_at_once_save_runnable_programs(tmp_path):
+    """`skeljax batch` may compile several buckets' programs in threads: JAX's cache is bypassed
+    one compilation at a time, switched back on after, and every saved entry runs when loaded."""
+    if not _in_fresh_process("test_threads_compiling_jax_cache_hits_at_once_save_runnable_programs"):
+        return
+    from concurrent.futures import ThreadPoolExecutor
+
+    from jax.experimental.compilation_cache import compilation_cache as jax_cache
+
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path / "jax"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    jax_cache.reset_cache()
+    y = np.arange(3.0)
+    xs = [np.linspace(0, 1, n) for n in (4, 5, 6, 7)]  # four shapes: four programs
+    keys = [program_key("fn", x, y) for x in xs]
+    first = ProgramStore(tmp_path / "a")
+    for k, x in zip(keys, xs, strict=True):
+        first.get(k, _fn, x, y)  # JAX's cache holds all four
+    hits, entries = _programs._jax_cache_hits(), sorted((tmp_path / "jax").iterdir())
+    store = ProgramStore(tmp_path / "b")
+    with ThreadPoolExecutor(4) as pool:
+        outs = list(pool.map(lambda kx: store.get(kx[0], _fn, kx[1], y)(kx[1], y), zip(keys, xs, strict=True)))
+    assert _programs._jax_cache_hits() == hits  # counted per thread: this one saw none
+    assert jax.config.jax_enable_compilation_cache and all(store.path(k).is_file() for k in keys)
+    assert store.stats.compiled == 4 and sorted((tmp_path / "jax").iterdir()) == entries
+    loaded = ProgramStore(tmp_path / "b")
+    for k, x, out in zip(keys, xs, outs, strict=True):
+        np.testing.assert_array_equal(loaded.get(k, _fn, x, y)(x, y).value, out.value)
+    assert loaded.stats.loaded == 4 and loaded.stats.rejected == 0 and loaded.stats.compiled == 0
+
+
 def test_the_store_prunes_least_recently_used_files(tmp_path):
     store = ProgramStore(tmp_path, limit_bytes=0)
     x = np.zeros(3)
