@@ -24,6 +24,14 @@ stage (not in the paper) runs after trust detection and before the solve:
    vectors, rotated from the source's body frame into the target's (`R(t) R(t + d)ᵀ`) and
    chained from the nearest reliable ancestor; the mismatch against the reliable observations
    just before and just after the stretch is blended in linearly (so the fill meets them).
+5. **Gates** (evidence that the stretch is a failure and the match a repetition): the best
+   cost must be at most `max_relative_cost` times the mean cost over all offsets that fit (a
+   sharp minimum: the clip repeats there); the transplanted bone vectors must meet the observed
+   ones just outside the stretch within `max_end_mismatch` (RMS, m); and the observation must lie
+   on average at least `min_disagreement` (m) from the fill over the joint-frames to fill (a limb
+   that is really elsewhere; the trust tests also flag noisy but roughly right limbs, which the
+   solve handles better than a transplant from a noisy other cycle). Measured: README,
+   "Tracking failures".
 
 The fill enters the energy as the prediction of those joint-frames (`PredictionTerm`'s `p`) with
 weight `u = weight`, and as their initial guess. Everything is a pure function of arrays
@@ -54,13 +62,22 @@ class FillResult(eqx.Module):
     input elsewhere); `filled` bool `[frames, joints]` (unreliable joints, and the joints of their
     chain below them); `offset` int `[frames, chains]`, the source
     offset `d` (frames) used for each chain's stretch (0 where none); `cost` `[frames, chains]`, its
-    RMS matching cost (metres; `inf` where none).
+    RMS matching cost (metres; `inf` where none). Diagnostics of the best admissible offset of each
+    failed stretch, filled or not (`inf` / 0 elsewhere): `relative_cost` `[frames, chains]`, its
+    cost over the mean cost of all offsets that fit (a real repetition is well below 1);
+    `disagreement` `[frames, chains]`, the mean distance (m) between the observation and that
+    fill over the stretch's joint-frames to fill; `end_mismatch` `[frames, chains]`, the RMS
+    mismatch (m) of the transplanted bone vectors against the observed ones just before and after
+    the stretch (what the linear blend corrects).
     """
 
     positions: Float[Array, "frames joints 3"]
     filled: Bool[Array, "frames joints"]
     offset: Int[Array, "frames chains"]
     cost: Float[Array, "frames chains"]
+    relative_cost: Float[Array, "frames chains"] | None = None
+    disagreement: Float[Array, "frames chains"] | None = None
+    end_mismatch: Float[Array, "frames chains"] | None = None
 
 
 class AbstractFill(eqx.Module):
@@ -152,8 +169,12 @@ class RepetitionFill(AbstractFill):
     above which a stretch is not filled, 0.15: picked on the `mocap` clips, 0.08 and 0.15 tried); `min_coverage` (0.6: the share of the target
     window's reliable joint-frames a source must also have reliable); `min_frames` (5: shorter
     stretches, mostly false alarms of the jump test or short outliers, are left to the
-    predictions, which bridge them better); `margin` (static, frames of
-    context each side, 8); `max_frames` (static, longest stretch filled, 90).
+    predictions, which bridge them better); the gates (module docstring, step 5; picked on the
+    `mocap` development clips, README): `max_relative_cost` (0.85), `max_end_mismatch` (m, 0.10),
+    `min_disagreement` (m, 0.12; `inf`, 0 and 0 switch them off); `margin` (static, frames of
+    context each side, 8); `max_frames` (static, longest stretch filled, 90); `max_clip_frames`
+    (static, 1200: a longer clip, padding included, is not filled at all, since the matching's
+    memory grows with frames², measured ≈ 95 MB of temporaries at 600 frames).
     """
 
     weight: Float[Array, ""] = eqx.field(default=1.0, converter=_scalar)
@@ -161,12 +182,17 @@ class RepetitionFill(AbstractFill):
     max_cost: Float[Array, ""] = eqx.field(default=0.15, converter=_scalar)
     min_coverage: Float[Array, ""] = eqx.field(default=0.6, converter=_scalar)
     min_frames: Float[Array, ""] = eqx.field(default=5, converter=_scalar)
+    max_relative_cost: Float[Array, ""] = eqx.field(default=0.85, converter=_scalar)
+    min_disagreement: Float[Array, ""] = eqx.field(default=0.12, converter=_scalar)
+    max_end_mismatch: Float[Array, ""] = eqx.field(default=0.1, converter=_scalar)
     margin: int = eqx.field(default=8, static=True)
     max_frames: int = eqx.field(default=90, static=True)
+    max_clip_frames: int = eqx.field(default=1200, static=True)
 
     def __check_init__(self):
-        if self.margin < 0 or self.max_frames < 1:
-            raise ValueError(f"RepetitionFill: margin must be ≥ 0 and max_frames ≥ 1, got {self.margin}, {self.max_frames}")
+        if self.margin < 0 or self.max_frames < 1 or self.max_clip_frames < 1:
+            raise ValueError(f"RepetitionFill: margin must be ≥ 0, max_frames and max_clip_frames ≥ 1, got "
+                             f"{self.margin}, {self.max_frames}, {self.max_clip_frames}")
 
     def __call__(self, positions, reliable, frame_mask, topology):
         """Fill the failed stretches of every limb chain (see the class docstring)."""
@@ -181,7 +207,7 @@ class RepetitionFill(AbstractFill):
                 p = topology.parents[j]
                 if p in chain:
                     reliable = reliable.at[:, j].set(reliable[:, j] & reliable[:, p])
-        if not chains or n < 2:
+        if not chains or n < 2 or n > self.max_clip_frames:  # the matching is O(frames²) in memory
             return FillResult(positions, jnp.zeros_like(reliable), jnp.zeros((n, len(chains)), jnp.int32),
                               jnp.full((n, len(chains)), jnp.inf, dtype))
         bridged, has = bridge_gaps(positions, reliable)
@@ -218,24 +244,43 @@ class RepetitionFill(AbstractFill):
         inside = (lo >= 0) & (hi <= n)
         col = jnp.arange(len(chains))[None, :, None]
         src_bad = bad[jnp.clip(hi, 0, n), col] - bad[jnp.clip(lo, 0, n), col]
-        ok = inside & (src_bad == 0) & (offsets != 0)[None, None, :] & (cover >= self.min_coverage) & (cost <= self.max_cost)
+        shaped = inside & (offsets != 0)[None, None, :] & (cover >= self.min_coverage)
+        # The clip's own motion: the mean cost over every offset that fits (a repetition is a sharp
+        # minimum of it; in a clip that does not repeat the best offset is barely below it).
+        typical = jnp.sum(jnp.where(shaped, cost, 0.0), -1) / jnp.maximum(jnp.sum(shaped, -1), 1)
+        ok = shaped & (src_bad == 0) & (cost <= self.max_cost)
         cost = jnp.where(ok, cost, jnp.inf)
         k = jnp.argmin(cost, axis=-1)
         cost = jnp.take_along_axis(cost, k[..., None], axis=-1)[..., 0]
         length = e - s
-        accept = failed & jnp.isfinite(cost) & (length <= self.max_frames) & (length >= self.min_frames)
-        offset = jnp.where(accept, offsets[k], 0).astype(jnp.int32)
-        cost = jnp.where(accept, cost, jnp.inf)
+        candidate = failed & jnp.isfinite(cost) & (length <= self.max_frames) & (length >= self.min_frames)
+        relative = jnp.where(candidate, cost / jnp.maximum(typical, 1e-9), jnp.inf)
+        accept = candidate & (relative <= self.max_relative_cost)
+        offset = jnp.where(candidate, offsets[k], 0).astype(jnp.int32)
 
-        fill = _transplant(bridged, reliable, rot, chains, topology, offset, s, e)
+        fill, end = _transplant(bridged, reliable, rot, chains, topology, offset, s, e)
         member = np.full(n_joints, -1)
         for c, chain in enumerate(chains):
             member[list(chain)] = c
         joints = np.nonzero(member >= 0)[0]
-        take = accept[:, member[joints]] & ~reliable[:, joints] & has[joints][None, :]
+        take = candidate[:, member[joints]] & ~reliable[:, joints] & has[joints][None, :]
+        # Evidence of a failure: over the stretch, the observation of the joints to fill lies on
+        # average at least `min_disagreement` from the fill (noise flagged by the trust tests does not).
+        gap = jnp.sqrt(jnp.sum((positions[:, joints] - fill[:, joints]) ** 2, -1))
+        in_chain = jnp.asarray(member[joints][None, :] == np.arange(len(chains))[:, None], dtype)  # [chains, chain joints]
+        c_gap = jnp.concatenate([jnp.zeros((1, len(chains)), dtype), jnp.cumsum(jnp.where(take, gap, 0.0) @ in_chain.T, 0)])
+        c_take = jnp.concatenate([jnp.zeros((1, len(chains)), dtype), jnp.cumsum(take.astype(dtype) @ in_chain.T, 0)])
+        col = jnp.arange(len(chains))[None, :]
+        mean_gap = (c_gap[e, col] - c_gap[s, col]) / jnp.maximum(c_take[e, col] - c_take[s, col], 1.0)
+        mean_gap = jnp.where(candidate, mean_gap, 0.0)
+        end = jnp.where(candidate, end, 0.0)
+        accept = accept & (mean_gap >= self.min_disagreement) & (end <= self.max_end_mismatch)
+        offset = jnp.where(accept, offset, 0)
+        cost = jnp.where(accept, cost, jnp.inf)
+        take = take & accept[:, member[joints]]
         filled = jnp.zeros_like(reliable).at[:, joints].set(take)
         positions = positions.at[:, joints].set(jnp.where(take[..., None], fill[:, joints], positions[:, joints]))
-        return FillResult(positions, filled, offset, cost)
+        return FillResult(positions, filled, offset, cost, relative, mean_gap, end)
 
 
 def _transplant(
@@ -247,13 +292,14 @@ def _transplant(
     offset: Int[Array, "frames chains"],
     s: Int[Array, "frames chains"],
     e: Int[Array, "frames chains"],
-) -> Float[Array, "frames joints 3"]:
+) -> tuple[Float[Array, "frames joints 3"], Float[Array, "frames chains"]]:
     """Every chain's positions at every frame `t` rebuilt from frame `t + offset[t, c]`: each
     unreliable joint = its parent's (rebuilt) position + the source's parent-relative vector
     rotated by `R(t) R(t + d)ᵀ`, plus a correction blended linearly over the stretch `[s, e)` from
     the mismatch of that vector against the observed one at `s − 1` to the mismatch at `e` (each
     end where both of the bone's joints are reliable there), so that the fill meets the
-    observations around it. Joints in no chain keep `bridged`."""
+    observations around it. Joints in no chain keep `bridged`. Also returns, per frame and chain,
+    the RMS of those end mismatches (m; over the bones seen at either end, 0 where none)."""
     n, n_joints = reliable.shape
     member = np.full(n_joints, -1)
     for c, chain in enumerate(chains):
@@ -278,9 +324,15 @@ def _transplant(
 
     before, after = jnp.clip(s - 1, 0, n - 1), jnp.clip(e, 0, n - 1)
     alpha = ((t - s + 1) / jnp.maximum(e - s + 1, 1)).astype(bridged.dtype)[:, cj, None]
-    step = vector(jnp.broadcast_to(t, s.shape)) + (1 - alpha) * mismatch(before, s >= 1) + alpha * mismatch(after, e <= n - 1)
+    m_before, m_after = mismatch(before, s >= 1), mismatch(after, e <= n - 1)
+    step = vector(jnp.broadcast_to(t, s.shape)) + (1 - alpha) * m_before + alpha * m_after
     keep = reliable[:, joints]
     out = bridged
     for _ in range(max(len(c) for c in chains)):  # chain depth: each pass settles one more level
         out = out.at[:, joints].set(jnp.where(keep[..., None], bridged[:, joints], out[:, parents] + step))
-    return out
+    # RMS bone-vector mismatch at the ends, per chain (over the bones seen there).
+    in_chain = jnp.asarray(cj[None, :] == np.arange(len(chains))[:, None], bridged.dtype)  # [chains, chain joints]
+    sq = jnp.sum(m_before**2, -1) + jnp.sum(m_after**2, -1)
+    seen = jnp.any(m_before != 0, -1).astype(bridged.dtype) + jnp.any(m_after != 0, -1).astype(bridged.dtype)
+    end = jnp.sqrt((sq @ in_chain.T) / jnp.maximum(seen @ in_chain.T, 1.0))
+    return out, end

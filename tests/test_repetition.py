@@ -23,10 +23,13 @@ def periodic():
     return demo.replace(positions=np.concatenate([cycle, cycle])[:N], states=np.full((N, 21), 2, np.int8))
 
 
+# One program for every fill below: the gates' thresholds are array fields, traced.
+_call = eqx.filter_jit(lambda fill, x, r, m, topo: fill(x, r, m, topo))
+
+
 @pytest.fixture(scope="module")
 def fill_fn():
-    fill = skeljax.RepetitionFill()
-    return eqx.filter_jit(lambda x, r, m, topo: fill(x, r, m, topo))
+    return lambda x, r, m, topo: _call(skeljax.RepetitionFill(), x, r, m, topo)
 
 
 def _gap(clip, start, stop, joints):
@@ -94,6 +97,63 @@ def test_sources_are_reliable_real_frames(periodic, fill_fn):
     assert (np.asarray(out.cost)[filled[:, arm[0]], chain] <= 0.15).all()
 
 
+@pytest.fixture(scope="module")
+def sweep(periodic):
+    """The periodic clip with its left arm sweeping once, 100° about the shoulder: that arm never
+    repeats, the rest of the body does."""
+    topo = periodic.topology
+    x = periodic.positions.copy()
+    sh = topo.index["ShoulderLeft"]
+    below = [topo.index[n] for n in ("ElbowLeft", "WristLeft", "HandLeft")]
+    for t in range(N):
+        a = np.deg2rad(100.0 * t / N)
+        rot = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+        x[t, below] = (x[t, below] - x[t, sh]) @ rot.T + x[t, sh]
+    return periodic.replace(positions=x)
+
+
+def test_gate_keeps_a_non_repeating_limb_unchanged(sweep):
+    """A trust-test false alarm (the arm flagged for 30 frames while its observation is only
+    noisy) on a limb that does not repeat: the gated default leaves it to the solve; without the
+    gates a poor match is transplanted there."""
+    topo = sweep.topology
+    arm = [topo.index[n] for n in ("ElbowLeft", "WristLeft", "HandLeft")]
+    x = sweep.positions.copy()
+    x[100:130, arm] += np.random.default_rng(0).normal(0.0, 0.02, (30, 3, 3))
+    reliable = np.ones((N, 21), bool)
+    reliable[100:130, arm] = False
+    args = (jnp.asarray(x), jnp.asarray(reliable), jnp.ones(N, bool), topo)
+    gated = _call(skeljax.RepetitionFill(), *args)
+    assert not np.asarray(gated.filled).any()
+    np.testing.assert_array_equal(np.asarray(gated.positions), x)
+    ungated = skeljax.RepetitionFill(max_relative_cost=np.inf, min_disagreement=0.0, max_end_mismatch=np.inf)
+    loose = _call(ungated, *args)
+    filled = np.asarray(loose.filled)
+    assert filled[100:130][:, arm].all()
+    err = np.linalg.norm(np.asarray(loose.positions) - sweep.positions, axis=-1)[100:130][:, arm].mean()
+    assert err > np.linalg.norm(x - sweep.positions, axis=-1)[100:130][:, arm].mean()  # the fill was worse
+
+
+def test_gated_fill_still_fills_a_noisy_periodic_gap(periodic):
+    """A limb misplaced for 30 frames (0.5 m off, reported) in a noisy periodic clip: accepted by
+    every gate and filled close to the truth."""
+    topo = periodic.topology
+    arm = [topo.index[n] for n in ("ElbowLeft", "WristLeft", "HandLeft")]
+    rng = np.random.default_rng(1)
+    noisy = periodic.positions + rng.normal(0.0, 0.01, periodic.positions.shape)
+    x, reliable = _gap(periodic.replace(positions=noisy), 100, 130, arm)
+    out = _call(skeljax.RepetitionFill(), jnp.asarray(x), jnp.asarray(reliable), jnp.ones(N, bool), topo)
+    assert np.asarray(out.filled)[100:130][:, arm].all()
+    err = np.linalg.norm(np.asarray(out.positions) - periodic.positions, axis=-1)[100:130][:, arm]
+    raw = np.linalg.norm(x - periodic.positions, axis=-1)[100:130][:, arm]
+    assert err.mean() < 0.06 and err.mean() < 0.12 * raw.mean()  # noise accumulates down the chain
+    chain = limb_chains(topo).index(tuple(topo.index[n] for n in ("ShoulderLeft", "ElbowLeft", "WristLeft", "HandLeft")))
+    fill = skeljax.RepetitionFill()
+    assert float(out.relative_cost[110, chain]) <= float(fill.max_relative_cost)
+    assert float(out.disagreement[110, chain]) >= float(fill.min_disagreement)
+    assert float(out.end_mismatch[110, chain]) <= float(fill.max_end_mismatch)
+
+
 def test_stretch_bounds_and_diagonals():
     failed = jnp.asarray(np.array([[0, 1], [1, 1], [1, 0], [0, 0], [1, 1]], bool))
     s, e = stretch_bounds(failed)
@@ -113,7 +173,9 @@ def test_config_round_trip():
     config = skeljax.RefineConfig(fill=skeljax.RepetitionFill(max_cost=0.12, margin=5, weight=2.0))
     d = config.to_dict()
     assert d["fill"] == {"type": "RepetitionFill", "weight": 2.0, "observation_weight": 0.1, "max_cost": 0.12,
-                         "min_coverage": 0.6, "min_frames": 5.0, "margin": 5, "max_frames": 90}
+                         "min_coverage": 0.6, "min_frames": 5.0, "max_relative_cost": 0.85,
+                         "min_disagreement": 0.12, "max_end_mismatch": 0.1, "margin": 5, "max_frames": 90,
+                         "max_clip_frames": 1200}
     back = skeljax.RefineConfig.from_dict(d)
     assert isinstance(back.fill, skeljax.RepetitionFill) and back.to_dict() == d
     assert skeljax.RefineConfig.from_json(config.to_json()).to_dict() == d
@@ -130,3 +192,15 @@ def test_config_round_trip():
         skeljax.RefineConfig.from_dict({"fill": {"max_kost": 1}})
     with pytest.raises(ValueError, match="margin"):
         skeljax.RepetitionFill(margin=-1)
+    with pytest.raises(ValueError, match="max_clip_frames"):
+        skeljax.RepetitionFill(max_clip_frames=0)
+
+
+def test_clips_longer_than_max_clip_frames_are_not_filled(periodic):
+    topo = periodic.topology
+    arm = [topo.index[n] for n in ("ElbowLeft", "WristLeft", "HandLeft")]
+    x, reliable = _gap(periodic, 100, 130, arm)
+    args = (jnp.asarray(x), jnp.asarray(reliable), jnp.ones(N, bool), topo)
+    out = _call(skeljax.RepetitionFill(max_clip_frames=N - 1), *args)
+    assert not np.asarray(out.filled).any()
+    np.testing.assert_array_equal(np.asarray(out.positions), x)
