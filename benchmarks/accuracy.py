@@ -63,7 +63,13 @@ Run: `python benchmarks/accuracy.py [--quick] [--configs benchmarks/variants/*.t
 [--data ../shared/data] [--out benchmarks/results]`. The failure-kind results in the README:
 `--set mocap --severities failures --skip-paper --configs '{"fill": true}' --stem accuracy_failures_dev`
 (development clips, where the fill's parameters were picked; the final run is `--stem accuracy_failures_dev2` with `'{"fill": {"min_frames": 1}}'` beside it) and the same with `--set mocap_extra --stride 4
---stem accuracy_failures` (held out).
+--stem accuracy_failures` (held out). The gated fill (now the default; README, "Gates"), with the
+code of that commit: `--quick --severities mild moderate severe --skip-paper --configs '{"fill": true}'
+'{"fill": {"max_relative_cost": 1e9, "min_disagreement": 0.0, "max_end_mismatch": 1e9}}'
+--stem accuracy_fill_gated_presets_quick` (also `--set mocap_extra`, stem `..._quick_extra`) and
+`--set mocap_extra --stride 4 --severities failures` with the same configs (stem
+`accuracy_fill_gated_failures`); there `skeljax default` was still the fill-off default (since
+the flip, `{"fill": false}` gives that row).
 """
 
 from __future__ import annotations
@@ -90,11 +96,16 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np
 
 import skeljax
-from skeljax import baselines, synth
-from skeljax._io.bvh import read_bvh
-from skeljax._metrics import bone_lengths, joint_errors, limb_bone_cv, lr_asymmetry, acceleration_error
-from skeljax import ClipArrays, RefineConfig, refine_arrays
+from skeljax import ClipArrays, RefineConfig, baselines, refine_arrays, synth
 from skeljax._cache import enable_compilation_cache
+from skeljax._io.bvh import read_bvh
+from skeljax._metrics import (
+    acceleration_error,
+    bone_lengths,
+    joint_errors,
+    limb_bone_cv,
+    lr_asymmetry,
+)
 from skeljax._refine import unpack
 
 FPS = 30.0
@@ -423,17 +434,17 @@ def write_markdown(result: dict, path: Path, command: str) -> None:
         "# Accuracy against motion-capture ground truth",
         "",
         f"Command: `{command}`  ",
-        f"Wall time: {result['wall_seconds']:.0f} s on {v['cpu_count']} CPU cores ({v['platform']}); "
-        f"jax {v['jax']}, optimistix {v['optimistix']}, numpy {v['numpy']}, float64.",
+        (f"Wall time: {result['wall_seconds']:.0f} s on {v['cpu_count']} CPU cores ({v['platform']}); "
+        f"jax {v['jax']}, optimistix {v['optimistix']}, numpy {v['numpy']}, float64."),
         "",
-        f"{len(result['segments'])} segments ({sum(s['frames'] for s in result['segments'])} frames at 30 Hz) from "
+        (f"{len(result['segments'])} segments ({sum(s['frames'] for s in result['segments'])} frames at 30 Hz) from "
         f"`../shared/data/{result.get('data_set', 'mocap')}`, placed 2.5 m in front of a virtual Kinect at 0.9 m height, yaw cycling 0°, +30°, "
         "−30°; corrupted with `synth.corrupt` per severity (test seeds 1000·severity + segment; filters tuned on "
-        f"seed + {TUNE_SEED_OFFSET}). See the docstring of `benchmarks/accuracy.py` for every choice.",
+        f"seed + {TUNE_SEED_OFFSET}). See the docstring of `benchmarks/accuracy.py` for every choice."),
         "",
-        "Columns: mean per-joint error over all joint-frames; over the grossly corrupted joint-frames only "
+        ("Columns: mean per-joint error over all joint-frames; over the grossly corrupted joint-frames only "
         "(outliers, swaps, occlusions); 95th percentile; limb bone-length CV; left/right length asymmetry; "
-        "mean relative error of each bone's mean length against the true length; acceleration error. `ground truth` is the clean motion (the floor of the two length metrics).",
+        "mean relative error of each bone's mean length against the true length; acceleration error. `ground truth` is the clean motion (the floor of the two length metrics)."),
         "",
     ]
     for title, table in result["results"].items():
