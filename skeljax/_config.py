@@ -144,8 +144,8 @@ class RefineConfig(eqx.Module):
     - `swaps`: the left/right swap repair run before trust detection (`skeljax._swaps`; default
       `ViterbiSwaps()`, measured in benchmarks/results/swaps.md), or `None` for none (the paper).
     - `fill`: a stage filling unreliable limb stretches before the solve (`skeljax._repetition`:
-      `RepetitionFill()`, from the best-matching reliable cycle of the same clip), or `None`
-      (default, and the paper: measured in benchmarks/results/accuracy_failures.md).
+      default `RepetitionFill()`, from the best-matching reliable cycle of the same clip, gated by
+      evidence; measured in benchmarks/results/accuracy_fill_gated_*.md), or `None` (the paper).
 
     Flat keywords change the parts by name: `RefineConfig(lambda2=4.0, sigma=2.0, rtol=1e-8)`;
     see `replace`. Continuous parameters are array leaves, so a grid of them can be `vmap`-ed.
@@ -171,7 +171,7 @@ class RefineConfig(eqx.Module):
         max_steps: int = 3000,
         time_grid: bool = True,
         swaps: AbstractSwapRepair | None | bool = True,
-        fill: AbstractFill | None | bool = None,
+        fill: AbstractFill | None | bool = True,
         **changes,
     ):
         if isinstance(solver, str):  # a name, as `replace` takes it

@@ -168,7 +168,7 @@ def test_stretch_bounds_and_diagonals():
 
 
 def test_config_round_trip():
-    assert skeljax.RefineConfig().fill is None  # off by default (measured: README)
+    assert skeljax.RefineConfig().fill == skeljax.RepetitionFill()  # on by default, gated (measured: README)
     assert skeljax.RefineConfig.paper().fill is None
     config = skeljax.RefineConfig(fill=skeljax.RepetitionFill(max_cost=0.12, margin=5, weight=2.0))
     d = config.to_dict()
