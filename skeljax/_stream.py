@@ -35,10 +35,12 @@ from ._energy import (
     AbstractTerm,
     KnownBoneLengthTerm,
     PerBoneLengthTerm,
+    PredictionTerm,
     SymmetricBoneLengthTerm,
 )
 from ._refine import ClipArrays, prepare
 from ._solve import initial_unknowns, solve
+from ._swaps import AbstractSwapRepair, OnlineSwaps
 from ._topology import Topology, get_topology
 from ._trust import (
     angle_weights,
@@ -68,6 +70,12 @@ class StreamOptions(eqx.Module):
     - `hold_lengths`: the bone-length term (`SymmetricBoneLengthTerm`, `PerBoneLengthTerm`) pulls
       towards the online reference lengths, as a `KnownBoneLengthTerm` of the same weight, instead
       of re-estimating the lengths from each short window (which lets them drift window to window).
+    - `prediction_scale`: the weight of the configuration's `PredictionTerm` in the window solve,
+      relative to its offline weight (0: the term is left out). In a window the frames after the
+      emitted one have forward predictions only, extrapolations from a few noisy frames; leaning
+      on them made the online error 1.13× the offline one at delay 3, without them 1.03×
+      (benchmarks/results/stream.md). The predictions still drive trust detection and the
+      initial guess.
     """
 
     delay: int = eqx.field(default=3, static=True)
@@ -77,12 +85,15 @@ class StreamOptions(eqx.Module):
     max_steps: int = eqx.field(default=15, static=True)
     max_gap: int = eqx.field(default=10, static=True)
     hold_lengths: bool = eqx.field(default=True, static=True)
+    prediction_scale: float = eqx.field(default=0.0, static=True)
 
     def __check_init__(self):
         if self.delay < 0:
             raise ValueError(f"delay must be ≥ 0, got {self.delay}")
         if self.window is not None and self.window < self.delay + 4:
             raise ValueError(f"window must be ≥ delay + 4 = {self.delay + 4} frames, got {self.window}")
+        if not self.prediction_scale >= 0:
+            raise ValueError(f"prediction_scale must be ≥ 0, got {self.prediction_scale}")
         if self.init_frames < 1 or self.max_steps < 1 or self.max_gap < 0 or not self.length_memory >= 1:
             raise ValueError("init_frames and max_steps must be ≥ 1, max_gap ≥ 0, length_memory ≥ 1")
 
@@ -99,7 +110,8 @@ class StreamState(eqx.Module):
     `states` `[window, joints]`, `frame_mask` `[window]` (False: not yet seen); the previous
     `solution` `[window, joints, 3]` and the frames it covers, `solved` `[window]`; the running
     length sums `length_num`, `length_den` `[groups]` and the current `reference` `[groups]` m;
-    `seen` (frames received since the start).
+    `seen` (frames received since the start); `swaps`, the swap repair's online state
+    (`AbstractSwapRepair.online_init`; None without one).
     """
 
     positions: Float[Array, "window joints 3"]
@@ -113,13 +125,16 @@ class StreamState(eqx.Module):
     length_den: Float[Array, " groups"]
     reference: Float[Array, " groups"]
     seen: Int[Array, ""]
+    swaps: OnlineSwaps | None = None
 
 
-def initial_state(topology: Topology, window: int, dtype=None) -> StreamState:
-    """An empty window (nothing seen) of `window` frames."""
+def initial_state(topology: Topology, window: int, dtype=None, swaps: AbstractSwapRepair | None = None) -> StreamState:
+    """An empty window (nothing seen) of `window` frames; `swaps`: the configuration's swap
+    repair, whose online state (`AbstractSwapRepair.online_init`) the stream carries."""
     dtype = dtype or jnp.result_type(float)
     j, g = topology.n_joints, topology.n_groups
     return StreamState(
+        swaps=None if swaps is None else swaps.online_init(topology, window, dtype),
         positions=jnp.zeros((window, j, 3), dtype), valid=jnp.zeros((window, j), bool),
         states=jnp.zeros((window, j), jnp.int8), frame_mask=jnp.zeros((window,), bool),
         solution=jnp.zeros((window, j, 3), dtype), solved=jnp.zeros((window,), bool),
@@ -178,14 +193,21 @@ class StepOutput(eqx.Module):
     converged: Bool[Array, ""]
 
 
-def _window_terms(terms: tuple[AbstractTerm, ...], reference: Float[Array, " groups"], topology: Topology):
-    """`terms` with an estimating bone-length term replaced by a `KnownBoneLengthTerm` at the
-    online reference lengths (`StreamOptions.hold_lengths`)."""
+def _window_terms(
+    terms: tuple[AbstractTerm, ...], reference: Float[Array, " groups"], topology: Topology, options: StreamOptions
+) -> tuple[AbstractTerm, ...]:
+    """`terms` as the window solve uses them: an estimating bone-length term replaced by a
+    `KnownBoneLengthTerm` at the online reference lengths (`StreamOptions.hold_lengths`), the
+    `PredictionTerm` scaled by `StreamOptions.prediction_scale` (left out at 0)."""
     group = jnp.asarray(topology.bone_group, jnp.int32)
     out = []
     for t in terms:
-        if isinstance(t, (SymmetricBoneLengthTerm, PerBoneLengthTerm)):
+        if options.hold_lengths and isinstance(t, (SymmetricBoneLengthTerm, PerBoneLengthTerm)):
             t = KnownBoneLengthTerm(lengths=reference[group], weight=t.weight, name=t.name)
+        elif isinstance(t, PredictionTerm) and options.prediction_scale != 1.0:
+            if options.prediction_scale == 0.0:
+                continue
+            t = eqx.tree_at(lambda term: term.weight, t, t.weight * options.prediction_scale)
         out.append(t)
     return tuple(out)
 
@@ -221,6 +243,15 @@ def stream_step(
     parents = jnp.asarray([p for p, _ in topology.bones], jnp.int32)
     children = jnp.asarray([c for _, c in topology.bones], jnp.int32)
     group = jnp.asarray(topology.bone_group, jnp.int32)
+
+    # Swap repair with an online form advances by the new frame only (judged against the
+    # lengths so far); the window's observations are read through its path, and `prepare`
+    # then runs without the stage.
+    swap_carry, window_config, observed = state.swaps, config, (pos, val, sts)
+    if config.swaps is not None and swap_carry is not None:
+        swap_carry, repair = config.swaps.online_step(swap_carry, pos, val, mask, topology, state.reference[group])
+        observed = tuple(repair.apply(a) for a in observed)
+        window_config = dataclasses.replace(config, swaps=None)
     n_init = options.init_frames
 
     def estimate_in_window(_):
@@ -246,21 +277,21 @@ def stream_step(
     reference = jnp.where(seen < n_init, weigh_against, running)
 
     arrays = ClipArrays(
-        positions=pos, valid=val, states=sts, frame_mask=mask, fps=jnp.asarray(fps, dtype),
+        positions=observed[0], valid=observed[1], states=observed[2], frame_mask=mask, fps=jnp.asarray(fps, dtype),
         speed_limits=jnp.asarray(topology.speed_limits, dtype),
     )
-    prepared = prepare(arrays, config, topology, reference_lengths=reference)
+    prepared = prepare(arrays, window_config, topology, reference_lengths=reference)
     # Warm start: the previous window's solution, one frame older; new frames from prepare.
     prev = _shift(state.solution, jnp.zeros_like(x_new))
     solved = _shift(state.solved, jnp.zeros((), bool))
     joints0 = jnp.where(solved[:, None, None], prev, prepared.y0[0])
-    terms = _window_terms(config.terms, reference, topology) if options.hold_lengths else config.terms
+    terms = _window_terms(config.terms, reference, topology, options)
     y0 = initial_unknowns(terms, joints0, prepared.data)
     sol = solve(terms, y0, prepared.data, solver=config.solver, max_steps=options.max_steps)
     joints = jnp.where(mask[:, None, None], sol.y[0], 0.0)
     new_state = StreamState(
         positions=pos, valid=val, states=sts, frame_mask=mask, solution=joints, solved=mask,
-        reliable=prepared.reliable, length_num=num, length_den=den, reference=reference, seen=seen,
+        reliable=prepared.reliable, length_num=num, length_den=den, reference=reference, seen=seen, swaps=swap_carry,
     )
     row = options.frames - 1 - options.delay
     out = StepOutput(positions=joints[row], reliable=prepared.reliable[row], steps=sol.steps, converged=sol.converged)
@@ -343,7 +374,7 @@ class Stream:
         """Empty the window (the next frame starts a new track); `keep_lengths` keeps the running
         reference lengths (the same person)."""
         old = getattr(self, "_state", None)
-        state = initial_state(self.topology, self.options.frames, self._dtype)
+        state = initial_state(self.topology, self.options.frames, self._dtype, self.config.swaps)
         if keep_lengths and old is not None:
             state = dataclasses.replace(
                 state, length_num=old.length_num, length_den=old.length_den, reference=old.reference, seen=old.seen

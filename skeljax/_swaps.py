@@ -191,6 +191,33 @@ class AbstractSwapRepair(eqx.Module):
     ) -> SwapResult:
         raise NotImplementedError
 
+    def online_init(self, topology: Topology, window: int, dtype) -> OnlineSwaps | None:
+        """What `skeljax.Stream` carries from frame to frame for this repair (`online_step`);
+        `None` (the default): no online form, so the stream reruns the repair over its whole
+        window on every frame."""
+        return None
+
+    def online_step(
+        self,
+        carry: OnlineSwaps,
+        positions: Float[Array, "window joints 3"],
+        valid: Bool[Array, "window joints"],
+        frame_mask: Bool[Array, " window"],
+        topology: Topology,
+        bone_lengths: Float[Array, " bones"],
+    ) -> tuple[OnlineSwaps, SwapResult]:
+        """The repair of a stream's window (newest frame last) after one frame arrived, from the
+        `carry` of the previous frame; bones judged against `bone_lengths` (m, per bone)."""
+        raise NotImplementedError
+
+
+class OnlineSwaps(eqx.Module):
+    """A stream's Viterbi state: the forward `message` `[states]` at the newest frame and each
+    window frame's best predecessors `back` `[window, states]`."""
+
+    message: Float[Array, " states"]
+    back: Int[Array, "window states"]
+
 
 class SwapCosts(eqx.Module):
     """The costs of a Viterbi pass over product states, the transitions factored by group.
@@ -238,6 +265,30 @@ def viterbi(costs: SwapCosts) -> Int[Array, " frames"]:
     return jnp.concatenate([states, end[None]])
 
 
+def viterbi_push(
+    message: Float[Array, " states"], transition: Float[Array, "states states"], emission: Float[Array, " states"]
+) -> tuple[Float[Array, " states"], Int[Array, " states"]]:
+    """One forward step of `viterbi` for a newly arrived frame: the new message (shifted to a
+    minimum of 0, so that an endless stream keeps its precision) and each state's best
+    predecessor."""
+    cand = message[:, None] + transition
+    new = jnp.min(cand, axis=0) + emission
+    return new - jnp.min(new), jnp.argmin(cand, axis=0).astype(jnp.int32)
+
+
+def viterbi_backtrack(message: Float[Array, " states"], back: Int[Array, "frames states"]) -> Int[Array, " frames"]:
+    """The states of the last `frames` frames on the best path ending at the newest (the exact
+    Viterbi path of everything seen so far, restricted to those frames); `back[t]` holds frame
+    `t`'s best predecessors."""
+    end = jnp.argmin(message).astype(jnp.int32)
+
+    def backward(s, b):
+        return b[s], s
+
+    _, states = jax.lax.scan(backward, end, back, reverse=True)
+    return states
+
+
 class ViterbiSwaps(AbstractSwapRepair):
     """Swap repair by an exact Viterbi pass over the product of the groups' swap states (module
     docstring: continuity, bone geometry, chirality, per-frame and per-switch costs).
@@ -269,8 +320,11 @@ class ViterbiSwaps(AbstractSwapRepair):
         valid: Bool[Array, "frames joints"],
         frame_mask: Bool[Array, " frames"],
         topology: Topology,
+        bone_lengths: Float[Array, " bones"] | None = None,
     ) -> SwapCosts:
-        """The costs of the Viterbi pass (dimensionless; see the module docstring)."""
+        """The costs of the Viterbi pass (dimensionless; see the module docstring). Bones are
+        judged against their median observed length over the frames, or against `bone_lengths`
+        (m, per bone; 0: unknown) where given."""
         tab = _tables(topology, self.max_depth)
         groups = swap_groups(topology)
         dtype = positions.dtype
@@ -315,9 +369,12 @@ class ViterbiSwaps(AbstractSwapRepair):
                 mirror[topology.index[a]], mirror[topology.index[b]] = topology.index[b], topology.index[a]
             pm, cm = parents[moved], children[moved]
             ok = (valid[:, pm] & valid[:, cm] & valid[:, mirror[pm]] & valid[:, mirror[cm]])[:, None, :]
-            observed = jnp.where(valid[:, parents[moved]] & valid[:, children[moved]], length[:, 0], jnp.nan)
-            med = jnp.nanmedian(observed, axis=0)
-            med = jnp.where(jnp.isfinite(med), med, 0.0)
+            if bone_lengths is None:
+                observed = jnp.where(valid[:, parents[moved]] & valid[:, children[moved]], length[:, 0], jnp.nan)
+                med = jnp.nanmedian(observed, axis=0)
+                med = jnp.where(jnp.isfinite(med), med, 0.0)
+            else:
+                med = jnp.asarray(bone_lengths, dtype)[moved]
             scale = jnp.maximum(self.bone_scale * med, self.bone_floor)
             z2 = jnp.minimum(((length - med[None, None, :]) / scale[None, None, :]) ** 2, self.bone_cap)
             emission = emission + jnp.sum(jnp.where(ok & (med > 0)[None, None, :], z2, 0.0), axis=-1)
@@ -339,6 +396,24 @@ class ViterbiSwaps(AbstractSwapRepair):
             switch=self.switch_cost * jnp.asarray(tab.changed, dtype),
             switch_mask=jnp.concatenate([jnp.zeros_like(m[:1]), pair_m]),
         )
+
+    def online_init(self, topology, window, dtype):
+        n_states, n_groups = _tables(topology, self.max_depth).choice.shape
+        if n_groups == 0:
+            return None
+        return OnlineSwaps(jnp.zeros((n_states,), dtype), jnp.zeros((window, n_states), jnp.int32))
+
+    def online_step(self, carry, positions, valid, frame_mask, topology, bone_lengths):
+        # The fixed-lag Viterbi: the forward pass advances by the newest frame only, and the
+        # backtrack gives the window the exact best path of everything seen so far. Bones are
+        # judged against the stream's running lengths instead of a median over the short window.
+        tab = _tables(topology, self.max_depth)
+        c = self.costs(positions[-2:], valid[-2:], frame_mask[-2:], topology, bone_lengths)
+        message, back = viterbi_push(carry.message, c.transition(1), c.emission[1])
+        back = jnp.concatenate([carry.back[1:], back[None]])
+        state = viterbi_backtrack(message, back)
+        result = SwapResult(jnp.asarray(tab.perm)[state], jnp.asarray(tab.swapped)[state] & frame_mask[:, None], state)
+        return OnlineSwaps(message, back), result
 
     def __call__(
         self,

@@ -158,9 +158,26 @@ def test_options_are_checked_and_serialise():
         StreamOptions(delay=3, window=5)
     with pytest.raises(ValueError, match="delay"):
         StreamOptions(delay=-1)
-    opts = StreamOptions(delay=1, window=12, max_steps=3)
+    with pytest.raises(ValueError, match="prediction_scale"):
+        StreamOptions(prediction_scale=-1.0)
+    opts = StreamOptions(delay=1, window=12, max_steps=3, prediction_scale=0.5)
     assert from_dict(to_dict(opts)) == opts
     assert skeljax.Stream is Stream and skeljax.StreamOptions is StreamOptions
+
+
+def test_window_terms_hold_lengths_and_scale_the_prediction_term():
+    from skeljax._stream import _window_terms
+
+    topo = skeljax.get_topology("kinect_v2")
+    terms = skeljax.RefineConfig().terms
+    reference = jax.numpy.linspace(0.1, 0.4, topo.n_groups)
+    by_type = lambda ts: {type(t).__name__: t for t in ts}
+    default = by_type(_window_terms(terms, reference, topo, StreamOptions()))
+    assert "PredictionTerm" not in default and "SymmetricBoneLengthTerm" not in default
+    np.testing.assert_allclose(default["KnownBoneLengthTerm"].lengths, reference[np.asarray(topo.bone_group)])
+    half = by_type(_window_terms(terms, reference, topo, StreamOptions(prediction_scale=0.5, hold_lengths=False)))
+    assert float(half["PredictionTerm"].weight) == pytest.approx(0.5 * float(by_type(terms)["PredictionTerm"].weight))
+    assert "SymmetricBoneLengthTerm" in half
 
 
 def test_cli_stream_replays_a_recording(clips, tmp_path, capsys):

@@ -50,7 +50,8 @@ def run(args) -> int:
     if any(c.topology != topo for c in clips):
         raise InputError("bodies with different topologies cannot share one stream", path=args.input)
     try:
-        options = StreamOptions(delay=args.delay, window=args.window, max_steps=args.steps, max_gap=args.max_gap)
+        options = StreamOptions(delay=args.delay, window=args.window, max_steps=args.steps, max_gap=args.max_gap,
+                                prediction_scale=args.prediction_scale)
     except ValueError as e:
         raise InputError(f"invalid stream options: {e}", path=args.input) from None
     server = None
@@ -131,6 +132,9 @@ def register_parser(sub) -> None:
                         "--max-steps is the offline cap and is not used here)")
     p.add_argument("--max-gap", dest="max_gap", type=int, default=10,
                    help="dropped frames up to this many are filled in; a longer gap restarts the window (default 10)")
+    p.add_argument("--prediction-scale", dest="prediction_scale", type=float, default=0.0,
+                   help="weight of the prediction term in the window solve, relative to the configuration's "
+                        "(default 0: left out, which measured best online; 1: as offline)")
     p.add_argument("--forget-after", dest="forget_after", type=float, default=1.0,
                    help="seconds a body may be unseen before its stream is closed (default 1)")
     p.add_argument("--realtime", action="store_true", help="pace the replay by the timestamps (default: as fast as possible)")
