@@ -12,7 +12,8 @@ the same calls (the machine is shared: wall-clock tails include time spent waiti
 **Accuracy** (float64, as `benchmarks/accuracy.py`): the same ground-truth segments, placement,
 corruption and seeds as `benchmarks/accuracy.py` (its `load_segments`, `synth.corrupt(seg,
 severity, 1000·s + i)`), the offline default (`refine`, whole segment at once, padded to the same
-buckets) and the online result (`Stream` at delay 0, 1, 3, 10: every frame as emitted, the last
+buckets) and the online result (`Stream` at delay 0, 1, 3, 10, and at delay 3 with `prediction_scale=1`, the
+prediction term as offline: every frame as emitted, the last
 `delay` frames from the final flush) on the same corrupted clips. Metrics: mean per-joint error
 (MPJPE) over all joint-frames and over the grossly corrupted ones, limb bone-length CV, as there;
 ratios to raw and to offline.
@@ -88,7 +89,11 @@ def accuracy(delays: list[int], quick: bool, data: Path, severities: list[str] |
     all_severities = list(synth.SEVERITIES)
     severities = severities or (["moderate"] if quick else all_severities)
     config = skeljax.RefineConfig()
-    methods = ["raw", "offline", *(f"online delay {d}" for d in delays)]
+    # Each delay with the default options, and delay 3 with the prediction term as offline (the ablation
+    # of StreamOptions.prediction_scale).
+    online = {f"online delay {d}": skeljax.StreamOptions(delay=d) for d in delays}
+    online["online delay 3, prediction as offline"] = skeljax.StreamOptions(delay=3, prediction_scale=1.0)
+    methods = ["raw", "offline", *online]
     results, pools_all = {}, {m: [] for m in methods}
     seconds = {m: 0.0 for m in methods}
     for severity in severities:
@@ -100,16 +105,15 @@ def accuracy(delays: list[int], quick: bool, data: Path, severities: list[str] |
             pools["raw"].add(noisy.positions, clean, gross)
             r = acc.refine_padded(noisy, config)
             pools["offline"].add(r.positions, clean, gross, r.seconds)
-            for d in delays:
-                stream = skeljax.Stream(noisy.topology, config, skeljax.StreamOptions(delay=d), fps=noisy.fps)
+            for label, options in online.items():
+                stream = skeljax.Stream(noisy.topology, config, options, fps=noisy.fps)
                 t0 = time.perf_counter()
                 frames = []
                 for k in range(noisy.n_frames):
                     frames += stream.push(noisy.positions[k], noisy.states[k], noisy.times[k])
                 frames += stream.flush()
                 assert [f.index for f in frames] == list(range(noisy.n_frames))
-                online = np.stack([f.positions for f in frames])
-                pools[f"online delay {d}"].add(online, clean, gross, time.perf_counter() - t0)
+                pools[label].add(np.stack([f.positions for f in frames]), clean, gross, time.perf_counter() - t0)
         results[severity] = {m: p.summary() for m, p in pools.items()}
         for m in methods:
             pools_all[m].append(pools[m])
@@ -140,8 +144,8 @@ def format_accuracy(table: dict, title: str, markdown: bool = False) -> str:
         out = [f"### {title}", "", "| method | " + " | ".join(heads) + " |", "|---|" + "---:|" * len(heads)]
         out += [f"| {m} | {a:.2f} | {b:.2f} | {c:.2f} | {d:.3f} | {e:.3f} | {f:.3f} |" for m, a, b, c, d, e, f in rows]
     else:
-        out = [title, f"{'method':<18}" + "".join(f"{h:>14}" for h in heads)]
-        out += [f"{m:<18}{a:14.2f}{b:14.2f}{c:14.2f}{d:14.3f}{e:14.3f}{f:14.3f}" for m, a, b, c, d, e, f in rows]
+        out = [title, f"{'method':<38}" + "".join(f"{h:>14}" for h in heads)]
+        out += [f"{m:<38}{a:14.2f}{b:14.2f}{c:14.2f}{d:14.3f}{e:14.3f}{f:14.3f}" for m, a, b, c, d, e, f in rows]
     return "\n".join(out) + "\n"
 
 

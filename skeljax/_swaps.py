@@ -247,22 +247,12 @@ def viterbi(costs: SwapCosts) -> Int[Array, " frames"]:
     """The state sequence minimising `Σ_t emission[t, s_t] + Σ_{t≥1} transition(t)[s_{t−1}, s_t]`
     (exact dynamic programming; the `[states, states]` transitions are formed frame by frame)."""
     emission = costs.emission
-    n = emission.shape[0]
 
-    def forward(delta, t):
-        cand = delta[:, None] + costs.transition(t)
-        back = jnp.argmin(cand, axis=0).astype(jnp.int32)
-        return jnp.min(cand, axis=0) + emission[t], back
+    def forward(message, t):
+        return viterbi_push(message, costs.transition(t), emission[t])
 
-    last, back = jax.lax.scan(forward, emission[0], jnp.arange(1, n))
-    end = jnp.argmin(last).astype(jnp.int32)
-
-    def backward(s, b):
-        prev = b[s]
-        return prev, prev
-
-    _, states = jax.lax.scan(backward, end, back, reverse=True)
-    return jnp.concatenate([states, end[None]])
+    last, back = jax.lax.scan(forward, emission[0], jnp.arange(1, emission.shape[0]))
+    return viterbi_backtrack(last, jnp.concatenate([jnp.zeros_like(back[:1]), back]))
 
 
 def viterbi_push(
