@@ -173,6 +173,7 @@ def main(argv=None) -> int:
     p.add_argument("--data", type=Path, default=DEFAULT_DATA)
     p.add_argument("--out", type=Path, default=HERE / "results")
     p.add_argument("--skip-accuracy", action="store_true")
+    p.add_argument("--stem", default=None, help="output file stem (default stream[_quick])")
     p.add_argument("--severities", nargs="*", default=None, help="subset of synth.SEVERITIES (default all; --quick: moderate)")
     p.add_argument("--case", type=int, default=None, help=argparse.SUPPRESS)  # internal: one latency case
     p.add_argument("--steps", type=int, default=None, help=argparse.SUPPRESS)
@@ -198,7 +199,7 @@ def main(argv=None) -> int:
         result = {"quick": args.quick, "latency": cases, "accuracy": acc_result,
                   "wall_seconds": time.perf_counter() - t_start, "command": command}
         args.out.mkdir(parents=True, exist_ok=True)
-        stem = "stream_quick" if args.quick else "stream"
+        stem = args.stem or ("stream_quick" if args.quick else "stream")
         (args.out / f"{stem}.json").write_text(json.dumps(result, indent=1))
         md = ["# Online refinement (`skeljax.Stream`)", "", f"Command: `{command}`  ",
               (f"Wall time {result['wall_seconds']:.0f} s on {os.cpu_count()} CPU cores (shared). See the docstring "
