@@ -75,6 +75,59 @@ def latency_case(delay: int, dtype: str, repeats: int, data: Path, steps: int | 
     }
 
 
+def latency_ablation(repeats: int, data: Path) -> list[dict]:
+    """What each stage costs per frame, side by side: four `Stream`s at delay 3 (float32) fed the
+    same frames in turn in one process, so that the machine's load hits them alike: the default;
+    the swap repair rerun over the window on every frame (a `ViterbiSwaps` without its online form);
+    the prediction term as offline (`prediction_scale=1`); both (the options before 2026-12-16)."""
+    import dataclasses
+
+    import numpy as np
+
+    import skeljax
+
+    class WindowSwaps(skeljax.ViterbiSwaps):
+        def online_init(self, topology, window, dtype):
+            return None
+
+    clip = skeljax.read(data / NTU)[0]
+    base = skeljax.RefineConfig()
+    window = dataclasses.replace(base, swaps=WindowSwaps())
+    cases = {"default": (base, {}), "swap repair over the window": (window, {}),
+             "prediction term as offline": (base, {"prediction_scale": 1.0}),
+             "both (before)": (window, {"prediction_scale": 1.0})}
+    streams = {k: skeljax.Stream(clip.topology, c, skeljax.StreamOptions(delay=3, **o), fps=clip.fps, dtype="float32")
+               for k, (c, o) in cases.items()}
+    cpu = {k: [] for k in streams}
+    load = os.getloadavg()[0]
+    period = clip.n_frames / clip.fps
+    for r in range(repeats):
+        for i in range(clip.n_frames):
+            for k, stream in streams.items():
+                c0 = time.process_time()
+                stream.push(clip.positions[i], clip.states[i], r * period + clip.times[i])
+                cpu[k].append(time.process_time() - c0)
+    warm = 16
+    out = []
+    for k, v in cpu.items():
+        c = 1e3 * np.asarray(v[warm:])
+        out.append({"case": k, "cpu_ms": {"p50": float(np.percentile(c, 50)), "p99": float(np.percentile(c, 99))},
+                    "frames": len(v), "load_avg_1min": load})
+    for row in out:
+        row["p50_vs_default"] = row["cpu_ms"]["p50"] / out[0]["cpu_ms"]["p50"]
+    return out
+
+
+def format_ablation(rows: list[dict], markdown: bool = False) -> str:
+    if markdown:
+        out = ["| delay 3, float32 | CPU p50 ms | CPU p99 ms | p50 / default |", "|---|---:|---:|---:|"]
+        out += [f"| {r['case']} | {r['cpu_ms']['p50']:.2f} | {r['cpu_ms']['p99']:.2f} | {r['p50_vs_default']:.2f} |" for r in rows]
+    else:
+        out = [f"{'case':<32}{'CPU p50 ms':>12}{'CPU p99 ms':>12}{'p50/default':>12}"]
+        out += [f"{r['case']:<32}{r['cpu_ms']['p50']:12.2f}{r['cpu_ms']['p99']:12.2f}{r['p50_vs_default']:12.2f}" for r in rows]
+    return "\n".join(out) + "\n"
+
+
 def accuracy(delays: list[int], quick: bool, data: Path, severities: list[str] | None = None, log=print,
              partial=None) -> dict:
     """Offline vs online on `benchmarks/accuracy.py`'s ground-truth benchmark (float64)."""
@@ -178,7 +231,23 @@ def main(argv=None) -> int:
     p.add_argument("--case", type=int, default=None, help=argparse.SUPPRESS)  # internal: one latency case
     p.add_argument("--steps", type=int, default=None, help=argparse.SUPPRESS)
     p.add_argument("--fast-steps", type=int, default=5, help="also time delay 3 with this step cap (0: skip)")
+    p.add_argument("--ablation", action="store_true",
+                   help="only the side-by-side cost of the stages (writes stream_latency_ablation.md/.json)")
     args = p.parse_args(argv)
+    if args.ablation:
+        t0 = time.perf_counter()
+        rows = latency_ablation(args.repeats, args.data)
+        print(format_ablation(rows))
+        command = "python benchmarks/stream.py " + " ".join(argv if argv is not None else sys.argv[1:])
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "stream_latency_ablation.json").write_text(json.dumps({"rows": rows, "command": command}, indent=1))
+        md = ["# Online refinement: what each stage costs per frame", "", f"Command: `{command}`  ",
+              (f"Wall time {time.perf_counter() - t0:.0f} s on {os.cpu_count()} CPU cores (shared; 1-minute load average "
+               f"{rows[0]['load_avg_1min']:.1f}). See `latency_ablation` in `benchmarks/stream.py`: the four streams take "
+               "the same frames in turn in one process, so the ratios hold under load; absolute times do not."), "",
+              format_ablation(rows, markdown=True)]
+        (args.out / "stream_latency_ablation.md").write_text("\n".join(md) + "\n")
+        return 0
     if args.case is not None:
         print(json.dumps(latency_case(args.case, args.dtype, args.repeats, args.data, args.steps)))
         return 0
