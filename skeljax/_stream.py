@@ -247,11 +247,14 @@ def stream_step(
     # Swap repair with an online form advances by the new frame only (judged against the
     # lengths so far); the window's observations are read through its path, and `prepare`
     # then runs without the stage.
-    swap_carry, window_config, observed = state.swaps, config, (pos, val, sts)
+    # The fill from repetition (`config.fill`) searches the whole clip for a matching cycle: a
+    # window is too short for one, so the stream leaves it out.
+    swap_carry, observed = state.swaps, (pos, val, sts)
+    window_config = dataclasses.replace(config, fill=None) if config.fill is not None else config
     if config.swaps is not None and swap_carry is not None:
         swap_carry, repair = config.swaps.online_step(swap_carry, pos, val, mask, topology, state.reference[group])
         observed = tuple(repair.apply(a) for a in observed)
-        window_config = dataclasses.replace(config, swaps=None)
+        window_config = dataclasses.replace(window_config, swaps=None)
     n_init = options.init_frames
 
     def estimate_in_window(_):
