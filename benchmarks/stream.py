@@ -12,7 +12,8 @@ the same calls (the machine is shared: wall-clock tails include time spent waiti
 **Accuracy** (float64, as `benchmarks/accuracy.py`): the same ground-truth segments, placement,
 corruption and seeds as `benchmarks/accuracy.py` (its `load_segments`, `synth.corrupt(seg,
 severity, 1000·s + i)`), the offline default (`refine`, whole segment at once, padded to the same
-buckets) and the online result (`Stream` at delay 0, 1, 3, 10: every frame as emitted, the last
+buckets) and the online result (`Stream` at delay 0, 1, 3, 10, and at delay 3 with `prediction_scale=1`, the
+prediction term as offline: every frame as emitted, the last
 `delay` frames from the final flush) on the same corrupted clips. Metrics: mean per-joint error
 (MPJPE) over all joint-frames and over the grossly corrupted ones, limb bone-length CV, as there;
 ratios to raw and to offline.
@@ -74,6 +75,59 @@ def latency_case(delay: int, dtype: str, repeats: int, data: Path, steps: int | 
     }
 
 
+def latency_ablation(repeats: int, data: Path) -> list[dict]:
+    """What each stage costs per frame, side by side: four `Stream`s at delay 3 (float32) fed the
+    same frames in turn in one process, so that the machine's load hits them alike: the default;
+    the swap repair rerun over the window on every frame (a `ViterbiSwaps` without its online form);
+    the prediction term as offline (`prediction_scale=1`); both (the options before 2026-12-16)."""
+    import dataclasses
+
+    import numpy as np
+
+    import skeljax
+
+    class WindowSwaps(skeljax.ViterbiSwaps):
+        def online_init(self, topology, window, dtype):
+            return None
+
+    clip = skeljax.read(data / NTU)[0]
+    base = skeljax.RefineConfig()
+    window = dataclasses.replace(base, swaps=WindowSwaps())
+    cases = {"default": (base, {}), "swap repair over the window": (window, {}),
+             "prediction term as offline": (base, {"prediction_scale": 1.0}),
+             "both (before)": (window, {"prediction_scale": 1.0})}
+    streams = {k: skeljax.Stream(clip.topology, c, skeljax.StreamOptions(delay=3, **o), fps=clip.fps, dtype="float32")
+               for k, (c, o) in cases.items()}
+    cpu = {k: [] for k in streams}
+    load = os.getloadavg()[0]
+    period = clip.n_frames / clip.fps
+    for r in range(repeats):
+        for i in range(clip.n_frames):
+            for k, stream in streams.items():
+                c0 = time.process_time()
+                stream.push(clip.positions[i], clip.states[i], r * period + clip.times[i])
+                cpu[k].append(time.process_time() - c0)
+    warm = 16
+    out = []
+    for k, v in cpu.items():
+        c = 1e3 * np.asarray(v[warm:])
+        out.append({"case": k, "cpu_ms": {"p50": float(np.percentile(c, 50)), "p99": float(np.percentile(c, 99))},
+                    "frames": len(v), "load_avg_1min": load})
+    for row in out:
+        row["p50_vs_default"] = row["cpu_ms"]["p50"] / out[0]["cpu_ms"]["p50"]
+    return out
+
+
+def format_ablation(rows: list[dict], markdown: bool = False) -> str:
+    if markdown:
+        out = ["| delay 3, float32 | CPU p50 ms | CPU p99 ms | p50 / default |", "|---|---:|---:|---:|"]
+        out += [f"| {r['case']} | {r['cpu_ms']['p50']:.2f} | {r['cpu_ms']['p99']:.2f} | {r['p50_vs_default']:.2f} |" for r in rows]
+    else:
+        out = [f"{'case':<32}{'CPU p50 ms':>12}{'CPU p99 ms':>12}{'p50/default':>12}"]
+        out += [f"{r['case']:<32}{r['cpu_ms']['p50']:12.2f}{r['cpu_ms']['p99']:12.2f}{r['p50_vs_default']:12.2f}" for r in rows]
+    return "\n".join(out) + "\n"
+
+
 def accuracy(delays: list[int], quick: bool, data: Path, severities: list[str] | None = None, log=print,
              partial=None) -> dict:
     """Offline vs online on `benchmarks/accuracy.py`'s ground-truth benchmark (float64)."""
@@ -88,7 +142,11 @@ def accuracy(delays: list[int], quick: bool, data: Path, severities: list[str] |
     all_severities = list(synth.SEVERITIES)
     severities = severities or (["moderate"] if quick else all_severities)
     config = skeljax.RefineConfig()
-    methods = ["raw", "offline", *(f"online delay {d}" for d in delays)]
+    # Each delay with the default options, and delay 3 with the prediction term as offline (the ablation
+    # of StreamOptions.prediction_scale).
+    online = {f"online delay {d}": skeljax.StreamOptions(delay=d) for d in delays}
+    online["online delay 3, prediction as offline"] = skeljax.StreamOptions(delay=3, prediction_scale=1.0)
+    methods = ["raw", "offline", *online]
     results, pools_all = {}, {m: [] for m in methods}
     seconds = {m: 0.0 for m in methods}
     for severity in severities:
@@ -100,16 +158,15 @@ def accuracy(delays: list[int], quick: bool, data: Path, severities: list[str] |
             pools["raw"].add(noisy.positions, clean, gross)
             r = acc.refine_padded(noisy, config)
             pools["offline"].add(r.positions, clean, gross, r.seconds)
-            for d in delays:
-                stream = skeljax.Stream(noisy.topology, config, skeljax.StreamOptions(delay=d), fps=noisy.fps)
+            for label, options in online.items():
+                stream = skeljax.Stream(noisy.topology, config, options, fps=noisy.fps)
                 t0 = time.perf_counter()
                 frames = []
                 for k in range(noisy.n_frames):
                     frames += stream.push(noisy.positions[k], noisy.states[k], noisy.times[k])
                 frames += stream.flush()
                 assert [f.index for f in frames] == list(range(noisy.n_frames))
-                online = np.stack([f.positions for f in frames])
-                pools[f"online delay {d}"].add(online, clean, gross, time.perf_counter() - t0)
+                pools[label].add(np.stack([f.positions for f in frames]), clean, gross, time.perf_counter() - t0)
         results[severity] = {m: p.summary() for m, p in pools.items()}
         for m in methods:
             pools_all[m].append(pools[m])
@@ -140,8 +197,8 @@ def format_accuracy(table: dict, title: str, markdown: bool = False) -> str:
         out = [f"### {title}", "", "| method | " + " | ".join(heads) + " |", "|---|" + "---:|" * len(heads)]
         out += [f"| {m} | {a:.2f} | {b:.2f} | {c:.2f} | {d:.3f} | {e:.3f} | {f:.3f} |" for m, a, b, c, d, e, f in rows]
     else:
-        out = [title, f"{'method':<18}" + "".join(f"{h:>14}" for h in heads)]
-        out += [f"{m:<18}{a:14.2f}{b:14.2f}{c:14.2f}{d:14.3f}{e:14.3f}{f:14.3f}" for m, a, b, c, d, e, f in rows]
+        out = [title, f"{'method':<38}" + "".join(f"{h:>14}" for h in heads)]
+        out += [f"{m:<38}{a:14.2f}{b:14.2f}{c:14.2f}{d:14.3f}{e:14.3f}{f:14.3f}" for m, a, b, c, d, e, f in rows]
     return "\n".join(out) + "\n"
 
 
@@ -169,11 +226,28 @@ def main(argv=None) -> int:
     p.add_argument("--data", type=Path, default=DEFAULT_DATA)
     p.add_argument("--out", type=Path, default=HERE / "results")
     p.add_argument("--skip-accuracy", action="store_true")
+    p.add_argument("--stem", default=None, help="output file stem (default stream[_quick])")
     p.add_argument("--severities", nargs="*", default=None, help="subset of synth.SEVERITIES (default all; --quick: moderate)")
     p.add_argument("--case", type=int, default=None, help=argparse.SUPPRESS)  # internal: one latency case
     p.add_argument("--steps", type=int, default=None, help=argparse.SUPPRESS)
     p.add_argument("--fast-steps", type=int, default=5, help="also time delay 3 with this step cap (0: skip)")
+    p.add_argument("--ablation", action="store_true",
+                   help="only the side-by-side cost of the stages (writes stream_latency_ablation.md/.json)")
     args = p.parse_args(argv)
+    if args.ablation:
+        t0 = time.perf_counter()
+        rows = latency_ablation(args.repeats, args.data)
+        print(format_ablation(rows))
+        command = "python benchmarks/stream.py " + " ".join(argv if argv is not None else sys.argv[1:])
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "stream_latency_ablation.json").write_text(json.dumps({"rows": rows, "command": command}, indent=1))
+        md = ["# Online refinement: what each stage costs per frame", "", f"Command: `{command}`  ",
+              (f"Wall time {time.perf_counter() - t0:.0f} s on {os.cpu_count()} CPU cores (shared; 1-minute load average "
+               f"{rows[0]['load_avg_1min']:.1f}). See `latency_ablation` in `benchmarks/stream.py`: the four streams take "
+               "the same frames in turn in one process, so the ratios hold under load; absolute times do not."), "",
+              format_ablation(rows, markdown=True)]
+        (args.out / "stream_latency_ablation.md").write_text("\n".join(md) + "\n")
+        return 0
     if args.case is not None:
         print(json.dumps(latency_case(args.case, args.dtype, args.repeats, args.data, args.steps)))
         return 0
@@ -194,7 +268,7 @@ def main(argv=None) -> int:
         result = {"quick": args.quick, "latency": cases, "accuracy": acc_result,
                   "wall_seconds": time.perf_counter() - t_start, "command": command}
         args.out.mkdir(parents=True, exist_ok=True)
-        stem = "stream_quick" if args.quick else "stream"
+        stem = args.stem or ("stream_quick" if args.quick else "stream")
         (args.out / f"{stem}.json").write_text(json.dumps(result, indent=1))
         md = ["# Online refinement (`skeljax.Stream`)", "", f"Command: `{command}`  ",
               (f"Wall time {result['wall_seconds']:.0f} s on {os.cpu_count()} CPU cores (shared). See the docstring "
