@@ -23,7 +23,16 @@ ground-truth best of the grid and to the default configuration (the goal: within
 and never worse than the default). Pooled over the clips of a severity (one pick per severity and
 criterion, as `skeljax search` picks one configuration for a dataset).
 
-Run: `python benchmarks/lambda_selection.py [--quick] [--probes 2] [--block 10] [--out benchmarks/results]`.
+**Pick rules**: each criterion's minimum, and `search.SignificancePick(alpha)` for every
+`--alphas` value, with clips as the units (`clips`) and with time windows of the clips
+(`windows`): the default point unless another is better by a one-sided paired t test at level
+alpha, then the lowest of those; all from the same solves (`--repick`: again from the saved
+`<stem>_units.npz`, without solving).
+
+Run: `python benchmarks/lambda_selection.py [--quick] [--criteria block_holdout ...] [--pick-se 0 1 2]
+[--severities mild ...] [--probes 2] [--block 10] [--stem NAME] [--out benchmarks/results]`; the
+JSON and Markdown are rewritten after every severity, the per-unit statistics go to
+`<stem>_units.npz` (for trying other pick rules offline).
 """
 
 from __future__ import annotations
@@ -48,22 +57,58 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import accuracy  # clip generation and severity presets shared with the accuracy benchmark
 
 from skeljax import RefineConfig, search, synth
+from skeljax.search import WINDOWS
 
 CANDIDATES = ("gcv", "sure", "holdout", "block_holdout")
+# Significance levels of the `SignificancePick` rules reported beside every candidate's minimum.
+ALPHAS = (0.05, 0.2)
 
 
-def run(data: Path, quick: bool, ratios, accel_ratios, probes: int, block: int, strategy: str, log=print) -> dict:
+def rules(alphas) -> dict:
+    """Row label suffix → pick rule."""
+    out = {"": search.MinimumPick()}
+    for a in alphas:
+        out[f" [clips, α={a:g}]"] = search.SignificancePick(alpha=a)
+        out[f" [windows, α={a:g}]"] = search.SignificancePick(alpha=a, windows=True)
+    return out
+
+
+def candidates(names, probes: int, block: int) -> list:
+    make = {"gcv": lambda: search.GCV(probes_=probes), "sure": lambda: search.SURE(probes_=probes),
+            "holdout": search.PointHoldout, "block_holdout": lambda: search.BlockHoldout(block=block)}
+    return [make[n]() for n in names]
+
+
+def run(data: Path, quick: bool, ratios, accel_ratios, probes: int, blocks, strategy: str,
+        names=CANDIDATES, alphas=ALPHAS, severities=None, log=print, partial=None) -> dict:
     t0 = time.perf_counter()
     segments = accuracy.load_segments(data, quick)
     config = RefineConfig()
     l1 = float(config.lambda1)
     axes = {"lambda2": [r * l1 for r in ratios], "lambda_accel": [a * l1 for a in accel_ratios]}
-    report = [search.GCV(probes_=probes), search.SURE(probes_=probes), search.PointHoldout(),
-              search.BlockHoldout(block=block)]
+    blocks = [int(b) for b in blocks]
+    report = candidates(names, probes, blocks[0])
     log(f"{len(segments)} segments, {sum(s.clean.n_frames for s in segments)} frames; grid "
-        f"{len(ratios)} × {len(accel_ratios)} (+ the default point)")
-    out = {}
+        f"{len(ratios)} × {len(accel_ratios)} (+ the default point); criteria {', '.join(names)}")
+    out, units = {}, {}
+    result = {
+        "quick": quick,
+        "segments": [{"name": s.name, "frames": s.clean.n_frames} for s in segments],
+        "ratios": list(ratios),
+        "accel_ratios": list(accel_ratios),
+        "lambda1": l1,
+        "probes": probes,
+        "block": blocks[0],
+        "blocks": blocks,
+        "criteria": list(names),
+        "alphas": list(alphas),
+        "strategy": strategy,
+        "results": out,
+        "versions": accuracy.versions(),
+    }
     for s_idx, severity in enumerate(synth.SEVERITIES):
+        if severities and severity not in severities:
+            continue
         ts = time.perf_counter()
         cors = [synth.corrupt(seg.clean, severity, 1000 * s_idx + i) for i, seg in enumerate(segments)]
         clips = [c.clip for c in cors]
@@ -73,41 +118,77 @@ def run(data: Path, quick: bool, ratios, accel_ratios, probes: int, block: int, 
         gt = g.all_values["mpjpe"]
         best = float(np.nanmin(gt))
         default = g.at_config["mpjpe"]
-        rows = {}
-        for name in ("mpjpe", *CANDIDATES):
-            v = g.all_values[name]
-            idx = np.unravel_index(int(np.nanargmin(v)), v.shape)
-            rows[name] = {
-                "pick": {"lambda2_over_lambda1": float(g.weights["lambda2"][idx]) / l1,
-                         "lambda_accel_over_lambda1": float(g.weights["lambda_accel"][idx]) / l1},
-                "mpjpe_mm": 1e3 * float(gt[idx]),
-                "ratio_to_best": float(gt[idx]) / best,
-                "ratio_to_default": float(gt[idx]) / default,
-                "on_edge": any(i in (0, n - 1) for i, n in zip(idx, v.shape)),
-                "values": [[None if not np.isfinite(x) else float(x) for x in row] for row in v],
-            }
+        # Further block lengths: a grid of their own (the criterion's name is the same).
+        grids = {name: (g, name) for name in names}
+        if "block_holdout" in names and len(blocks) > 1:
+            grids = {n: v for n, v in grids.items() if n != "block_holdout"}
+            grids[f"block_holdout[{blocks[0]}]"] = (g, "block_holdout")
+            for b in blocks[1:]:
+                gb = search.weight_grid(clips, axes, search.BlockHoldout(block=b), None, config,
+                                        strategy=strategy, bucket_sizes=accuracy.BUCKETS)
+                grids[f"block_holdout[{b}]"] = (gb, "block_holdout")
+        units[f"{severity}/steps"] = g.steps
+        for label, (gg, name) in {"mpjpe": (g, "mpjpe"), **grids}.items():
+            u = gg.all_units.get(name)
+            if u is not None:  # for re-picking offline: [*grid, clips, windows] numerators, denominators
+                units[f"{severity}/{label}/num"], units[f"{severity}/{label}/den"] = u
+            units[f"{severity}/{label}/values"] = gg.all_values[name]
+            units[f"{severity}/{label}/per_clip"] = gg.all_per_clip[name]
+        rows = table_rows(units, severity, list(grids), alphas, g.weights, l1, default)
         out[severity] = {
             "raw_mpjpe_mm": 1e3 * g.baseline["mpjpe"],
             "default_mpjpe_mm": 1e3 * default,
             "best_mpjpe_mm": 1e3 * best,
             "mpjpe_grid_mm": (1e3 * gt).tolist(),
+            "mpjpe_per_clip_mm": (1e3 * np.moveaxis(g.all_per_clip["mpjpe"], -1, 0)).tolist(),
             "criteria": rows,
             "seconds": time.perf_counter() - ts,
         }
         log(format_table(out[severity], severity))
-    return {
-        "quick": quick,
-        "segments": [{"name": s.name, "frames": s.clean.n_frames} for s in segments],
-        "ratios": list(ratios),
-        "accel_ratios": list(accel_ratios),
-        "lambda1": l1,
-        "probes": probes,
-        "block": block,
-        "strategy": strategy,
-        "results": out,
-        "versions": accuracy.versions(),
-        "wall_seconds": time.perf_counter() - t0,
-    }
+        result["wall_seconds"] = time.perf_counter() - t0
+        if partial is not None:
+            partial(result, units)
+    result["wall_seconds"] = time.perf_counter() - t0
+    return result, units
+
+
+def table_rows(units: dict, severity: str, labels, alphas, weights: dict, l1: float, default: float) -> dict:
+    """One row per (criterion, pick rule), from the per-clip and per-unit arrays of `units`."""
+    gt = units[f"{severity}/mpjpe/values"]
+    best = float(np.nanmin(gt))
+    steps = units[f"{severity}/steps"]
+    rows = {}
+    picks = [("mpjpe", "", search.MinimumPick())] + [(n, sfx, r) for n in labels for sfx, r in rules(alphas).items()]
+    for label, suffix, rule in picks:
+        v = units[f"{severity}/{label}/values"]
+        u = (units[f"{severity}/{label}/num"], units[f"{severity}/{label}/den"]) \
+            if f"{severity}/{label}/num" in units else None
+        idx = search._pick(rule, v, units[f"{severity}/{label}/per_clip"], u, steps)
+        rows[label + suffix] = {
+            "criterion": label,
+            "rule": repr(rule),
+            "pick": {"lambda2_over_lambda1": float(weights["lambda2"][idx]) / l1,
+                     "lambda_accel_over_lambda1": float(weights["lambda_accel"][idx]) / l1},
+            "mpjpe_mm": 1e3 * float(gt[idx]),
+            "ratio_to_best": float(gt[idx]) / best,
+            "ratio_to_default": float(gt[idx]) / default,
+            "on_edge": any(i in (0, n - 1) for i, n in zip(idx, v.shape)),
+            "values": [[None if not np.isfinite(x) else float(x) for x in row] for row in v],
+        }
+    return rows
+
+
+def repick(result: dict, units: dict, alphas) -> dict:
+    """`result` with its rows recomputed from `units` (the saved `<stem>_units.npz`) for `alphas`."""
+    l1 = result["lambda1"]
+    mesh = np.meshgrid(np.asarray(result["ratios"]) * l1, np.asarray(result["accel_ratios"]) * l1, indexing="ij")
+    weights = {"lambda2": mesh[0], "lambda_accel": mesh[1]}
+    for sev, r in result["results"].items():
+        labels = [k.split("/")[1] for k in units if k.startswith(f"{sev}/") and k.endswith("/values")]
+        labels = [k for k in labels if k != "mpjpe"]
+        r["criteria"] = table_rows(units, sev, labels, alphas, weights, l1, r["default_mpjpe_mm"] / 1e3)
+    result["alphas"] = list(alphas)
+    return result
 
 
 def format_table(r: dict, severity: str, markdown: bool = False) -> str:
@@ -129,6 +210,10 @@ def format_table(r: dict, severity: str, markdown: bool = False) -> str:
 
 def write_markdown(result: dict, path: Path, command: str) -> None:
     v = result["versions"]
+    block = (f"block_holdout: blocks of {', '.join(map(str, result.get('blocks', [result['block']])))} frames "
+             "(`[b]`: b frames), 10 % of the tracked joint-frames"
+             if "block_holdout" in result["criteria"] else "")
+    probes = f"gcv/sure: {result['probes']} Hutchinson probe(s); " if {"gcv", "sure"} & set(result["criteria"]) else ""
     lines = [
         "# Choosing the weights without ground truth",
         "",
@@ -139,12 +224,16 @@ def write_markdown(result: dict, path: Path, command: str) -> None:
         (f"{len(result['segments'])} segments of `benchmarks/accuracy.py` "
         f"({sum(s['frames'] for s in result['segments'])} frames), each severity with the accuracy benchmark's "
         f"test seeds. Grid: λ2/λ1 ∈ {result['ratios']} × λ_accel/λ1 ∈ {result['accel_ratios']} at "
-        f"λ1 = {result['lambda1']:g}, plus the default point. One pick per severity and criterion (pooled over "
-        f"the clips). Columns: the pick, its ground-truth MPJPE, the ratio to the grid's ground-truth best and "
-        f"to the default configuration (goal: ≤ 1.02 and ≤ 1). gcv/sure: {result['probes']} Hutchinson probe(s); "
-        f"block_holdout: blocks of {result['block']} frames, 10 % of the tracked joint-frames."),
+        f"λ1 = {result['lambda1']:g}, plus the default point (λ2/λ1 = 5, λ_accel/λ1 = 1). One pick per severity "
+        f"and criterion (pooled over the clips). Columns: the pick, its ground-truth MPJPE, the ratio to the "
+        f"grid's ground-truth best and to the default configuration (goal: ≤ 1.02 and ≤ 1). Rows `[units, α]`: "
+        f"the pick of `SignificancePick(alpha=α)`: the default point unless another is lower by a one-sided "
+        f"paired t test at level α over the units (the clips, or {WINDOWS} time windows per clip), then the "
+        f"lowest of those; without: the criterion's minimum. {probes}{block}."),
         "",
     ]
+    if len(result["results"]) < 3:
+        lines += [f"(partial: severities {', '.join(result['results'])} done)", ""]
     for sev, r in result["results"].items():
         lines.append(format_table(r, sev, markdown=True))
     path.write_text("\n".join(lines) + "\n")
@@ -157,19 +246,46 @@ def main(argv=None) -> int:
     p.add_argument("--quick", action="store_true", help="the accuracy benchmark's three 120-frame segments")
     p.add_argument("--ratios", type=float, nargs="+", default=[1.0, 2.5, 5.0, 12.5, 31.25])
     p.add_argument("--accel-ratios", type=float, nargs="+", default=[0.25, 0.5, 1.0, 2.0, 4.0])
+    p.add_argument("--criteria", nargs="+", choices=CANDIDATES, default=list(CANDIDATES),
+                   help="the ground-truth-free criteria to run (the ground truth always runs)")
+    p.add_argument("--alphas", type=float, nargs="+", default=list(ALPHAS),
+                   help="levels of the SignificancePick rules reported per criterion")
+    p.add_argument("--repick", action="store_true",
+                   help="recompute the rows of <stem>.json from <stem>_units.npz (no solves)")
+    p.add_argument("--severities", nargs="+", choices=synth.SEVERITIES, default=None)
     p.add_argument("--probes", type=int, default=1)
-    p.add_argument("--block", type=int, default=10)
+    p.add_argument("--block", type=int, nargs="+", default=[10],
+                   help="block_holdout's block length(s) in frames (more than one: a row each)")
     p.add_argument("--strategy", default="threads", choices=("threads", "loop", "vmap"))
+    p.add_argument("--stem", default=None, help="output file stem (default lambda_selection[_quick])")
     p.add_argument("--no-write", action="store_true")
     args = p.parse_args(argv)
-    result = run(args.data, args.quick, args.ratios, args.accel_ratios, args.probes, args.block, args.strategy)
-    if not args.no_write:
+    stem = args.stem or ("lambda_selection_quick" if args.quick else "lambda_selection")
+    command = "python benchmarks/lambda_selection.py " + " ".join(argv if argv is not None else sys.argv[1:])
+
+    def write(result, units):
+        if args.no_write:
+            return
         args.out.mkdir(parents=True, exist_ok=True)
-        stem = "lambda_selection_quick" if args.quick else "lambda_selection"
+        result.setdefault("command", command)
         (args.out / f"{stem}.json").write_text(json.dumps(result, indent=1))
-        write_markdown(result, args.out / f"{stem}.md",
-                       "python benchmarks/lambda_selection.py " + " ".join(argv if argv is not None else sys.argv[1:]))
-        print(f"wrote {args.out / (stem + '.md')} and .json ({result['wall_seconds']:.0f} s)")
+        np.savez_compressed(args.out / f"{stem}_units.npz", **units)
+        write_markdown(result, args.out / f"{stem}.md", command)
+
+    if args.repick:
+        result = json.loads((args.out / f"{stem}.json").read_text())
+        with np.load(args.out / f"{stem}_units.npz") as z:
+            units = dict(z)
+        result = repick(result, units, args.alphas)
+        for sev, r in result["results"].items():
+            print(format_table(r, sev))
+        command = result.get("command", command)  # the run's own
+    else:
+        result, units = run(args.data, args.quick, args.ratios, args.accel_ratios, args.probes, args.block,
+                            args.strategy, args.criteria, args.alphas, args.severities, partial=write)
+    write(result, units)
+    if not args.no_write:
+        print(f"wrote {args.out / (stem + '.md')}, .json and _units.npz ({result['wall_seconds']:.0f} s)")
     return 0
 
 

@@ -22,6 +22,12 @@ keeps the paper's 2-D (λ1, λ2) grid (λ1 = 0.2, λ2 = 8.25 was its outcome).
 - `BoneVariance` (`"bone_variance"`), `EnergyPerFrame` (`"energy"`): report only (`selects` is
   False): the first always falls with λ2/λ1, the second scales with the weights.
 
+**Pick rules** (`AbstractPickRule`) choose the grid point from the criterion's values:
+`MinimumPick` (the ground truth's) or `SignificancePick` (the ground-truth-free criteria's): stay
+at the config's own weights unless a point is better by a one-sided paired t test over the clips
+(at level `alpha`, 0.05), then take the lowest such point. A criterion's noise alone then does not
+move the weights off a default that is already good.
+
 How far each ground-truth-free criterion's pick lands from the ground-truth best, per severity:
 `benchmarks/lambda_selection.py` (results in `benchmarks/results/lambda_selection.md`).
 
@@ -39,6 +45,7 @@ from __future__ import annotations
 
 import abc
 import dataclasses
+import functools
 import math
 import time
 from collections.abc import Sequence
@@ -71,22 +78,28 @@ __all__ = [
     "AbstractCriterion",
     "AbstractDistanceCriterion",
     "AbstractInfluenceCriterion",
+    "AbstractPickRule",
     "BlockHoldout",
     "BoneVariance",
     "EnergyPerFrame",
     "GridResult",
     "GroundTruthError",
     "Lanes",
+    "MinimumPick",
     "PointHoldout",
     "Scored",
+    "SignificancePick",
     "TuneResult",
     "as_criterion",
     "criterion_and_grad",
     "grid",
+    "grid_steps",
     "hide_blocks",
     "hide_observations",
     "noise_variance",
+    "paired_standard_errors",
     "ratio_grid",
+    "t_quantile",
     "tune",
     "weight_gradient",
     "weight_grid",
@@ -104,6 +117,8 @@ DEFAULT_HOLDOUT_FRACTION = 0.1
 # The criterion `skeljax search` selects with when no ground truth is given
 # (benchmarks/results/lambda_selection.md).
 DEFAULT_CRITERION = "block_holdout"
+# Time windows per clip: the units over which a distance criterion's standard error is estimated.
+WINDOWS = 4
 
 
 # ---------------------------------------------------------------------------------------
@@ -294,14 +309,46 @@ class AbstractCriterion(eqx.Module):
         """The raw input's value (no refinement), where it is defined; None otherwise."""
         return None
 
+    def units(self, stats: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """The criterion split into units (`[..., U]` numerators and denominators from statistics
+        `[..., k]`: the value is `Σ num / Σ den`), whose spread gives the standard error a
+        `SignificancePick` needs; None: no such split (the rule then takes clips as units)."""
+        return None
+
+    def default_pick(self) -> AbstractPickRule:
+        """The pick rule `weight_grid` applies without one given: `SignificancePick` for an
+        estimate of the error (its noise should not move the pick off the config's weights)."""
+        return SignificancePick()
+
 
 class AbstractDistanceCriterion(AbstractCriterion):
     """Mean distance (m) between the refined joints and a target on a mask of joint-frames.
-    Differentiable through the solve: `tune` and `criterion_and_grad` take these."""
+    Differentiable through the solve: `tune` and `criterion_and_grad` take these.
+
+    Statistics per lane: the distance sum and count; then the same in each of `WINDOWS` equal
+    time windows of the clip's real frames (the units of `units`), then per joint (interleaved
+    sum, count: `[2 + 2·WINDOWS + 2·joints]`)."""
 
     def statistics(self, lanes: Lanes) -> np.ndarray:
-        d = np.linalg.norm(lanes.positions - lanes.target, axis=-1)
-        return np.stack([np.where(lanes.mask, d, 0.0).sum(axis=(1, 2)), lanes.mask.sum(axis=(1, 2))], axis=-1)
+        d = np.where(lanes.mask, np.linalg.norm(lanes.positions - lanes.target, axis=-1), 0.0)
+        n_real = np.maximum(lanes.frame_mask.sum(axis=1), 1)  # real frames come first
+        window = np.minimum(np.arange(d.shape[1])[None, :] * WINDOWS // n_real[:, None], WINDOWS - 1)
+        onehot = (window[..., None] == np.arange(WINDOWS)).astype(np.float64)  # [L, frames, W]
+        per_window = np.stack([np.einsum("lfj,lfw->lw", d, onehot),
+                               np.einsum("lfj,lfw->lw", lanes.mask.astype(np.float64), onehot)], axis=-1)
+        per_joint = np.stack([d.sum(axis=1), lanes.mask.sum(axis=1)], axis=-1)
+        total = np.stack([d.sum(axis=(1, 2)), lanes.mask.sum(axis=(1, 2))], axis=-1)
+        return np.concatenate([total, per_window.reshape(d.shape[0], -1), per_joint.reshape(d.shape[0], -1)],
+                              axis=-1)
+
+    def units(self, stats):
+        w = stats[..., 2 : 2 + 2 * WINDOWS]
+        return w[..., 0::2], w[..., 1::2]
+
+    def joint_units(self, stats):
+        """As `units`, with each joint of each clip as a unit (they share the clip's motion and noise)."""
+        j = stats[..., 2 + 2 * WINDOWS :]
+        return j[..., 0::2], j[..., 1::2]
 
     def value(self, stats: np.ndarray) -> Any:
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -314,6 +361,9 @@ class GroundTruthError(AbstractDistanceCriterion):
 
     name: ClassVar[str] = "mpjpe"
     needs_references: ClassVar[bool] = True
+
+    def default_pick(self):
+        return MinimumPick()  # the error itself, not an estimate: its minimum is the answer
 
     def scored(self, clip, reference, index, seed):
         if reference is None:
@@ -472,6 +522,118 @@ class EnergyPerFrame(AbstractCriterion):
         return stats[..., 0] / stats[..., 1]
 
 
+# ---------------------------------------------------------------------------------------
+# Pick rules
+
+
+def paired_standard_errors(values: np.ndarray, num: np.ndarray, den: np.ndarray, reference: int) -> np.ndarray:
+    """Standard error of `values[p] − values[reference]` from the spread over units, paired (the
+    same units at every point): with `V = Σ num / Σ den`, unit `u`'s share of the difference is
+    `r_u = (num_u(p) − V(p) den_u(p)) − (num_u(q) − V(q) den_u(q))` (q the reference; the ratio
+    estimator's linearisation, `r_u = d_u − D·den_u` when the denominators agree), and
+    `SE² = U/(U−1) Σ_u r_u² / (Σ_u den_u)²` over the `U` units that count at either point.
+
+    **Arguments:** `values` `[P]`, `num`, `den` `[P, U]`, `reference`: an index into `P`.
+
+    **Returns:** `[P]` (0 at the reference; NaN where fewer than two units count).
+    """
+    values = np.asarray(values, dtype=np.float64)
+    num, den = np.asarray(num, dtype=np.float64), np.asarray(den, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        share = num - values[:, None] * den
+        r = share - share[reference]
+    counts = (den > 0) | (den[reference] > 0)
+    n_units = counts.sum(axis=1)
+    total = 0.5 * (den.sum(axis=1) + den[reference].sum())
+    r = np.where(counts, r, 0.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        se = np.sqrt(n_units / (n_units - 1.0) * (r**2).sum(axis=1)) / total
+    se = np.where(n_units >= 2, se, np.nan)
+    se[reference] = 0.0
+    return se
+
+
+@functools.lru_cache(maxsize=256)
+def t_quantile(q: float, dof: float) -> float:
+    """The `q` quantile (`0.5 ≤ q < 1`) of Student's t distribution with `dof ≥ 1` degrees of
+    freedom. With `t = √dof · tan φ` the density in φ is `∝ cos^(dof−1) φ` on (−π/2, π/2), smooth
+    and bounded: its cumulative integral on a fine grid (cumulative trapezoid, 200 001 points)
+    is inverted by interpolation (error < 1e-6 in the probability)."""
+    if not 0.5 <= q < 1.0 or not dof >= 1.0:
+        raise ValueError(f"t quantile needs 0.5 ≤ q < 1 and dof ≥ 1, got q = {q}, dof = {dof}")
+    phi = np.linspace(-0.5 * np.pi, 0.5 * np.pi, 200_001)
+    f = np.cos(phi) ** (dof - 1.0)
+    cdf = np.concatenate([[0.0], np.cumsum(0.5 * (f[1:] + f[:-1]) * np.diff(phi))])
+    return float(math.sqrt(dof) * math.tan(float(np.interp(q, cdf / cdf[-1], phi))))
+
+
+class AbstractPickRule(eqx.Module):
+    """How a grid search picks its point from the selecting criterion's values."""
+
+    @abc.abstractmethod
+    def pick(self, values: np.ndarray, per_clip: np.ndarray, units: tuple | None, steps: np.ndarray) -> int:
+        """The picked point.
+
+        **Arguments:** `values` `[P]` (the pooled criterion, NaN where undefined), `per_clip`
+        `[P, clips]` (each clip's value), `units` (`AbstractCriterion.units` of each clip:
+        numerators and denominators `[P, clips, W]`, or None), `steps` `[P]` (each point's
+        distance from the config's weights in grid steps, `grid_steps`).
+
+        **Returns:** an index into `P`.
+        """
+
+
+class MinimumPick(AbstractPickRule):
+    """The point of the lowest value (the rule for the ground-truth error)."""
+
+    def pick(self, values, per_clip, units, steps):
+        return int(np.argmin(np.where(np.isfinite(values), values, np.inf)))
+
+
+class SignificancePick(AbstractPickRule):
+    """Stay at the config's weights unless the criterion says, beyond its noise, that another
+    point is better: the anchor is the grid point nearest the config's weights (fewest
+    `steps`); a point is *better* where its value is below the anchor's by more than
+    `t_{1−alpha}(U − 1)` paired standard errors (`paired_standard_errors`, Student's t with
+    `U − 1` degrees of freedom: a one-sided paired test at level `alpha`); the pick is the lowest
+    of the better points, or the anchor when none is.
+
+    Units (the replicates the standard error is estimated over): the clips, each weighted by
+    its share of the pooled value (its scored joint-frames: `AbstractCriterion.units` summed per
+    clip), or with `windows` the `WINDOWS` equal time windows of each clip; a criterion without
+    units takes the clips' values, weighted alike. With one unit the pick is the anchor. `alpha = 0.5` is the plain minimum when the minimum is below the anchor.
+    Measured: benchmarks/results/lambda_selection.md."""
+
+    alpha: float = 0.05
+    windows: bool = False
+
+    def __check_init__(self):
+        if not 0.0 < self.alpha <= 0.5:
+            raise ValueError(f"significance level of the pick rule must be in (0, 0.5], got {self.alpha}")
+
+    def pick(self, values, per_clip, units, steps):
+        values, steps = np.asarray(values, dtype=np.float64), np.asarray(steps, dtype=np.float64)
+        anchor = int(np.lexsort((np.where(np.isfinite(values), values, np.inf), steps))[0])
+        if units is not None:  # [P, clips, W]: each clip's windows, or their sums (the clip's own statistics)
+            num, den = (np.asarray(u, dtype=np.float64).reshape(values.size, np.shape(per_clip)[-1], -1)
+                        for u in units)
+            num, den = (num.reshape(values.size, -1), den.reshape(values.size, -1)) if self.windows else (
+                num.sum(axis=-1), den.sum(axis=-1))
+        else:
+            num = np.asarray(per_clip, dtype=np.float64).reshape(values.size, -1)
+            den = np.where(np.isfinite(num), 1.0, 0.0)
+            num = np.where(den > 0, num, 0.0)
+        n_units = ((den > 0) | (den[anchor] > 0)).sum(axis=1)
+        if not np.isfinite(values[anchor]) or n_units.max() < 2:
+            return anchor if np.isfinite(values[anchor]) else MinimumPick().pick(values, per_clip, units, steps)
+        se = paired_standard_errors(values, num, den, anchor)
+        crit = np.array([t_quantile(1.0 - self.alpha, float(n - 1)) if n >= 2 else np.inf for n in n_units])
+        better = np.isfinite(values) & np.isfinite(se) & (values - values[anchor] < -crit * se)
+        if not better.any():
+            return anchor
+        return int(np.argmin(np.where(better, values, np.inf)))
+
+
 CRITERION_TYPES: dict[str, type[AbstractCriterion]] = {
     c.name: c for c in (GroundTruthError, GCV, SURE, BlockHoldout, PointHoldout, BoneVariance, EnergyPerFrame)
 }
@@ -542,6 +704,12 @@ class GridResult:
     - `baseline`: every criterion's value for the raw input, where defined (`mpjpe`).
     - `at_config`: every criterion's value at the config's own weights (the starting point).
     - `unit`: the criterion's unit (`"m"`: shown in mm).
+    - `pick`: the `AbstractPickRule` that chose `best` (`SignificancePick` for the estimates,
+      `MinimumPick` for the ground truth); `minimum_index`: the lowest value's point (it differs
+      from `best_index` where the rule kept a weight at its configured value); `steps`: `[*grid]`
+      each point's distance from the config's weights in grid steps (`grid_steps`);
+      `all_units`: name → the criterion's units (`AbstractCriterion.units`: `[*grid, clips, U]`
+      numerators and denominators, or None), for `picked`.
     """
 
     criterion: str
@@ -565,10 +733,22 @@ class GridResult:
     at_config: dict[str, float] = dataclasses.field(default_factory=dict)
     all_per_clip: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
     unit: str = "m"
+    pick: AbstractPickRule | None = None
+    minimum_index: tuple[int, ...] | None = None
+    steps: np.ndarray | None = None
+    all_units: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+    def picked(self, rule: AbstractPickRule, name: str | None = None) -> tuple[int, ...]:
+        """The point `rule` picks from criterion `name`'s values (default the selecting one's),
+        e.g. a report criterion's pick, or another rule's, without solving again."""
+        name = self.criterion if name is None else name
+        steps = np.zeros(self.values.shape) if self.steps is None else self.steps
+        return _pick(rule, self.all_values[name], self.all_per_clip[name], self.all_units.get(name), steps)
 
     def near_best(self, tolerance: float = 0.01) -> np.ndarray:
-        """Bool `[*grid]`: the points whose value is within `tolerance` (relative) of the best."""
-        return np.isfinite(self.values) & (self.values <= self.best_value + tolerance * abs(self.best_value))
+        """Bool `[*grid]`: the points whose value is within `tolerance` (relative) of the lowest."""
+        low = float(np.min(np.where(np.isfinite(self.values), self.values, np.inf)))
+        return np.isfinite(self.values) & (self.values <= low + tolerance * abs(low))
 
     def near_best_range(self, tolerance: float = 0.01) -> dict[str, tuple[float, float]]:
         """Per weight, the smallest and largest value among the points within `tolerance` of the best:
@@ -636,6 +816,12 @@ class GridResult:
                 "value": self.best_value,
                 "weights": {k: float(v[self.best_index]) for k, v in self.weights.items()},
             } if self.selects else None,
+            "pick_rule": None if self.pick is None else repr(self.pick),
+            "minimum": None if self.minimum_index is None or not self.selects else {
+                "index": list(self.minimum_index),
+                "value": float(self.values[self.minimum_index]),
+                "weights": {k: float(v[self.minimum_index]) for k, v in self.weights.items()},
+            },
             "within_1pct": {k: list(v) for k, v in self.near_best_range(0.01).items()} if self.selects else None,
             "edges": self.edges() if self.selects else None,
             "baseline_raw": {k: num(v) for k, v in self.baseline.items()},
@@ -888,31 +1074,78 @@ def _evaluate(
         solved = search_on_cluster(dask, buckets, weights, config, chunk=chunk, strategy=strategy)
     stats: dict[str, np.ndarray] = {}
     converged = np.zeros((n_points, n_clips), bool)
+    width: dict[str, int] = {}  # per-joint statistics differ in width between topologies: zero-padded
+    for st, _ in solved:
+        for name, s in st.items():
+            width[name] = max(width.get(name, 0), s.shape[-1])
     for bk, (st, ok) in zip(buckets, solved, strict=True):
         for name, s in st.items():
             if name not in stats:
-                stats[name] = np.zeros((n_points, n_clips, s.shape[-1]))
-            stats[name][:, bk.columns] = s
+                stats[name] = np.zeros((n_points, n_clips, width[name]))
+            stats[name][:, bk.columns, : s.shape[-1]] = s
         if bk.group == 0:
             converged[:, bk.columns] = ok
     by_name = {c.name: c for c in criteria}
     return {
         "values": {k: by_name[k].value(s.sum(axis=1)) for k, s in stats.items()},
         "per_clip": {k: by_name[k].value(s) for k, s in stats.items()},
+        "units": {k: by_name[k].units(s) for k, s in stats.items()},
         "baseline": baseline,
         "converged": converged,
         "solves": n_points * n_clips * len(groups),
     }
 
 
+def grid_steps(weights: dict[str, np.ndarray], anchor: dict[str, float]) -> np.ndarray:
+    """Each point's distance from `anchor` (name → value) in grid steps: per weight
+    `|log w − log anchor|` over the mean log spacing of its grid values, summed over the weights
+    (a weight of one value, or one the anchor lacks, adds nothing).
+
+    **Arguments:** `weights`: name → `[*grid]` the weights at each point.
+
+    **Returns:** `[*grid]`.
+    """
+    out = 0.0
+    for name, w in weights.items():
+        w = np.asarray(w, dtype=np.float64)
+        a = float(anchor.get(name, 0.0))
+        levels = np.unique(np.log(w))
+        if levels.size < 2 or not a > 0:
+            continue
+        out = out + np.abs(np.log(w) - math.log(a)) / float(np.mean(np.diff(levels)))
+    return np.broadcast_to(np.asarray(out, dtype=np.float64), next(iter(weights.values())).shape).copy()
+
+
+def _pick(rule: AbstractPickRule, values, per_clip, units, steps) -> tuple[int, ...]:
+    """`rule` on a grid: `values` `[*grid]`, `per_clip` `[*grid, clips]`, `units` (`[*grid,
+    clips, U]` numerators and denominators, or None), `steps` `[*grid]`."""
+    shape = values.shape
+    n = values.size
+    u = None if units is None else tuple(np.asarray(x).reshape(n, *np.shape(x)[len(shape):]) for x in units)
+    k = rule.pick(np.asarray(values).ravel(), np.asarray(per_clip).reshape(n, -1), u, np.asarray(steps).ravel())
+    return tuple(int(i) for i in np.unravel_index(k, shape))
+
+
 def _grid_result(criterion: AbstractCriterion, l1, l2, shape, evaluated, n_clips, seconds, weights,
-                 extra_point: bool) -> GridResult:
-    """`evaluated` over the grid's points, plus (`extra_point`) the config's own point last."""
+                 extra_point: bool, pick: AbstractPickRule | None = None) -> GridResult:
+    """`evaluated` over the grid's points, plus (`extra_point`) the config's own point last;
+    `pick` (default the criterion's `default_pick`) chooses `best`."""
     name = criterion.name
     n = int(np.prod(shape))
+    pick = criterion.default_pick() if pick is None else pick
     values = evaluated["values"][name][:n].reshape(shape)
     finite = np.where(np.isfinite(values), values, np.inf)
-    best = np.unravel_index(int(np.argmin(finite)), shape)
+    minimum = np.unravel_index(int(np.argmin(finite)), shape)
+    grid_weights = {k: np.asarray(v)[:n].reshape(shape) for k, v in weights.items()}
+    anchor = {k: float(np.asarray(v)[n]) for k, v in weights.items()} if extra_point else {}
+    steps = grid_steps(grid_weights, anchor)
+
+    def cut(a):
+        return np.asarray(a)[:n].reshape(*shape, *np.shape(a)[1:])
+
+    all_units = {k: None if u is None else (cut(u[0]), cut(u[1])) for k, u in evaluated["units"].items()}
+    per_clip = evaluated["per_clip"][name][:n].reshape(*shape, n_clips)
+    best = _pick(pick, values, per_clip, all_units[name], steps)
     l1, l2 = np.asarray(l1)[:n].reshape(shape), np.asarray(l2)[:n].reshape(shape)
     with np.errstate(invalid="ignore", divide="ignore"):
         ratios = l2 / l1
@@ -922,7 +1155,7 @@ def _grid_result(criterion: AbstractCriterion, l1, l2, shape, evaluated, n_clips
         lambda2=l2,
         ratios=ratios,
         values=values,
-        per_clip=evaluated["per_clip"][name][:n].reshape(*shape, n_clips),
+        per_clip=per_clip,
         all_values={k: v[:n].reshape(shape) for k, v in evaluated["values"].items()},
         converged=evaluated["converged"][:n].mean(axis=1).reshape(shape),
         best_index=tuple(int(i) for i in best),
@@ -932,12 +1165,16 @@ def _grid_result(criterion: AbstractCriterion, l1, l2, shape, evaluated, n_clips
         best_value=float(values[best]),
         solves=int(evaluated["solves"]),
         seconds=seconds,
-        weights={k: np.asarray(v)[:n].reshape(shape) for k, v in weights.items()},
+        weights=grid_weights,
         selects=criterion.selects,
         baseline=dict(evaluated["baseline"]),
         at_config={k: float(v[n]) for k, v in evaluated["values"].items()} if extra_point else {},
         all_per_clip={k: v[:n].reshape(*shape, n_clips) for k, v in evaluated["per_clip"].items()},
         unit=criterion.unit,
+        pick=pick,
+        minimum_index=tuple(int(i) for i in minimum),
+        steps=steps,
+        all_units=all_units,
     )
 
 
@@ -965,6 +1202,7 @@ def grid(
     devices=None,
     strategy: str = "vmap",
     dask=None,
+    pick: AbstractPickRule | None = None,
 ) -> GridResult:
     """The paper's 2-D grid search over (λ1, λ2), as one batched computation per length bucket.
 
@@ -986,6 +1224,7 @@ def grid(
       clip) pair), `"loop"` (one compiled solve per lane) or `"threads"` (those solves on one
       thread per CPU core). On a CPU the latter two are faster: a vmapped batch waits for its
       slowest lane (benchmarks/results/batch.md).
+    - `pick`: the rule that chooses `best` (`weight_grid`).
     - `dask`: solve on a Dask cluster instead (a `distributed.Client`, or `local:N`,
       `tcp://HOST:PORT`, a scheduler file as `skeljax batch --dask` takes; extra `skeljax[dask]`):
       tasks of (length bucket × grid points × clips), submitted bucket after bucket (a worker
@@ -1000,7 +1239,7 @@ def grid(
     return weight_grid(
         clips, {"lambda1": lambda1s, "lambda2": lambda2s}, criterion, references, config,
         holdout_fraction=holdout_fraction, seed=seed, bucket_sizes=bucket_sizes, chunk=chunk, devices=devices,
-        strategy=strategy, dask=dask,
+        strategy=strategy, dask=dask, pick=pick,
     )
 
 
@@ -1018,6 +1257,7 @@ def ratio_grid(
     devices=None,
     strategy: str = "vmap",
     dask=None,
+    pick: AbstractPickRule | None = None,
 ) -> GridResult:
     """The 1-D search over λ2/λ1: λ1 stays at `config.lambda1`, λ2 = ratio · λ1.
 
@@ -1032,7 +1272,7 @@ def ratio_grid(
     result = weight_grid(
         clips, {"lambda2": list(r * float(config.lambda1))}, criterion, references, config,
         holdout_fraction=holdout_fraction, seed=seed, bucket_sizes=bucket_sizes, chunk=chunk, devices=devices,
-        strategy=strategy, dask=dask,
+        strategy=strategy, dask=dask, pick=pick,
     )
     return dataclasses.replace(result, weights={"lambda1": result.lambda1, "lambda2": result.lambda2})
 
@@ -1052,12 +1292,16 @@ def weight_grid(
     strategy: str = "vmap",
     report: Sequence[AbstractCriterion | str] = (),
     dask=None,
+    pick: AbstractPickRule | None = None,
 ) -> GridResult:
     """A grid over any weights by name (the Cartesian product of `axes`), e.g.
     `{"lambda2": [0.5, 1, 2], "lambda_accel": [0.1, 0.2, 0.4]}` or a user term's own name.
     Arguments as in `grid`; one compiled program per bucket whatever the number of points;
     `report`: more criteria computed at every point (`GridResult.all_values`), sharing solves with
-    the others where they refine the same inputs.
+    the others where they refine the same inputs; `pick`: the rule that chooses `best` (default
+    the criterion's `default_pick`: `SignificancePick()` for the ground-truth-free criteria, which
+    leaves the config's own weights only for a significantly better point; `MinimumPick()` for
+    `"mpjpe"`).
 
     **Returns:** a `GridResult` with `values` of shape `[len(v) for v in axes.values()]` and the
     points in `weights`; `lambda1`, `lambda2` hold the config's values at each point.
@@ -1091,7 +1335,7 @@ def weight_grid(
                 devices=devices, strategy=strategy, dask=client,
             )
     return _grid_result(crit[0], l1, l2, mesh[0].shape, evaluated, len(clips), time.perf_counter() - start,
-                        points, extra_point=True)
+                        points, extra_point=True, pick=pick)
 
 
 def widened(result: GridResult, axes: dict[str, Sequence[float]], steps: int = 2) -> dict[str, list[float]] | None:

@@ -239,6 +239,8 @@ def run_search(
     write_config_to=None,
     out=None,
     dask=None,
+    pick_alpha: float | None = None,
+    pick_minimum: bool = False,
 ) -> int:
     """`skeljax search`: a grid over λ2/λ1 × λ_accel/λ1 (λ1 fixed) over every body of `files`;
     prints a table and the picked flags, writes JSON to `output` and a plot next to it (`.png`),
@@ -251,8 +253,13 @@ def run_search(
     default `DEFAULT_SEARCH_RATIOS` × `DEFAULT_ACCEL_RATIOS`). When the best sits on the grid's
     edge the grid is widened there up to `widen` times. `dask`: solve on a Dask cluster (`local:N`,
     `tcp://HOST:PORT`, a scheduler file or a `distributed.Client`, as `skeljax batch --dask`;
-    one connection for every widening round): the same table, JSON and picked config. Returns 0.
+    one connection for every widening round): the same table, JSON and picked config.
+    `pick_alpha`: the level of the pick rule `SignificancePick` (stay at the start config's weights
+    unless a point is better by a paired test); `pick_minimum`: the plain minimum instead; default
+    the criterion's own rule (`AbstractCriterion.default_pick`). Returns 0.
     """
+    import dataclasses
+
     import numpy as np
 
     from .. import read
@@ -264,6 +271,8 @@ def run_search(
         DEFAULT_ACCEL_RATIOS,
         DEFAULT_CRITERION,
         DEFAULT_SEARCH_RATIOS,
+        MinimumPick,
+        SignificancePick,
     )
 
     out = sys.stdout if out is None else out
@@ -292,6 +301,15 @@ def run_search(
 
         strategy = default_strategy()
     crit = _criterion(crit_type, holdout_fraction, probes, block)
+    if pick_alpha is not None and not 0.0 < pick_alpha <= 0.5:
+        raise InputError(f"--pick-alpha must be in (0, 0.5], got {pick_alpha}")
+    pick = None  # the criterion's own rule
+    if pick_minimum:
+        pick = MinimumPick()
+    elif pick_alpha is not None:
+        own = crit.default_pick()
+        pick = (dataclasses.replace(own, alpha=float(pick_alpha)) if isinstance(own, SignificancePick)
+                else SignificancePick(alpha=float(pick_alpha)))
     l1 = float(config.lambda1)
     r2 = list(DEFAULT_SEARCH_RATIOS if ratios is None else ratios)
     ra = list(DEFAULT_ACCEL_RATIOS if accel_ratios is None else accel_ratios)
@@ -303,7 +321,8 @@ def run_search(
             from .._dask import connected
 
             dask = stack.enter_context(connected(dask))
-        result, rounds, config = _rounds(clips, refs, crit, config, l1, r2, ra, widen, seed, strategy, dask, out)
+        result, rounds, config = _rounds(clips, refs, crit, config, l1, r2, ra, widen, seed, strategy, dask, out,
+                                         pick)
     _print_table(result, clips, crit, config, l1, out)
     picked = None
     if result.selects:
@@ -350,7 +369,7 @@ def run_search(
     return EXIT_OK
 
 
-def _rounds(clips, refs, crit, config, l1, r2, ra, widen, seed, strategy, dask, out):
+def _rounds(clips, refs, crit, config, l1, r2, ra, widen, seed, strategy, dask, out, pick=None):
     """The grid search, widened where the best sits on the edge: `(result, rounds, config)`."""
     from ..search import weight_grid, widened
 
@@ -362,7 +381,7 @@ def _rounds(clips, refs, crit, config, l1, r2, ra, widen, seed, strategy, dask, 
         elif ra:
             config = config.replace(lambda_accel=ra[0] * l1)
         result = weight_grid(clips, axes, crit, refs or None, config, seed=seed, strategy=strategy,
-                             dask=dask)
+                             dask=dask, pick=pick)
         rounds.append({"axes": {k: list(map(float, v)) for k, v in axes.items()}, "edges": result.edges(),
                        "solves": result.solves, "seconds": result.seconds})
         more = widened(result, axes) if result.selects and len(rounds) <= widen else None
@@ -440,6 +459,12 @@ def _print_table(result, clips, crit, config, l1, out) -> None:
     print(f"best: {best} (λ1 = {result.best_lambda1:g}, λ2 = {result.best_lambda2:.4g}), "
           f"{result.criterion} = {_fmt(result.best_value, unit)}; {result.solves} solves in {result.seconds:.1f} s",
           file=out)
+    if result.minimum_index is not None and result.minimum_index != result.best_index:
+        low = ", ".join(f"{_label(k)} = {float(v[result.minimum_index]) / l1:.4g}" for k, v in result.weights.items()
+                        if k != "lambda1")
+        print(f"picked by {result.pick!r}: the lowest value ({low}, "
+              f"{_fmt(float(result.values[result.minimum_index]), unit)}) is not better than the start config's "
+              "point beyond the criterion's noise (--pick-minimum: take it anyway)", file=out)
     rng = result.near_best_range(0.01)
     print("within 1 % of the best (~): " + ", ".join(
         f"{_label(k)} {lo / l1:.3g}…{hi / l1:.3g}" for k, (lo, hi) in rng.items() if k != "lambda1"), file=out)
@@ -461,7 +486,8 @@ def run(args) -> int:
         criterion=args.criterion, output=args.output, topology=args.topology, input_format=args.input_format,
         config=config_from_args(args), strategy=args.strategy, holdout_fraction=args.holdout_fraction, seed=args.seed,
         probes=args.probes, block=args.block_frames, widen=args.widen, pair_by_position=args.pair_by_position,
-        write_config_to=args.write_config, dask=args.dask,
+        write_config_to=args.write_config, dask=args.dask, pick_alpha=args.pick_alpha,
+        pick_minimum=args.pick_minimum,
     )
 
 
@@ -500,6 +526,11 @@ def register_parser(subparsers) -> None:
     p.add_argument("--block-frames", type=int, help="frames per hidden block of block_holdout (default 10)")
     p.add_argument("--probes", type=int, help="Hutchinson probes of gcv/sure (default 2)")
     p.add_argument("--seed", type=int, default=0, help="seed of the hidden subset and the probes")
+    p.add_argument("--pick-alpha", type=float, metavar="A",
+                   help="without --reference: leave the start config's weights only for a point better by a "
+                        "one-sided paired t test at level A over the clips (default 0.05)")
+    p.add_argument("--pick-minimum", action="store_true",
+                   help="pick the criterion's lowest value, however small its lead (the rule with --reference)")
     p.add_argument("--dask", metavar="CLUSTER",
                    help="solve on Dask: local:N (N worker processes here), tcp://HOST:PORT or a scheduler file; "
                         "the same results (extra: skeljax[dask])")

@@ -1,0 +1,102 @@
+"""Pick rules of the grid search (`search.MinimumPick`, `search.SignificancePick`): planted unit
+statistics where the criterion's gain over the config's weights is noise (the pick stays) or
+consistent (it moves); and the rule inside `weight_grid` / `GridResult.picked`."""
+
+import numpy as np
+import pytest
+
+from skeljax import search, synth
+from skeljax.search import MinimumPick, SignificancePick, paired_standard_errors
+
+U = 60  # units (e.g. 3 clips × 20 joints)
+
+
+def planted(means, noise, seed=0):
+    """Unit values `[P, U]` = mean of point p + a large unit effect shared by all points (pairing
+    removes it) + independent noise; with denominators 1."""
+    rng = np.random.default_rng(seed)
+    unit_effect = rng.normal(0.0, 1.0, U)
+    num = np.asarray(means)[:, None] + unit_effect[None, :] + noise * rng.normal(size=(len(means), U))
+    return num.mean(axis=1), num, np.ones_like(num)
+
+
+def test_paired_standard_error_is_that_of_the_mean_unit_difference():
+    values, num, den = planted([1.0, 0.9, 1.1], noise=0.2)
+    se = paired_standard_errors(values, num, den, 0)
+    d = num - num[0]
+    assert se[0] == 0.0
+    np.testing.assert_allclose(se[1:], d[1:].std(axis=1, ddof=1) / np.sqrt(U), rtol=1e-12)
+    # Unequal denominators: the ratio estimator's linearisation, units absent at both points ignored.
+    den2 = np.ones((3, U + 1))
+    den2[:, -1] = 0.0
+    num2 = np.concatenate([num, np.zeros((3, 1))], axis=1)
+    np.testing.assert_allclose(paired_standard_errors(values, num2, den2, 0), se, rtol=1e-12)
+    one = paired_standard_errors(values, num[:, :1], den[:, :1], 0)
+    assert np.isnan(one[1:]).all()  # one unit: no spread to judge by
+
+
+def test_t_quantile():
+    assert search.t_quantile(0.95, 2.0) == pytest.approx(2.920, abs=2e-3)
+    assert search.t_quantile(0.95, 8.0) == pytest.approx(1.860, abs=2e-3)
+    assert search.t_quantile(0.975, 1e6) == pytest.approx(1.960, abs=2e-3)
+    assert search.t_quantile(0.5, 3.0) == pytest.approx(0.0, abs=2e-3)
+
+
+def test_noise_gain_keeps_the_config_point_and_consistent_gain_moves():
+    steps = np.array([1.0, 0.0, 2.0])  # point 1 is the config's (the anchor)
+    # Point 2 is lower on average than the anchor by less than the noise of the difference.
+    values, per_clip, _ = planted([1.0, 1.0, 0.995], noise=0.2, seed=3)
+    assert MinimumPick().pick(values, per_clip, None, steps) == 2
+    assert SignificancePick().pick(values, per_clip, None, steps) == 1
+    # The same gain, consistent over the units (little noise): the pick moves to it.
+    values, per_clip, _ = planted([1.0, 1.0, 0.995], noise=0.001, seed=3)
+    assert SignificancePick().pick(values, per_clip, None, steps) == 2
+    # Several better points: the lowest of them.
+    values, per_clip, _ = planted([0.99, 1.0, 0.995], noise=0.001, seed=3)
+    assert SignificancePick().pick(values, per_clip, None, steps) == 0
+    # One unit: nothing to judge the noise by, the anchor stays.
+    assert SignificancePick().pick(values, per_clip[:, :1], None, steps) == 1
+    with pytest.raises(ValueError, match="significance level"):
+        SignificancePick(alpha=0.0)
+
+
+def test_windows_are_the_units_when_asked():
+    # One clip, its windows consistently better at point 0: the windows rule moves, the clip rule cannot.
+    steps = np.array([1.0, 0.0])
+    rng = np.random.default_rng(0)
+    den = np.ones((2, 1, 8))
+    num = 1.0 + rng.normal(0.0, 0.5, (1, 1, 8)) + np.array([-0.01, 0.0])[:, None, None]
+    num = num + 1e-4 * rng.normal(size=num.shape)
+    values = num.sum(axis=(1, 2)) / den.sum(axis=(1, 2))
+    per_clip = values[:, None]
+    assert SignificancePick(windows=True).pick(values, per_clip, (num, den), steps) == 0
+    assert SignificancePick().pick(values, per_clip, (num, den), steps) == 1
+
+
+def test_grid_steps():
+    w = {"a": np.array([[1.0, 1.0], [4.0, 4.0]]), "b": np.array([[0.5, 2.0], [0.5, 2.0]])}
+    np.testing.assert_allclose(search.grid_steps(w, {"a": 1.0, "b": 1.0}), [[0.5, 0.5], [1.5, 1.5]])
+    np.testing.assert_allclose(search.grid_steps(w, {"a": 4.0}), [[1.0, 1.0], [0.0, 0.0]])
+
+
+def test_weight_grid_picks_with_the_criterion_rule():
+    clean, noisy = synth.kinect_like_demo(seed=0, severity="moderate", seconds=1.0)
+    clip = noisy.clip.frames(slice(0, 24))
+    ref = clean.frames(slice(0, 24))
+    from skeljax import RefineConfig
+
+    config = RefineConfig(rtol=1e-8, atol=1e-8)
+    l1 = float(config.lambda1)
+    axes = {"lambda2": [l1, 5 * l1, 25 * l1]}
+    g = search.weight_grid([clip], axes, "block_holdout", [ref], config, strategy="loop")
+    assert g.pick == SignificancePick() and g.criterion == "block_holdout"
+    num, den = g.all_units["block_holdout"]
+    assert num.shape == (3, 1, search.WINDOWS) and den.sum(axis=-1)[:, 0] == pytest.approx(den[0].sum())
+    np.testing.assert_allclose(num.sum(axis=(-2, -1)) / den.sum(axis=(-2, -1)), g.values, rtol=1e-12)
+    assert g.best_index == g.picked(SignificancePick()) == (1,)  # one clip: the config's point stays
+    assert g.minimum_index == g.picked(MinimumPick()) == (int(np.argmin(g.values)),)
+    assert g.steps == pytest.approx([1.0, 0.0, 1.0])
+    # The ground truth's own rule is the minimum; any criterion can be re-picked without solving.
+    assert g.picked(search.GroundTruthError().default_pick(), "mpjpe") == (int(np.argmin(g.all_values["mpjpe"])),)
+    data = g.to_json()
+    assert data["pick_rule"] == repr(SignificancePick()) and data["minimum"]["index"] == list(g.minimum_index)
