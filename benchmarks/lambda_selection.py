@@ -64,12 +64,12 @@ CANDIDATES = ("gcv", "sure", "holdout", "block_holdout")
 ALPHAS = (0.05, 0.2)
 
 
-def rules(alphas) -> dict:
+def rules(alphas, windows=(False, True)) -> dict:
     """Row label suffix → pick rule."""
     out = {"": search.MinimumPick()}
     for a in alphas:
-        out[f" [clips, α={a:g}]"] = search.SignificancePick(alpha=a)
-        out[f" [windows, α={a:g}]"] = search.SignificancePick(alpha=a, windows=True)
+        for w in windows:
+            out[f" [{'windows' if w else 'clips'}, α={a:g}]"] = search.SignificancePick(alpha=a, windows=w)
     return out
 
 
@@ -152,13 +152,14 @@ def run(data: Path, quick: bool, ratios, accel_ratios, probes: int, blocks, stra
     return result, units
 
 
-def table_rows(units: dict, severity: str, labels, alphas, weights: dict, l1: float, default: float) -> dict:
+def table_rows(units: dict, severity: str, labels, alphas, weights: dict, l1: float, default: float,
+               windows=(False, True)) -> dict:
     """One row per (criterion, pick rule), from the per-clip and per-unit arrays of `units`."""
     gt = units[f"{severity}/mpjpe/values"]
     best = float(np.nanmin(gt))
     steps = units[f"{severity}/steps"]
     rows = {}
-    picks = [("mpjpe", "", search.MinimumPick())] + [(n, sfx, r) for n in labels for sfx, r in rules(alphas).items()]
+    picks = [("mpjpe", "", search.MinimumPick())] + [(n, sfx, r) for n in labels for sfx, r in rules(alphas, windows).items()]
     for label, suffix, rule in picks:
         v = units[f"{severity}/{label}/values"]
         u = (units[f"{severity}/{label}/num"], units[f"{severity}/{label}/den"]) \
@@ -178,7 +179,7 @@ def table_rows(units: dict, severity: str, labels, alphas, weights: dict, l1: fl
     return rows
 
 
-def repick(result: dict, units: dict, alphas) -> dict:
+def repick(result: dict, units: dict, alphas, windows=(False, True)) -> dict:
     """`result` with its rows recomputed from `units` (the saved `<stem>_units.npz`) for `alphas`."""
     l1 = result["lambda1"]
     mesh = np.meshgrid(np.asarray(result["ratios"]) * l1, np.asarray(result["accel_ratios"]) * l1, indexing="ij")
@@ -186,7 +187,7 @@ def repick(result: dict, units: dict, alphas) -> dict:
     for sev, r in result["results"].items():
         labels = [k.split("/")[1] for k in units if k.startswith(f"{sev}/") and k.endswith("/values")]
         labels = [k for k in labels if k != "mpjpe"]
-        r["criteria"] = table_rows(units, sev, labels, alphas, weights, l1, r["default_mpjpe_mm"] / 1e3)
+        r["criteria"] = table_rows(units, sev, labels, alphas, weights, l1, r["default_mpjpe_mm"] / 1e3, windows)
     result["alphas"] = list(alphas)
     return result
 
@@ -250,6 +251,8 @@ def main(argv=None) -> int:
                    help="the ground-truth-free criteria to run (the ground truth always runs)")
     p.add_argument("--alphas", type=float, nargs="+", default=list(ALPHAS),
                    help="levels of the SignificancePick rules reported per criterion")
+    p.add_argument("--clips-only", action="store_true",
+                   help="with --repick: only the rules with clips as units (a units file without windows)")
     p.add_argument("--repick", action="store_true",
                    help="recompute the rows of <stem>.json from <stem>_units.npz (no solves)")
     p.add_argument("--severities", nargs="+", choices=synth.SEVERITIES, default=None)
@@ -276,7 +279,7 @@ def main(argv=None) -> int:
         result = json.loads((args.out / f"{stem}.json").read_text())
         with np.load(args.out / f"{stem}_units.npz") as z:
             units = dict(z)
-        result = repick(result, units, args.alphas)
+        result = repick(result, units, args.alphas, (False,) if args.clips_only else (False, True))
         for sev, r in result["results"].items():
             print(format_table(r, sev))
         command = result.get("command", command)  # the run's own

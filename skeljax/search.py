@@ -24,8 +24,8 @@ keeps the paper's 2-D (λ1, λ2) grid (λ1 = 0.2, λ2 = 8.25 was its outcome).
 
 **Pick rules** (`AbstractPickRule`) choose the grid point from the criterion's values:
 `MinimumPick` (the ground truth's) or `SignificancePick` (the ground-truth-free criteria's): stay
-at the config's own weights unless a point is better by a one-sided paired t test over the clips
-(at level `alpha`, 0.05), then take the lowest such point. A criterion's noise alone then does not
+at the config's own weights unless some point is better by a one-sided paired t test over the
+clips (at level `alpha`, 0.05), then take the minimum. A criterion's noise alone then does not
 move the weights off a default that is already good.
 
 How far each ground-truth-free criterion's pick lands from the ground-truth best, per severity:
@@ -592,17 +592,18 @@ class MinimumPick(AbstractPickRule):
 
 class SignificancePick(AbstractPickRule):
     """Stay at the config's weights unless the criterion says, beyond its noise, that another
-    point is better: the anchor is the grid point nearest the config's weights (fewest
-    `steps`); a point is *better* where its value is below the anchor's by more than
-    `t_{1−alpha}(U − 1)` paired standard errors (`paired_standard_errors`, Student's t with
-    `U − 1` degrees of freedom: a one-sided paired test at level `alpha`); the pick is the lowest
-    of the better points, or the anchor when none is.
+    point is better; then take the criterion's minimum. The anchor is the grid point nearest the
+    config's weights (fewest `steps`); a point is *better* where its value is below the anchor's
+    by more than `t_{1−alpha}(U − 1)` paired standard errors (`paired_standard_errors`: a
+    one-sided paired t test at level `alpha` over `U` units). The test only gates the move:
+    when some point is better the pick is the lowest value of the grid (the lowest of the better
+    points alone landed further from the ground truth: benchmarks/results/lambda_selection.md).
 
-    Units (the replicates the standard error is estimated over): the clips, each weighted by
-    its share of the pooled value (its scored joint-frames: `AbstractCriterion.units` summed per
-    clip), or with `windows` the `WINDOWS` equal time windows of each clip; a criterion without
-    units takes the clips' values, weighted alike. With one unit the pick is the anchor. `alpha = 0.5` is the plain minimum when the minimum is below the anchor.
-    Measured: benchmarks/results/lambda_selection.md."""
+    Units (the replicates the standard error is estimated over): the clips, each weighted by its
+    share of the pooled value (its scored joint-frames: `AbstractCriterion.units` summed per
+    clip); with `windows`, or with a single clip, the `WINDOWS` equal time windows of each clip.
+    A criterion without units takes the clips' values, weighted alike; with one unit the pick
+    is the anchor."""
 
     alpha: float = 0.05
     windows: bool = False
@@ -613,25 +614,26 @@ class SignificancePick(AbstractPickRule):
 
     def pick(self, values, per_clip, units, steps):
         values, steps = np.asarray(values, dtype=np.float64), np.asarray(steps, dtype=np.float64)
+        lowest = MinimumPick().pick(values, per_clip, units, steps)
         anchor = int(np.lexsort((np.where(np.isfinite(values), values, np.inf), steps))[0])
+        n_clips = np.shape(per_clip)[-1]
         if units is not None:  # [P, clips, W]: each clip's windows, or their sums (the clip's own statistics)
-            num, den = (np.asarray(u, dtype=np.float64).reshape(values.size, np.shape(per_clip)[-1], -1)
-                        for u in units)
-            num, den = (num.reshape(values.size, -1), den.reshape(values.size, -1)) if self.windows else (
+            num, den = (np.asarray(u, dtype=np.float64).reshape(values.size, n_clips, -1) for u in units)
+            by_window = self.windows or n_clips == 1
+            num, den = (num.reshape(values.size, -1), den.reshape(values.size, -1)) if by_window else (
                 num.sum(axis=-1), den.sum(axis=-1))
         else:
             num = np.asarray(per_clip, dtype=np.float64).reshape(values.size, -1)
             den = np.where(np.isfinite(num), 1.0, 0.0)
             num = np.where(den > 0, num, 0.0)
+        if not np.isfinite(values[anchor]):
+            return lowest
         n_units = ((den > 0) | (den[anchor] > 0)).sum(axis=1)
-        if not np.isfinite(values[anchor]) or n_units.max() < 2:
-            return anchor if np.isfinite(values[anchor]) else MinimumPick().pick(values, per_clip, units, steps)
         se = paired_standard_errors(values, num, den, anchor)
         crit = np.array([t_quantile(1.0 - self.alpha, float(n - 1)) if n >= 2 else np.inf for n in n_units])
-        better = np.isfinite(values) & np.isfinite(se) & (values - values[anchor] < -crit * se)
-        if not better.any():
-            return anchor
-        return int(np.argmin(np.where(better, values, np.inf)))
+        with np.errstate(invalid="ignore"):  # no units to judge by: crit = ∞, never better
+            better = np.isfinite(values) & np.isfinite(se) & (values - values[anchor] < -crit * se)
+        return lowest if better.any() else anchor
 
 
 CRITERION_TYPES: dict[str, type[AbstractCriterion]] = {

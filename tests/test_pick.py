@@ -51,26 +51,33 @@ def test_noise_gain_keeps_the_config_point_and_consistent_gain_moves():
     # The same gain, consistent over the units (little noise): the pick moves to it.
     values, per_clip, _ = planted([1.0, 1.0, 0.995], noise=0.001, seed=3)
     assert SignificancePick().pick(values, per_clip, None, steps) == 2
-    # Several better points: the lowest of them.
-    values, per_clip, _ = planted([0.99, 1.0, 0.995], noise=0.001, seed=3)
-    assert SignificancePick().pick(values, per_clip, None, steps) == 0
     # One unit: nothing to judge the noise by, the anchor stays.
     assert SignificancePick().pick(values, per_clip[:, :1], None, steps) == 1
+    # A better point moves the pick to the grid's minimum, even if that one's lead is noise.
+    rng = np.random.default_rng(5)
+    values, per_clip, _ = planted([1.0, 1.0, 0.995], noise=0.001, seed=3)
+    per_clip = np.concatenate([per_clip, [0.99 + rng.normal(0.0, 1.0, U)]])  # lowest, but noisy
+    values = np.append(values, per_clip[-1].mean())
+    assert SignificancePick().pick(values, per_clip, None, np.append(steps, 3.0)) == 3
     with pytest.raises(ValueError, match="significance level"):
         SignificancePick(alpha=0.0)
 
 
-def test_windows_are_the_units_when_asked():
-    # One clip, its windows consistently better at point 0: the windows rule moves, the clip rule cannot.
+def test_windows_are_the_units_when_asked_or_with_one_clip():
+    # Two clips of 4 windows: point 0 is consistently better in the windows of clip 0 only.
     steps = np.array([1.0, 0.0])
     rng = np.random.default_rng(0)
-    den = np.ones((2, 1, 8))
-    num = 1.0 + rng.normal(0.0, 0.5, (1, 1, 8)) + np.array([-0.01, 0.0])[:, None, None]
-    num = num + 1e-4 * rng.normal(size=num.shape)
+    den = np.ones((2, 2, 4))
+    num = 1.0 + rng.normal(0.0, 0.5, (1, 2, 4)) + 1e-4 * rng.normal(size=(2, 2, 4))
+    num[0, 0] -= 0.01
     values = num.sum(axis=(1, 2)) / den.sum(axis=(1, 2))
-    per_clip = values[:, None]
+    per_clip = num.sum(axis=-1) / den.sum(axis=-1)
+    assert SignificancePick().pick(values, per_clip, (num, den), steps) == 1  # two clips that disagree
     assert SignificancePick(windows=True).pick(values, per_clip, (num, den), steps) == 0
-    assert SignificancePick().pick(values, per_clip, (num, den), steps) == 1
+    # One clip: its windows are the units.
+    one = (num[:, :1], den[:, :1])
+    v1 = per_clip[:, 0]
+    assert SignificancePick().pick(v1, per_clip[:, :1], one, steps) == 0
 
 
 def test_grid_steps():
@@ -93,10 +100,20 @@ def test_weight_grid_picks_with_the_criterion_rule():
     num, den = g.all_units["block_holdout"]
     assert num.shape == (3, 1, search.WINDOWS) and den.sum(axis=-1)[:, 0] == pytest.approx(den[0].sum())
     np.testing.assert_allclose(num.sum(axis=(-2, -1)) / den.sum(axis=(-2, -1)), g.values, rtol=1e-12)
-    assert g.best_index == g.picked(SignificancePick()) == (1,)  # one clip: the config's point stays
+    assert g.best_index == g.picked(SignificancePick()) in ((1,), g.minimum_index)  # the anchor or the minimum
     assert g.minimum_index == g.picked(MinimumPick()) == (int(np.argmin(g.values)),)
     assert g.steps == pytest.approx([1.0, 0.0, 1.0])
     # The ground truth's own rule is the minimum; any criterion can be re-picked without solving.
     assert g.picked(search.GroundTruthError().default_pick(), "mpjpe") == (int(np.argmin(g.all_values["mpjpe"])),)
     data = g.to_json()
     assert data["pick_rule"] == repr(SignificancePick()) and data["minimum"]["index"] == list(g.minimum_index)
+
+
+def test_search_command_checks_the_pick_level(tmp_path):
+    import skeljax
+    from skeljax._cli.search import run_search
+
+    _, noisy = synth.kinect_like_demo(seed=0, severity="mild", seconds=0.5)
+    skeljax.write(tmp_path / "take.npz", noisy.clip)
+    with pytest.raises(skeljax.InputError, match="--pick-alpha"):
+        run_search([tmp_path / "take.npz"], pick_alpha=0.7, output=None)
