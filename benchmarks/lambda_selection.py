@@ -25,11 +25,11 @@ criterion, as `skeljax search` picks one configuration for a dataset).
 
 **Pick rules**: each criterion's minimum, and `search.SignificancePick(alpha)` for every
 `--alphas` value, with clips as the units (`clips`) and with time windows of the clips
-(`windows`): the default point unless another is better by a one-sided paired t test at level
-alpha, then the lowest of those; all from the same solves (`--repick`: again from the saved
+(`windows`): the default point unless some point is better by a one-sided paired t test at
+level alpha, then the criterion's minimum; all from the same solves (`--repick`: again from the saved
 `<stem>_units.npz`, without solving).
 
-Run: `python benchmarks/lambda_selection.py [--quick] [--criteria block_holdout ...] [--pick-se 0 1 2]
+Run: `python benchmarks/lambda_selection.py [--quick] [--criteria block_holdout ...] [--alphas 0.05 0.2]
 [--severities mild ...] [--probes 2] [--block 10] [--stem NAME] [--out benchmarks/results]`; the
 JSON and Markdown are rewritten after every severity, the per-unit statistics go to
 `<stem>_units.npz` (for trying other pick rules offline).
@@ -228,9 +228,9 @@ def write_markdown(result: dict, path: Path, command: str) -> None:
         f"λ1 = {result['lambda1']:g}, plus the default point (λ2/λ1 = 5, λ_accel/λ1 = 1). One pick per severity "
         f"and criterion (pooled over the clips). Columns: the pick, its ground-truth MPJPE, the ratio to the "
         f"grid's ground-truth best and to the default configuration (goal: ≤ 1.02 and ≤ 1). Rows `[units, α]`: "
-        f"the pick of `SignificancePick(alpha=α)`: the default point unless another is lower by a one-sided "
-        f"paired t test at level α over the units (the clips, or {WINDOWS} time windows per clip), then the "
-        f"lowest of those; without: the criterion's minimum. {probes}{block}."),
+        f"the pick of `SignificancePick(alpha=α)`: the default point unless some point is lower by a "
+        f"one-sided paired t test at level α over the units (the clips, or {WINDOWS} time windows per clip), "
+        f"then the criterion's minimum; without: the minimum. {probes}{block}."),
         "",
     ]
     if len(result["results"]) < 3:
