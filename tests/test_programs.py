@@ -208,18 +208,23 @@ def test_programs_load_from_disk_and_a_corrupt_entry_recompiles(tmp_path):
         assert ProgramStore(tmp_path)._load(key) is not None  # rewritten whole
 
 
+def _jax_cache_in(directory) -> None:
+    """JAX's persistent cache in `directory`, keeping every compilation (this process only)."""
+    from jax.experimental.compilation_cache import compilation_cache as jax_cache
+
+    jax.config.update("jax_compilation_cache_dir", str(directory))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    jax_cache.reset_cache()
+
+
 def test_a_compilation_served_by_jax_cache_is_compiled_afresh_before_it_is_saved(tmp_path):
     """XLA:CPU drops kernels when it serialises an executable it deserialised (what JAX's cache
     returns on a hit): the copy loads, then fails with "Function reduce_add_fusion not found"
     (`benchmarks/program_store_repro.py`). The store must save a fresh compilation instead."""
     if not _in_fresh_process("test_a_compilation_served_by_jax_cache_is_compiled_afresh_before_it_is_saved"):
         return
-    from jax.experimental.compilation_cache import compilation_cache as jax_cache
-
-    jax.config.update("jax_compilation_cache_dir", str(tmp_path / "jax"))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    jax_cache.reset_cache()
+    _jax_cache_in(tmp_path / "jax")
     x, y = np.linspace(0, 1, 5), np.arange(3.0)
     key = program_key("fn", x, y)
     ProgramStore(tmp_path / "a").get(key, _fn, x, y)  # fills JAX's cache
@@ -245,12 +250,7 @@ def test_threads_compiling_jax_cache_hits_at_once_save_runnable_programs(tmp_pat
         return
     from concurrent.futures import ThreadPoolExecutor
 
-    from jax.experimental.compilation_cache import compilation_cache as jax_cache
-
-    jax.config.update("jax_compilation_cache_dir", str(tmp_path / "jax"))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    jax_cache.reset_cache()
+    _jax_cache_in(tmp_path / "jax")
     y = np.arange(3.0)
     xs = [np.linspace(0, 1, n) for n in (4, 5, 6, 7)]  # four shapes: four programs
     keys = [program_key("fn", x, y) for x in xs]
