@@ -248,7 +248,8 @@ def test_terms_run_through_refine_and_refine_batch(demo, prior):
     pos = np.asarray(clean.positions).copy()
     pos[6:26] = _bend(pos[6:26], "ShoulderLeft", "ElbowLeft", "WristLeft", -50.0)
     clip = clean.replace(positions=pos)
-    base = RefineConfig(rtol=1e-8, atol=1e-8)
+    # The fill is not under test here, and under vmap it compiles for minutes on 2 cores.
+    base = RefineConfig(rtol=1e-8, atol=1e-8, fill=False)
     with_terms = base.replace(terms=(*base.terms, *_terms(prior)))
     anat = skeljax.refine(clip, with_terms)
     assert anat.converged and {"joint_limits", "torso", "pose_prior"} <= set(anat.term_values)
