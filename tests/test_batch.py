@@ -35,7 +35,9 @@ from skeljax._topology import KINECT_V2_21
 # ≈ 2e-8 m (measured); TOL states the guarantee with margin. (At 1e-10 L-BFGS's stopping test sits
 # at float64 rounding noise: the same lanes sharded over 4 devices then ran to max_steps, at the
 # same optimum.)
-TIGHT = skeljax.RefineConfig(rtol=1e-9, atol=1e-9)
+# The fill (tested in test_repetition) is off: batching is config-agnostic, and the fill's
+# program compiles for minutes under vmap on 2 cores.
+TIGHT = skeljax.RefineConfig(rtol=1e-9, atol=1e-9, fill=False)
 TOL = 1e-6  # metres
 FRAMES = 48
 SUB = KINECT_V2_21.subset(
@@ -67,7 +69,7 @@ SHARDED_SCRIPT = textwrap.dedent(
     assert len(jax.devices()) == 4, jax.devices()
     assert len(batch_sharding().device_set) == 4
     clips = skeljax.read(sys.argv[2])
-    config = skeljax.RefineConfig(rtol=1e-9, atol=1e-9)
+    config = skeljax.RefineConfig(rtol=1e-9, atol=1e-9, fill=False)  # as TIGHT
     res = refine_batch(clips, config, strategy="vmap")
     np.savez(sys.argv[1], positions=np.stack([r.positions for r in res]),
              lengths=np.stack([r.group_lengths for r in res]), devices=len(jax.devices()))
@@ -91,6 +93,7 @@ def background(tmp_path_factory):
     they compile while the other tests run."""
     root = tmp_path_factory.mktemp("background")
     make_dataset(root / "in")
+    (root / "tight.toml").write_text("fill = false\n")  # as TIGHT
     skeljax.write(root / "three.npz", [demo(s)[1] for s in range(3)])
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
     jobs = {
@@ -101,7 +104,7 @@ def background(tmp_path_factory):
         ),
         "cli": subprocess.Popen(
             [sys.executable, "-m", "skeljax", "--float64", "batch", str(root / "in"), "-o", str(root / "out"),
-             "-q", "--rtol", "1e-9", "--atol", "1e-9"],
+             "-q", "--config", str(root / "tight.toml"), "--rtol", "1e-9", "--atol", "1e-9"],
             cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         ),
     }
@@ -239,7 +242,7 @@ def test_sharded_over_four_devices_equals_single_device(data, background):
 
 
 def test_batch_command_end_to_end(tmp_path, data, background):
-    clips, single = data
+    _clips, single = data
     root, jobs = background
     src = root / "in"  # read-only here; the `python -m skeljax` run writes to root / "out"
     out = tmp_path / "out"
