@@ -115,16 +115,25 @@ class PaperWeighting(AbstractWeighting):
 class TrustedWeighting(AbstractWeighting):
     """Reliable joints keep their observation (`w = 1`, `u = 0`); unreliable ones drop it
     (`w = unreliable_weight`, or `inferred_weight` when their only fault is the sensor's inferred
-    state) and follow the prediction with `u = exp(−k²/2σ²)`, `k` counting consecutive unreliable
-    frames. Predictions (eq. 6–8) come from the reliable observations only, gaps bridged linearly,
-    so that an outlier does not spoil its neighbours' predictions.
+    state) and follow the prediction with `u = prediction_scale · exp(−k²/2σ²)`, `k` counting
+    consecutive unreliable frames. Predictions (eq. 6–8) come from the reliable observations only,
+    gaps bridged linearly, so that an outlier does not spoil its neighbours' predictions; they are
+    also the unreliable joints' initial guess.
 
-    **Fields:** `sigma` (σ, frames), `unreliable_weight`, `inferred_weight`, `extrapolate_edges`.
+    The default `prediction_scale = 0` leaves unreliable joints to the acceleration prior, the bone
+    lengths and their down-weighted observation: the trust tests also flag fast but roughly right
+    joints, which the extrapolated prediction pulled off course (measured on held-out ground truth:
+    README, "Interpretation choices"). The fill stage (`RepetitionFill`) sets its own `u` on the
+    joint-frames it fills. `prediction_scale = 1` is eq. 12's weight (the default up to skeljax 0.2).
+
+    **Fields:** `sigma` (σ, frames), `unreliable_weight`, `inferred_weight`, `prediction_scale`,
+    `extrapolate_edges`.
     """
 
     sigma: Float[Array, ""] = eqx.field(default=3.0, converter=_scalar)
     unreliable_weight: Float[Array, ""] = eqx.field(default=0.1, converter=_scalar)
     inferred_weight: Float[Array, ""] = eqx.field(default=0.1, converter=_scalar)
+    prediction_scale: Float[Array, ""] = eqx.field(default=0.0, converter=_scalar)
     extrapolate_edges: bool = eqx.field(default=True, static=True)
 
     def __call__(self, evidence):
@@ -136,7 +145,7 @@ class TrustedWeighting(AbstractWeighting):
         prediction = jnp.where((avail & adequate)[..., None], pred, filled)
         k = consecutive_count(~e.reliable & e.frame_mask[:, None])
         u_k, _ = prediction_weights(k, self.sigma)
-        u = jnp.where(e.reliable, 0.0, u_k)
+        u = jnp.where(e.reliable, 0.0, self.prediction_scale * u_k)
         inferred_only = e.plausible & ~e.tracked & (e.states == 1)
         w = jnp.where(
             e.reliable, 1.0, jnp.where(inferred_only, self.inferred_weight, self.unreliable_weight * e.valid)

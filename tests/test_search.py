@@ -103,11 +103,11 @@ def test_grid_2d_and_loop_strategy_agree(pair):
 
 def test_only_the_ratio_moves_the_minimiser(pair):
     _, clip = pair
-    # Without the acceleration term both energy terms are squared lengths: λ1, λ2 → cλ1, cλ2 leaves
-    # the refined positions unchanged (the damping, 1e-6, is the only term not scaled).
+    # Without the acceleration term the energy is a sum of squared lengths: scaling λ1, λ2 and the
+    # damping by c leaves the refined positions unchanged.
     base = TIGHT.replace(lambda_accel=0.0)
-    a = skeljax.refine(clip, base.replace(lambda1=0.2, lambda2=8.25))
-    b = skeljax.refine(clip, base.replace(lambda1=2.0, lambda2=82.5))
+    a = skeljax.refine(clip, base.replace(lambda1=0.2, lambda2=8.25, damping=1e-6))
+    b = skeljax.refine(clip, base.replace(lambda1=2.0, lambda2=82.5, damping=1e-5))
     np.testing.assert_allclose(b.positions, a.positions, rtol=0, atol=TOL)
     # With it, the weights relative to λ1 matter: scaling all of them is again invariant ...
     c = skeljax.refine(clip, TIGHT.replace(lambda1=0.2, lambda2=8.25, lambda_accel=2.0, damping=1e-6))
@@ -126,7 +126,7 @@ def test_gradient_through_the_solve_matches_finite_differences(pair):
     assert ok and value == pytest.approx(mpjpe(single.positions, clean.positions), abs=TOL)
     for name in ("lambda1", "lambda2", "lambda_accel"):
         x = float(getattr(config, name))
-        h = 1e-2 * x
+        h = 2e-3 * x  # central differences: truncation error ∝ h²
         up = search.criterion_and_grad([clip], config.replace(**{name: x + h}), [clean])[0]
         down = search.criterion_and_grad([clip], config.replace(**{name: x - h}), [clean])[0]
         fd = (up - down) / (2 * h)

@@ -113,8 +113,10 @@ def test_presets_reproduce_the_closed_energy(preset):
     # Golden outputs of skeljax 0.1.0 (the energy before it was split into terms).
     golden = np.load(GOLDEN)
     _, noisy = synth.kinect_like_demo(seed=3, severity="moderate", seconds=2)
-    # The default of 0.1 is today's default without the Huber loss on the observations.
-    closed = RefineConfig(terms=skeljax.default_terms(observation_scale=None))
+    # The default of 0.1 is today's default without the Huber loss on the observations and with
+    # eq. 12's prediction weight on the unreliable joints.
+    closed = RefineConfig(terms=skeljax.default_terms(observation_scale=None),
+                          weighting=skeljax.TrustedWeighting(prediction_scale=1.0))
     config = RefineConfig.paper() if preset == "paper" else closed
     r = skeljax.refine(noisy.clip, config.replace(rtol=1e-10, atol=1e-10))
     assert np.abs(r.positions - golden[preset]).max() < 1e-5  # 0.01 mm
