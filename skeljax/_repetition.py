@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import abc
 import functools
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -151,13 +152,13 @@ def stretch_bounds(failed: Bool[Array, "frames chains"]) -> tuple[Int[Array, "fr
     return jnp.where(failed, s, t), jnp.where(failed, e, t)
 
 
-def _diagonals(a: Float[Array, "frames frames"]) -> Float[Array, "frames offsets"]:
-    """`out[τ, k] = a[τ, τ + d_k]` for the offsets `d_k = frames − 1 − k` (`k < 2·frames − 1`),
-    0 where `τ + d_k` is outside the clip. Built by padding and reshaping only (a skew), with no
-    frames²-sized index constant for XLA to fold at compile time."""
-    n = a.shape[0]
-    padded = jnp.concatenate([a[:, ::-1], jnp.zeros_like(a)], axis=1).reshape(-1)
-    return padded[: n * (2 * n - 1)].reshape(n, 2 * n - 1)
+def _diagonals(a: Float[Array, "*batch frames frames"]) -> Float[Array, "*batch frames offsets"]:
+    """`out[..., τ, k] = a[..., τ, τ + d_k]` for the offsets `d_k = frames − 1 − k` (`k < 2·frames
+    − 1`), 0 where `τ + d_k` is outside the clip. Built by padding and reshaping only (a skew), with
+    no frames²-sized index constant for XLA to fold at compile time."""
+    n, batch = a.shape[-1], a.shape[:-2]
+    padded = jnp.concatenate([a[..., ::-1], jnp.zeros_like(a)], axis=-1).reshape(*batch, -1)
+    return padded[..., : n * (2 * n - 1)].reshape(*batch, n, 2 * n - 1)
 
 
 class RepetitionFill(AbstractFill):
@@ -196,98 +197,150 @@ class RepetitionFill(AbstractFill):
 
     def __call__(self, positions, reliable, frame_mask, topology):
         """Fill the failed stretches of every limb chain (see the class docstring)."""
-        chains = limb_chains(topology)
-        n, n_joints = reliable.shape
+        tab = _tables(topology)
+        n_chains = len(tab.chains)
+        n, _ = reliable.shape
         dtype = positions.dtype
         # A chain joint hanging from an unreliable joint of its chain is suspect too (a limb
         # misplaced rigidly keeps the bone lengths below its break: only the break is flagged).
         reliable = reliable & frame_mask[:, None]
-        for chain in chains:
-            for j in chain[1:]:
-                p = topology.parents[j]
-                if p in chain:
-                    reliable = reliable.at[:, j].set(reliable[:, j] & reliable[:, p])
-        if not chains or n < 2 or n > self.max_clip_frames:  # the matching is O(frames²) in memory
-            return FillResult(positions, jnp.zeros_like(reliable), jnp.zeros((n, len(chains)), jnp.int32),
-                              jnp.full((n, len(chains)), jnp.inf, dtype))
+        reliable = jnp.all(reliable[:, tab.ancestors], axis=-1)
+        if not tab.chains or n < 2 or n > self.max_clip_frames:  # the matching is O(frames²) in memory
+            return FillResult(positions, jnp.zeros_like(reliable), jnp.zeros((n, n_chains), jnp.int32),
+                              jnp.full((n, n_chains), jnp.inf, dtype))
         bridged, has = bridge_gaps(positions, reliable)
         rot, origin = body_frames(bridged, topology)
-        local = jnp.einsum("fji,fkj->fki", rot, bridged - origin[:, None])  # Rᵀ (x − o)
+        local = jnp.sum(rot[:, None] * (bridged - origin[:, None])[..., :, None], axis=-2)  # Rᵀ (x − o), [frames, joints, 3]
 
-        # Pairwise pose distances over joints reliable in both frames: [frames, frames].
+        # Pairwise pose distances and joint counts over joints reliable in both frames, one
+        # batched product: [2, frames, frames] (distance, count).
         m = reliable.astype(dtype)
         mf = (m[..., None] * local).reshape(n, -1)
         sq = m * jnp.sum(local * local, axis=-1)
-        dist = sq @ m.T + m @ sq.T - 2.0 * mf @ mf.T
-        count = m @ m.T
+        zero = jnp.zeros_like(mf)
+        left = jnp.stack([jnp.concatenate([sq, m, mf], 1), jnp.concatenate([m, zero[:, : m.shape[1]] , zero], 1)])
+        right = jnp.stack([jnp.concatenate([m, sq, -2.0 * mf], 1), jnp.concatenate([m, zero[:, : m.shape[1]], zero], 1)])
+        pair = jnp.einsum("bik,bjk->bij", left, right)
         offsets = (n - 1) - jnp.arange(2 * n - 1)
-        c_dist = jnp.concatenate([jnp.zeros((1, 2 * n - 1), dtype), jnp.cumsum(_diagonals(dist), 0)], 0)
-        c_count = jnp.concatenate([jnp.zeros((1, 2 * n - 1), dtype), jnp.cumsum(_diagonals(count), 0)], 0)
-        c_self = jnp.concatenate([jnp.zeros((1,), dtype), jnp.cumsum(jnp.sum(m, axis=1))])
+        # Cumulative sums over τ along each offset's diagonal, [frames + 1, offsets, 2].
+        c_pair = jnp.cumsum(jnp.concatenate([jnp.zeros((2, 1, 2 * n - 1), dtype), _diagonals(pair)], 1), 1)
+        c_pair = jnp.moveaxis(c_pair, 0, -1)
 
-        # Chain membership: chain_of[c, j] (static numpy), failed [frames, chains].
-        chain_of = np.zeros((len(chains), n_joints), bool)
-        for c, chain in enumerate(chains):
-            chain_of[c, list(chain)] = True
-        failed = jnp.any(~reliable[:, None, :] & jnp.asarray(chain_of)[None], axis=-1) & frame_mask[:, None]
+        failed = jnp.any(~reliable[:, None, :] & jnp.asarray(tab.chain_of)[None], axis=-1) & frame_mask[:, None]
         s, e = stretch_bounds(failed)
         a = jnp.clip(s - self.margin, 0, n)
         b = jnp.clip(e + self.margin, 0, n)
-        total = c_dist[b] - c_dist[a]  # [frames, chains, offsets]
-        cnt = c_count[b] - c_count[a]
-        cover = cnt / jnp.maximum(c_self[b] - c_self[a], 1.0)[..., None]
-        cost = jnp.sqrt(jnp.maximum(total, 0.0) / jnp.maximum(cnt, 1.0))
-        # A source stretch must be real frames with the chain reliable (no failed or padded frame).
-        bad = jnp.concatenate([jnp.zeros((1, len(chains)), jnp.int32),
-                               jnp.cumsum((failed | ~frame_mask[:, None]).astype(jnp.int32), 0)])
-        lo, hi = s[..., None] + offsets[None, None, :], e[..., None] + offsets[None, None, :]
-        inside = (lo >= 0) & (hi <= n)
-        col = jnp.arange(len(chains))[None, :, None]
-        src_bad = bad[jnp.clip(hi, 0, n), col] - bad[jnp.clip(lo, 0, n), col]
-        shaped = inside & (offsets != 0)[None, None, :] & (cover >= self.min_coverage)
-        # The clip's own motion: the mean cost over every offset that fits (a repetition is a sharp
-        # minimum of it; in a clip that does not repeat the best offset is barely below it).
-        typical = jnp.sum(jnp.where(shaped, cost, 0.0), -1) / jnp.maximum(jnp.sum(shaped, -1), 1)
-        ok = shaped & (src_bad == 0) & (cost <= self.max_cost)
-        cost = jnp.where(ok, cost, jnp.inf)
-        k = jnp.argmin(cost, axis=-1)
-        cost = jnp.take_along_axis(cost, k[..., None], axis=-1)[..., 0]
+        # Per frame: counts of reliable joints, and of failed or padded frames of each chain.
+        counts = jnp.concatenate([jnp.sum(m, axis=1, keepdims=True), (failed | ~frame_mask[:, None]).astype(dtype)], 1)
+        c_counts = jnp.cumsum(jnp.concatenate([jnp.zeros((1, 1 + n_chains), dtype), counts]), 0)
+        chain = jnp.arange(n_chains)
+
+        def search(rows):
+            """One frame's best offset per chain: `rows` = (s, e, a, b) `[chains]`."""
+            s_t, e_t, a_t, b_t = rows
+            window = c_pair[b_t] - c_pair[a_t]  # [chains, offsets, 2]
+            total, cnt = window[..., 0], window[..., 1]
+            cover = cnt / jnp.maximum(c_counts[b_t, 0] - c_counts[a_t, 0], 1.0)[:, None]
+            cost = jnp.sqrt(jnp.maximum(total, 0.0) / jnp.maximum(cnt, 1.0))
+            # A source stretch must be real frames with the chain reliable (no failed or padded frame).
+            lo, hi = s_t[:, None] + offsets[None, :], e_t[:, None] + offsets[None, :]
+            inside = (lo >= 0) & (hi <= n)
+            src_bad = c_counts[jnp.clip(hi, 0, n), 1 + chain[:, None]] - c_counts[jnp.clip(lo, 0, n), 1 + chain[:, None]]
+            shaped = inside & (offsets != 0)[None, :] & (cover >= self.min_coverage)
+            # The clip's own motion: the mean cost over every offset that fits (a repetition is a
+            # sharp minimum of it; in a clip that does not repeat the best offset is barely below it).
+            typical = jnp.sum(jnp.where(shaped, cost, 0.0), -1) / jnp.maximum(jnp.sum(shaped, -1), 1)
+            cost = jnp.where(shaped & (src_bad < 0.5) & (cost <= self.max_cost), cost, jnp.inf)
+            return jnp.min(cost, axis=-1), jnp.argmin(cost, axis=-1), typical
+
+        # Frames in blocks of about 2¹⁶ frame-offsets: the temporaries are [block, chains,
+        # offsets], not [frames, chains, offsets] (O(frames²) memory and time either way).
+        block = max(1, min(n, 65536 // (2 * n - 1)))
+        cost, k, typical = jax.lax.map(search, (s, e, a, b), batch_size=block)
         length = e - s
         candidate = failed & jnp.isfinite(cost) & (length <= self.max_frames) & (length >= self.min_frames)
         relative = jnp.where(candidate, cost / jnp.maximum(typical, 1e-9), jnp.inf)
         accept = candidate & (relative <= self.max_relative_cost)
         offset = jnp.where(candidate, offsets[k], 0).astype(jnp.int32)
 
-        fill, end = _transplant(bridged, reliable, rot, chains, topology, offset, s, e)
-        member = np.full(n_joints, -1)
-        for c, chain in enumerate(chains):
-            member[list(chain)] = c
-        joints = np.nonzero(member >= 0)[0]
-        take = candidate[:, member[joints]] & ~reliable[:, joints] & has[joints][None, :]
+        fill, end = _transplant(bridged, reliable, rot, tab, topology, offset, s, e)
+        joints, member = tab.joints, tab.member[tab.joints]
+        take = candidate[:, member] & ~reliable[:, joints] & has[joints][None, :]
         # Evidence of a failure: over the stretch, the observation of the joints to fill lies on
         # average at least `min_disagreement` from the fill (noise flagged by the trust tests does not).
         gap = jnp.sqrt(jnp.sum((positions[:, joints] - fill[:, joints]) ** 2, -1))
-        in_chain = jnp.asarray(member[joints][None, :] == np.arange(len(chains))[:, None], dtype)  # [chains, chain joints]
-        c_gap = jnp.concatenate([jnp.zeros((1, len(chains)), dtype), jnp.cumsum(jnp.where(take, gap, 0.0) @ in_chain.T, 0)])
-        c_take = jnp.concatenate([jnp.zeros((1, len(chains)), dtype), jnp.cumsum(take.astype(dtype) @ in_chain.T, 0)])
-        col = jnp.arange(len(chains))[None, :]
-        mean_gap = (c_gap[e, col] - c_gap[s, col]) / jnp.maximum(c_take[e, col] - c_take[s, col], 1.0)
+        in_chain = jnp.asarray(tab.in_chain, dtype)  # [chains, chain joints]
+        per_chain = jnp.stack([jnp.where(take, gap, 0.0), take.astype(dtype)], -1)  # [frames, chain joints, 2]
+        c_gap = jnp.cumsum(jnp.concatenate([jnp.zeros((1, n_chains, 2), dtype),
+                                            jnp.einsum("fjk,cj->fck", per_chain, in_chain)]), 0)
+        span = c_gap[e, chain[None, :]] - c_gap[s, chain[None, :]]
+        mean_gap = span[..., 0] / jnp.maximum(span[..., 1], 1.0)
         mean_gap = jnp.where(candidate, mean_gap, 0.0)
         end = jnp.where(candidate, end, 0.0)
         accept = accept & (mean_gap >= self.min_disagreement) & (end <= self.max_end_mismatch)
         offset = jnp.where(accept, offset, 0)
         cost = jnp.where(accept, cost, jnp.inf)
-        take = take & accept[:, member[joints]]
+        take = take & accept[:, member]
         filled = jnp.zeros_like(reliable).at[:, joints].set(take)
         positions = positions.at[:, joints].set(jnp.where(take[..., None], fill[:, joints], positions[:, joints]))
         return FillResult(positions, filled, offset, cost, relative, mean_gap, end)
+
+
+class _Tables(NamedTuple):
+    """Static index tables of a topology's limb chains (numpy; see `_tables`)."""
+
+    chains: tuple[tuple[int, ...], ...]
+    member: np.ndarray  # [joints]: the chain of each joint, -1 for none
+    joints: np.ndarray  # [chain joints]: the joints in a chain, ascending
+    chain_of: np.ndarray  # [chains, joints] bool
+    in_chain: np.ndarray  # [chains, chain joints] bool
+    ancestors: np.ndarray  # [joints, depth]: each joint and its ancestors in its own chain (padded with itself)
+    path: np.ndarray  # [chain joints, depth + 1]: see `_transplant`
+
+
+@functools.cache
+def _tables(topology: Topology) -> _Tables:
+    """The chains' static index tables, so that per-joint Python loops do not unroll into the
+    traced program (each unrolled update is a kernel XLA compiles)."""
+    chains = limb_chains(topology)
+    parents = topology.parents
+    n_joints = len(parents)
+    member = np.full(n_joints, -1)
+    for c, chain in enumerate(chains):
+        member[list(chain)] = c
+    joints = np.nonzero(member >= 0)[0]
+    chain_of = member[None, :] == np.arange(len(chains))[:, None]
+    in_chain = member[joints][None, :] == np.arange(len(chains))[:, None]
+    depth = max((len(c) for c in chains), default=1)
+    ancestors = np.tile(np.arange(n_joints)[:, None], (1, depth))
+    for chain in chains:
+        for j in chain:
+            walk, a = [j], parents[j]
+            while a in chain and len(walk) < depth:
+                walk.append(a)
+                a = parents[a]
+            ancestors[j, : len(walk)] = walk
+    # `_transplant`'s rebuilt chain joint i is the sum, along the path from it up to the first
+    # joint in no chain, of each joint's value (its observation where it is reliable, its step
+    # otherwise) until the first reliable one: the path in "extended" indices (i < chain joints: a
+    # chain joint; chain joints + q: joint q's bridged observation), padded with its last entry.
+    where = {int(j): i for i, j in enumerate(joints)}
+    path = np.zeros((len(joints), depth + 1), int)
+    for i, j in enumerate(joints):
+        walk, a = [i], parents[j]
+        while a in where and len(walk) < depth:  # as deep as `depth` passes of `out[parents] + step` reach
+            walk.append(where[a])
+            a = parents[a]
+        walk.append(len(joints) + a)
+        path[i] = walk + [walk[-1]] * (depth + 1 - len(walk))
+    return _Tables(chains, member, joints, chain_of, in_chain, ancestors, path)
 
 
 def _transplant(
     bridged: Float[Array, "frames joints 3"],
     reliable: Bool[Array, "frames joints"],
     rot: Float[Array, "frames 3 3"],
-    chains: tuple[tuple[int, ...], ...],
+    tab: _Tables,
     topology: Topology,
     offset: Int[Array, "frames chains"],
     s: Int[Array, "frames chains"],
@@ -301,38 +354,39 @@ def _transplant(
     observations around it. Joints in no chain keep `bridged`. Also returns, per frame and chain,
     the RMS of those end mismatches (m; over the bones seen at either end, 0 where none)."""
     n, n_joints = reliable.shape
-    member = np.full(n_joints, -1)
-    for c, chain in enumerate(chains):
-        member[list(chain)] = c
-    joints = np.nonzero(member >= 0)[0]
-    cj = member[joints]  # chain of each chain joint
-    parents = np.asarray(topology.parents)[joints]
-    bone = bridged - bridged[:, np.maximum(np.asarray(topology.parents), 0)]  # [frames, joints, 3]
-    t = jnp.arange(n)[:, None]
-
-    def vector(at):
-        """`[frames, chain joints, 3]`: the source bone vectors turned into frame `at`'s body frame."""
-        src = jnp.clip(at + offset, 0, n - 1)  # [frames, chains]
-        turn = jnp.einsum("fcij,fckj->fcik", rot[at], rot[src])  # R(at) R(src)ᵀ
-        v = bone[src[:, cj], joints[None, :]]  # [frames, chain joints, 3]
-        return jnp.einsum("fcij,fcj->fci", turn[:, cj], v)
-
-    def mismatch(at, ok):
-        ac = at[:, cj]
-        seen = ok[:, cj] & reliable[ac, joints[None, :]] & reliable[ac, parents[None, :]]
-        return jnp.where(seen[..., None], bone[ac, joints[None, :]] - vector(at), 0.0)
-
-    before, after = jnp.clip(s - 1, 0, n - 1), jnp.clip(e, 0, n - 1)
+    joints = tab.joints
+    cj = tab.member[joints]  # chain of each chain joint
+    all_parents = np.maximum(np.asarray(topology.parents), 0)
+    parents = all_parents[joints]
+    bone = bridged - bridged[:, all_parents]  # [frames, joints, 3]
+    t = jnp.broadcast_to(jnp.arange(n)[:, None], s.shape)
+    # The three frames each bone vector is needed at, stacked: the frame before the stretch, the
+    # frame after it, and the frame itself; [3, frames, chains].
+    at = jnp.stack([jnp.clip(s - 1, 0, n - 1), jnp.clip(e, 0, n - 1), t])
+    src = jnp.clip(at + offset[None], 0, n - 1)
+    ra, rs = rot[at[:, :, cj]], rot[src[:, :, cj]]  # [3, frames, chain joints, 3, 3]
+    turn = jnp.sum(ra[..., :, None, :] * rs[..., None, :, :], axis=-1)  # R(at) R(src)ᵀ
+    v = bone[src[:, :, cj], joints[None, None, :]]  # [3, frames, chain joints, 3]
+    vector = jnp.sum(turn * v[..., None, :], axis=-1)
+    # Mismatches at the two ends (where the bone is seen there), [2, frames, chain joints, 3].
+    ends = at[:2, :, cj]
+    ok = jnp.stack([s >= 1, e <= n - 1])[:, :, cj]
+    seen = ok & reliable[ends, joints[None, None, :]] & reliable[ends, parents[None, None, :]]
+    miss = jnp.where(seen[..., None], bone[ends, joints[None, None, :]] - vector[:2], 0.0)
     alpha = ((t - s + 1) / jnp.maximum(e - s + 1, 1)).astype(bridged.dtype)[:, cj, None]
-    m_before, m_after = mismatch(before, s >= 1), mismatch(after, e <= n - 1)
-    step = vector(jnp.broadcast_to(t, s.shape)) + (1 - alpha) * m_before + alpha * m_after
+    step = vector[2] + (1 - alpha) * miss[0] + alpha * miss[1]
+    # Each unreliable chain joint = its parent's rebuilt position + its step, settled for the
+    # chain's depth (`tab.path`): the sum of the values along the path up to the first reliable
+    # joint, in one gather instead of one update per level.
     keep = reliable[:, joints]
-    out = bridged
-    for _ in range(max(len(c) for c in chains)):  # chain depth: each pass settles one more level
-        out = out.at[:, joints].set(jnp.where(keep[..., None], bridged[:, joints], out[:, parents] + step))
+    value = jnp.concatenate([jnp.where(keep[..., None], bridged[:, joints], step), bridged], 1)
+    stop = jnp.concatenate([keep, jnp.ones((n, n_joints), bool)], 1)[:, tab.path]  # [frames, chain joints, depth + 1]
+    reach = jnp.cumprod(jnp.concatenate([jnp.ones_like(stop[..., :1]), ~stop[..., :-1]], -1).astype(bridged.dtype), -1)
+    rebuilt = jnp.sum(reach[..., None] * value[:, tab.path], axis=-2)
+    out = bridged.at[:, joints].set(rebuilt)
     # RMS bone-vector mismatch at the ends, per chain (over the bones seen there).
-    in_chain = jnp.asarray(cj[None, :] == np.arange(len(chains))[:, None], bridged.dtype)  # [chains, chain joints]
-    sq = jnp.sum(m_before**2, -1) + jnp.sum(m_after**2, -1)
-    seen = jnp.any(m_before != 0, -1).astype(bridged.dtype) + jnp.any(m_after != 0, -1).astype(bridged.dtype)
+    in_chain = jnp.asarray(tab.in_chain, bridged.dtype)  # [chains, chain joints]
+    sq = jnp.sum(miss**2, axis=(0, -1))
+    seen = jnp.sum(jnp.any(miss != 0, -1).astype(bridged.dtype), 0)
     end = jnp.sqrt((sq @ in_chain.T) / jnp.maximum(seen @ in_chain.T, 1.0))
     return out, end
