@@ -49,11 +49,6 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
-from mcap.exceptions import McapError, UnsupportedCompressionError
-from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Metadata, Schema
-from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
-from mcap.well_known import MessageEncoding, SchemaEncoding
-from mcap.writer import CompressionType, Writer
 
 from .._clip import INFERRED, NOT_TRACKED, TRACKED, Clip
 from .._errors import FormatError, InputError
@@ -82,15 +77,33 @@ STATE_COLORS = {
 SWAPPED_COLOR = {"r": 1.0, "g": 0.0, "b": 1.0, "a": 1.0}  # magenta: a repaired left/right swap
 BONE_COLORS = {False: {"r": 0.2, "g": 0.6, "b": 1.0, "a": 1.0}, True: {"r": 0.6, "g": 0.6, "b": 0.6, "a": 0.8}}
 
-# What a damaged or cut-off file raises inside the mcap reader.
-_DAMAGE: tuple[type[BaseException], ...] = (McapError, ValueError, struct.error, EOFError, RuntimeError)
-if importlib.util.find_spec("zstandard") is not None:
-    import zstandard
+# What a damaged or cut-off file raises inside the mcap reader (set by `_load_mcap`).
+_DAMAGE: tuple[type[BaseException], ...] = ()
 
-    _DAMAGE = (*_DAMAGE, zstandard.ZstdError)
-    _COMPRESSION = CompressionType.ZSTD
-else:  # mcap lists zstandard as a dependency; this only guards a broken install
-    _COMPRESSION = CompressionType.NONE
+
+def _load_mcap() -> None:
+    """Import the `mcap` package (and `zstandard`) on first use, into this module's globals:
+    ≈ 55 ms of start-up that a command which never reads or writes MCAP does not pay."""
+    global McapError, UnsupportedCompressionError, Channel, Chunk, DataEnd, Footer, Message, Metadata, Schema
+    global CRCValidationError, StreamReader, breakup_chunk, MessageEncoding, SchemaEncoding, CompressionType
+    global Writer, _DAMAGE, _COMPRESSION
+    if _DAMAGE:
+        return
+    from mcap.exceptions import McapError, UnsupportedCompressionError
+    from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Metadata, Schema
+    from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
+    from mcap.well_known import MessageEncoding, SchemaEncoding
+    from mcap.writer import CompressionType, Writer
+
+    damage: tuple[type[BaseException], ...] = (McapError, ValueError, struct.error, EOFError, RuntimeError)
+    if importlib.util.find_spec("zstandard") is not None:
+        import zstandard
+
+        damage = (*damage, zstandard.ZstdError)
+        _COMPRESSION = CompressionType.ZSTD
+    else:  # mcap lists zstandard as a dependency; this only guards a broken install
+        _COMPRESSION = CompressionType.NONE
+    _DAMAGE = damage
 
 
 # ---------------------------------------------------------------------------------------
@@ -438,6 +451,7 @@ def write_mcap(
     - `chunk_size`: bytes of messages per chunk (before compression); a file cut off loses at
       most its last chunk.
     """
+    _load_mcap()
     path = Path(path)
     groups = [_group(path, channel, clips, raw=False)]
     if raw:
@@ -497,6 +511,7 @@ def _reason(e: BaseException) -> str:
 
 def _scan(path: Path, keep: Callable[[Channel, Schema | None], bool]) -> _Scan:
     """Every schema, channel and metadata record, and the messages of the channels `keep` wants."""
+    _load_mcap()
     scan = _Scan()
     try:
         f = open(path, "rb")
@@ -649,6 +664,7 @@ def read_mcap(
     **Returns:** one `Clip` per body, in the order they were written (skeljax channels) or of
     first appearance (body tracking), with timestamps in seconds.
     """
+    _load_mcap()
     path = Path(path)
     target = None if topology is None else get_topology(topology)
 
