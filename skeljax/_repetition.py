@@ -253,10 +253,17 @@ class RepetitionFill(AbstractFill):
             cost = jnp.where(shaped & (src_bad < 0.5) & (cost <= self.max_cost), cost, jnp.inf)
             return jnp.min(cost, axis=-1), jnp.argmin(cost, axis=-1), typical
 
-        # Frames in blocks of about 2¹⁶ frame-offsets: the temporaries are [block, chains,
-        # offsets], not [frames, chains, offsets] (O(frames²) memory and time either way).
-        block = max(1, min(n, 65536 // (2 * n - 1)))
-        cost, k, typical = jax.lax.map(search, (s, e, a, b), batch_size=block)
+        # Frames in blocks of about 2¹⁸ frame-offsets (one block up to 362 frames): the
+        # temporaries are [block, chains, offsets], not [frames, chains, offsets]. The frames are
+        # padded to whole blocks (a remainder block would be a second copy of `search` to compile).
+        block = max(1, min(n, 2**18 // (2 * n - 1)))
+        n_blocks = -(-n // block)
+
+        def blocks(v):
+            return jnp.pad(v, ((0, n_blocks * block - n), (0, 0))).reshape(n_blocks, block, n_chains)
+
+        found = jax.lax.map(jax.vmap(search), tuple(blocks(v) for v in (s, e, a, b)))
+        cost, k, typical = (v.reshape(n_blocks * block, n_chains)[:n] for v in found)
         length = e - s
         candidate = failed & jnp.isfinite(cost) & (length <= self.max_frames) & (length >= self.min_frames)
         relative = jnp.where(candidate, cost / jnp.maximum(typical, 1e-9), jnp.inf)
