@@ -90,7 +90,7 @@ def _environment() -> tuple:
     device = jax.devices()[0]
     return (FORMAT, __version__, _source_hash(), tuple(versions), os.environ.get("XLA_FLAGS", ""), platform.machine(),
             hashlib.sha256(cpu.encode()).hexdigest(), device.platform, device.device_kind,
-            getattr(device.client, "platform_version", ""), len(jax.devices()))
+            getattr(device.client, "platform_version", ""), len(jax.devices()), tuple(sorted(compiler_options().items())))
 
 
 class _Unkeyable(Exception):
@@ -193,7 +193,12 @@ _hits = threading.local()
 _listening: list[bool] = []
 _listen_lock = threading.Lock()
 _bypass_lock = threading.Lock()
-_FRESH_OPTIONS = {"xla_dump_hlo_as_text": False}  # the default, so the same code
+# XLA:CPU options for every program the store compiles: the older (non-MLIR) fusion emitters
+# compile the refinement program of a 100-frame clip in ≈ 2/3 of the CPU time of the default
+# ones, with fewer kernels, the same results to float32 rounding and no slower a solve (measured:
+# README, "Compiled once per machine"). Other backends get none.
+CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+_DUMP_OFF = {"xla_dump_hlo_as_text": False}  # the default, so the same code
 
 
 def _count_hit(event: str, **_) -> None:
@@ -228,6 +233,24 @@ def _without_jax_cache():
             jax_cache.reset_cache()
 
 
+def compiler_options() -> dict:
+    """The XLA options the store compiles with: `CPU_COMPILER_OPTIONS` on the CPU backend, none
+    elsewhere."""
+    return dict(CPU_COMPILER_OPTIONS) if jax.default_backend() == "cpu" else {}
+
+
+def _compile(lowered, options: dict):
+    """`lowered.compile` with `options`; without them where this XLA does not know one."""
+    if options:
+        try:
+            return lowered.compile(compiler_options=options)
+        except jax.errors.JaxRuntimeError as e:
+            if "No such compile option" not in str(e):
+                raise
+            options = {k: v for k, v in options.items() if k not in CPU_COMPILER_OPTIONS}
+    return lowered.compile(compiler_options=options) if options else lowered.compile()
+
+
 def compile_program(fn: Callable, *args, fresh: bool = False) -> tuple[Program, Any]:
     """Trace, lower and compile `fn(*args)` (array leaves traced, the rest static). Returns the
     `Program` and the `jax.stages.Compiled` to serialise, or `None` in its place where `fresh`
@@ -244,8 +267,9 @@ def compile_program(fn: Callable, *args, fresh: bool = False) -> tuple[Program, 
         return jax.tree.leaves(eqx.filter(out, eqx.is_array))
 
     lowered = jax.jit(flat).lower(*leaves)
+    options = compiler_options()
     before = _jax_cache_hits() if fresh else 0
-    compiled = lowered.compile()
+    compiled = _compile(lowered, options)
     program = Program(compiled, templates[0])
     if not fresh or _jax_cache_hits() == before:
         return program, compiled
@@ -253,7 +277,7 @@ def compile_program(fn: Callable, *args, fresh: bool = False) -> tuple[Program, 
         before = _jax_cache_hits()
         # JAX keeps each lowering's executable in memory and would hand back the first: an
         # option that changes no code (dumping is off) makes it another compilation.
-        again = lowered.compile(compiler_options=_FRESH_OPTIONS)
+        again = _compile(lowered, {**options, **_DUMP_OFF})
         if _jax_cache_hits() != before:  # served from JAX's cache after all: do not save it
             return program, None
     return program, again
