@@ -204,3 +204,21 @@ def test_clips_longer_than_max_clip_frames_are_not_filled(periodic):
     out = _call(skeljax.RepetitionFill(max_clip_frames=N - 1), *args)
     assert not np.asarray(out.filled).any()
     np.testing.assert_array_equal(np.asarray(out.positions), x)
+
+
+def test_long_clip_offset_search_in_blocks(periodic):
+    """A 450-frame clip (the offset search runs in two blocks of frames, padded): a gap planted
+    near the end is filled exactly from a repetition, the padded block rows change nothing."""
+    topo = periodic.topology
+    n = 450
+    clip = periodic.replace(positions=np.concatenate([periodic.positions[:90]] * 5),
+                            states=np.full((n, 21), 2, np.int8))
+    arm = [topo.index[n] for n in ("ElbowLeft", "WristLeft", "HandLeft")]
+    x, reliable = _gap(clip, 400, 430, arm)
+    out = _call(skeljax.RepetitionFill(), jnp.asarray(x), jnp.asarray(reliable), jnp.ones(n, bool), topo)
+    filled = np.asarray(out.filled)
+    assert filled[400:430][:, arm].all() and filled.sum() == 30 * len(arm)
+    err = np.linalg.norm(np.asarray(out.positions) - clip.positions, axis=-1)
+    assert err[400:430][:, arm].max() < 1e-6
+    chain = limb_chains(topo).index(tuple(topo.index[n] for n in ("ShoulderLeft", "ElbowLeft", "WristLeft", "HandLeft")))
+    assert (np.asarray(out.offset)[400:430, chain] % 90 == 0).all()
