@@ -217,14 +217,12 @@ class RepetitionFill(AbstractFill):
         m = reliable.astype(dtype)
         mf = (m[..., None] * local).reshape(n, -1)
         sq = m * jnp.sum(local * local, axis=-1)
-        zero = jnp.zeros_like(mf)
-        left = jnp.stack([jnp.concatenate([sq, m, mf], 1), jnp.concatenate([m, zero[:, : m.shape[1]] , zero], 1)])
-        right = jnp.stack([jnp.concatenate([m, sq, -2.0 * mf], 1), jnp.concatenate([m, zero[:, : m.shape[1]], zero], 1)])
-        pair = jnp.einsum("bik,bjk->bij", left, right)
+        dist = sq @ m.T + m @ sq.T - 2.0 * mf @ mf.T
+        count = m @ m.T
         offsets = (n - 1) - jnp.arange(2 * n - 1)
-        # Cumulative sums over τ along each offset's diagonal, [frames + 1, offsets, 2].
-        c_pair = jnp.cumsum(jnp.concatenate([jnp.zeros((2, 1, 2 * n - 1), dtype), _diagonals(pair)], 1), 1)
-        c_pair = jnp.moveaxis(c_pair, 0, -1)
+        # Cumulative sums over τ along each offset's diagonal, [frames + 1, offsets].
+        c_dist = jnp.cumsum(jnp.concatenate([jnp.zeros((1, 2 * n - 1), dtype), _diagonals(dist)], 0), 0)
+        c_count = jnp.cumsum(jnp.concatenate([jnp.zeros((1, 2 * n - 1), dtype), _diagonals(count)], 0), 0)
 
         failed = jnp.any(~reliable[:, None, :] & jnp.asarray(tab.chain_of)[None], axis=-1) & frame_mask[:, None]
         s, e = stretch_bounds(failed)
@@ -238,8 +236,8 @@ class RepetitionFill(AbstractFill):
         def search(rows):
             """One frame's best offset per chain: `rows` = (s, e, a, b) `[chains]`."""
             s_t, e_t, a_t, b_t = rows
-            window = c_pair[b_t] - c_pair[a_t]  # [chains, offsets, 2]
-            total, cnt = window[..., 0], window[..., 1]
+            total = c_dist[b_t] - c_dist[a_t]  # [chains, offsets]
+            cnt = c_count[b_t] - c_count[a_t]
             cover = cnt / jnp.maximum(c_counts[b_t, 0] - c_counts[a_t, 0], 1.0)[:, None]
             cost = jnp.sqrt(jnp.maximum(total, 0.0) / jnp.maximum(cnt, 1.0))
             # A source stretch must be real frames with the chain reliable (no failed or padded frame).
