@@ -35,7 +35,10 @@ stage (not in the paper) runs after trust detection and before the solve:
 
 The fill enters the energy as the prediction of those joint-frames (`PredictionTerm`'s `p`) with
 weight `u = weight`, and as their initial guess. Everything is a pure function of arrays
-(jittable, `vmap`-able; O(frames² · joints) for the matching); padded frames are never sources.
+(jittable, `vmap`-able; O(frames² · joints) time and O(frames²) memory for the matching, its
+per-frame offset search run in blocks of frames); padded frames are never sources. Per-joint
+loops over the chains are static index tables (`_tables`), not updates unrolled into the traced
+program: XLA compiles one kernel per unfused update, and compile time follows the kernel count.
 """
 
 from __future__ import annotations
@@ -175,7 +178,7 @@ class RepetitionFill(AbstractFill):
     `min_disagreement` (m, 0.12; `inf`, 0 and 0 switch them off); `margin` (static, frames of
     context each side, 8); `max_frames` (static, longest stretch filled, 90); `max_clip_frames`
     (static, 1200: a longer clip, padding included, is not filled at all, since the matching's
-    memory grows with frames², measured ≈ 95 MB of temporaries at 600 frames).
+    memory grows with frames², measured 52 MB of XLA temporaries at 1 200 frames in float32).
     """
 
     weight: Float[Array, ""] = eqx.field(default=1.0, converter=_scalar)
