@@ -216,7 +216,9 @@ def run_refine_arrays(arrays: ClipArrays, config: RefineConfig, topology: Topolo
     """`refine_arrays(arrays, config, topology)`, its executable taken from the program store
     (`_programs`: kept on disk, so a new process neither traces nor compiles it again) where
     the store is on and the configuration can be keyed; else through `jax.jit` (and JAX's
-    compilation cache). Same program, same results."""
+    compilation cache). The same computation; the store compiles with `_programs.CPU_COMPILER_OPTIONS`
+    (XLA:CPU's older fusion emitters, twice as fast to compile), so the two paths agree to the
+    solver's rounding spread (float32: ≤ 0.73 mm on a 100-frame clip, README "Compiled once")."""
     store = program_store()
     key = None if store is None else program_key("refine_arrays", arrays, config, topology)
     if key is None:
