@@ -59,7 +59,24 @@ import accuracy  # clip generation and severity presets shared with the accuracy
 from skeljax import RefineConfig, search, synth
 from skeljax.search import WINDOWS
 
-CANDIDATES = ("gcv", "sure", "holdout", "block_holdout")
+CANDIDATES = ("gcv", "sure", "discrepancy", "holdout", "block_holdout")
+INFLUENCE = ("gcv", "sure", "discrepancy")
+# Variants recomputed from the saved statistics of one solve (no solves of their own): row label →
+# (the criterion whose statistics they take, the variant). Tuned factors (tau) are marked as such.
+VARIANTS = {
+    "sure[per joint]": ("sure", search.SURE(per_joint=True)),
+    "discrepancy[per joint]": ("sure", search.Discrepancy(per_joint=True)),
+    "discrepancy[τ=2]": ("sure", search.Discrepancy(tau=2.0)),
+    "discrepancy[τ=4]": ("sure", search.Discrepancy(tau=4.0)),
+    "discrepancy[per joint, τ=2]": ("sure", search.Discrepancy(per_joint=True, tau=2.0)),
+}
+# Picks that take each weight from a different criterion: label → (λ2's criterion, λ_accel's).
+AXIS_SPLITS = {
+    "split[λ2: block_holdout, λacc: gcv]": ("block_holdout", "gcv"),
+    "split[λ2: gcv, λacc: block_holdout]": ("gcv", "block_holdout"),
+    "split[λ2: block_holdout, λacc: sure[per joint]]": ("block_holdout", "sure[per joint]"),
+    "split[λ2: sure[per joint], λacc: block_holdout]": ("sure[per joint]", "block_holdout"),
+}
 # Significance levels of the `SignificancePick` rules reported beside every candidate's minimum.
 ALPHAS = (0.05, 0.2)
 
@@ -75,14 +92,14 @@ def rules(alphas, windows=(False, True)) -> dict:
 
 def candidates(names, probes: int, block: int) -> list:
     make = {"gcv": lambda: search.GCV(probes_=probes), "sure": lambda: search.SURE(probes_=probes),
-            "holdout": search.PointHoldout, "block_holdout": lambda: search.BlockHoldout(block=block)}
+            "discrepancy": lambda: search.Discrepancy(probes_=probes), "holdout": search.PointHoldout, "block_holdout": lambda: search.BlockHoldout(block=block)}
     return [make[n]() for n in names]
 
 
 def run(data: Path, quick: bool, ratios, accel_ratios, probes: int, blocks, strategy: str,
-        names=CANDIDATES, alphas=ALPHAS, severities=None, log=print, partial=None) -> dict:
+        names=CANDIDATES, alphas=ALPHAS, severities=None, log=print, partial=None, stride: int = 1) -> dict:
     t0 = time.perf_counter()
-    segments = accuracy.load_segments(data, quick)
+    segments = accuracy.load_segments(data, quick)[::stride]
     config = RefineConfig()
     l1 = float(config.lambda1)
     axes = {"lambda2": [r * l1 for r in ratios], "lambda_accel": [a * l1 for a in accel_ratios]}
@@ -93,6 +110,7 @@ def run(data: Path, quick: bool, ratios, accel_ratios, probes: int, blocks, stra
     out, units = {}, {}
     result = {
         "quick": quick,
+        "stride": stride,
         "segments": [{"name": s.name, "frames": s.clean.n_frames} for s in segments],
         "ratios": list(ratios),
         "accel_ratios": list(accel_ratios),
@@ -134,7 +152,11 @@ def run(data: Path, quick: bool, ratios, accel_ratios, probes: int, blocks, stra
                 units[f"{severity}/{label}/num"], units[f"{severity}/{label}/den"] = u
             units[f"{severity}/{label}/values"] = gg.all_values[name]
             units[f"{severity}/{label}/per_clip"] = gg.all_per_clip[name]
-        rows = table_rows(units, severity, list(grids), alphas, g.weights, l1, default)
+            if name in INFLUENCE:  # [*grid, clips, k]: the variants recompute their values from these
+                units[f"{severity}/{label}/stats"] = gg.all_statistics[name]
+        add_variants(units, severity)
+        labels = list(grids) + [v for v in VARIANTS if f"{severity}/{v}/values" in units]
+        rows = table_rows(units, severity, labels, alphas, g.weights, l1, default)
         out[severity] = {
             "raw_mpjpe_mm": 1e3 * g.baseline["mpjpe"],
             "default_mpjpe_mm": 1e3 * default,
@@ -150,6 +172,27 @@ def run(data: Path, quick: bool, ratios, accel_ratios, probes: int, blocks, stra
             partial(result, units)
     result["wall_seconds"] = time.perf_counter() - t0
     return result, units
+
+
+def add_variants(units: dict, severity: str) -> None:
+    """The `VARIANTS`' values and per-clip values, from their source criterion's statistics."""
+    for label, (source, crit) in VARIANTS.items():
+        st = units.get(f"{severity}/{source}/stats")
+        if st is None:
+            continue
+        units[f"{severity}/{label}/values"] = crit.value(st.sum(axis=-2))
+        units[f"{severity}/{label}/per_clip"] = crit.value(st)
+
+
+def split_pick(units: dict, severity: str, lam2_from: str, accel_from: str) -> tuple[int, int] | None:
+    """λ_accel from the minimum of `accel_from`, then λ2 from `lam2_from`'s minimum at that λ_accel
+    (grids `[λ2, λ_accel]`); None where either is missing."""
+    a, b = units.get(f"{severity}/{accel_from}/values"), units.get(f"{severity}/{lam2_from}/values")
+    if a is None or b is None:
+        return None
+    j = np.unravel_index(int(np.nanargmin(np.where(np.isfinite(a), a, np.nan))), a.shape)[1]
+    i = int(np.nanargmin(np.where(np.isfinite(b[:, j]), b[:, j], np.nan)))
+    return i, int(j)
 
 
 def table_rows(units: dict, severity: str, labels, alphas, weights: dict, l1: float, default: float,
@@ -176,6 +219,20 @@ def table_rows(units: dict, severity: str, labels, alphas, weights: dict, l1: fl
             "on_edge": any(i in (0, n - 1) for i, n in zip(idx, v.shape)),
             "values": [[None if not np.isfinite(x) else float(x) for x in row] for row in v],
         }
+    for label, (lam2_from, accel_from) in AXIS_SPLITS.items():
+        idx = split_pick(units, severity, lam2_from, accel_from)
+        if idx is None:
+            continue
+        rows[label] = {
+            "criterion": label,
+            "rule": "MinimumPick per axis",
+            "pick": {"lambda2_over_lambda1": float(weights["lambda2"][idx]) / l1,
+                     "lambda_accel_over_lambda1": float(weights["lambda_accel"][idx]) / l1},
+            "mpjpe_mm": 1e3 * float(gt[idx]),
+            "ratio_to_best": float(gt[idx]) / best,
+            "ratio_to_default": float(gt[idx]) / default,
+            "on_edge": any(i in (0, n - 1) for i, n in zip(idx, gt.shape)),
+        }
     return rows
 
 
@@ -186,7 +243,9 @@ def repick(result: dict, units: dict, alphas, windows=(False, True)) -> dict:
     weights = {"lambda2": mesh[0], "lambda_accel": mesh[1]}
     for sev, r in result["results"].items():
         labels = [k.split("/")[1] for k in units if k.startswith(f"{sev}/") and k.endswith("/values")]
+        add_variants(units, sev)
         labels = [k for k in labels if k != "mpjpe"]
+        labels += [v for v in VARIANTS if f"{sev}/{v}/values" in units and v not in labels]
         r["criteria"] = table_rows(units, sev, labels, alphas, weights, l1, r["default_mpjpe_mm"] / 1e3, windows)
     result["alphas"] = list(alphas)
     return result
@@ -255,6 +314,7 @@ def main(argv=None) -> int:
                    help="with --repick: only the rules with clips as units (a units file without windows)")
     p.add_argument("--repick", action="store_true",
                    help="recompute the rows of <stem>.json from <stem>_units.npz (no solves)")
+    p.add_argument("--stride", type=int, default=1, help="every N-th segment only (a shorter run)")
     p.add_argument("--severities", nargs="+", choices=synth.SEVERITIES, default=None)
     p.add_argument("--probes", type=int, default=1)
     p.add_argument("--block", type=int, nargs="+", default=[10],
@@ -285,7 +345,8 @@ def main(argv=None) -> int:
         command = result.get("command", command)  # the run's own
     else:
         result, units = run(args.data, args.quick, args.ratios, args.accel_ratios, args.probes, args.block,
-                            args.strategy, args.criteria, args.alphas, args.severities, partial=write)
+                            args.strategy, args.criteria, args.alphas, args.severities, partial=write,
+                            stride=args.stride)
     write(result, units)
     if not args.no_write:
         print(f"wrote {args.out / (stem + '.md')}, .json and _units.npz ({result['wall_seconds']:.0f} s)")

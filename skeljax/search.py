@@ -81,6 +81,7 @@ __all__ = [
     "AbstractPickRule",
     "BlockHoldout",
     "BoneVariance",
+    "Discrepancy",
     "EnergyPerFrame",
     "GridResult",
     "GroundTruthError",
@@ -435,16 +436,38 @@ class AbstractInfluenceCriterion(AbstractCriterion):
         return self.probes_
 
     def statistics(self, lanes: Lanes) -> np.ndarray:
+        """`[L, 4 + 4·joints]`: the residual sum of squares (m²), the count of scored coordinates,
+        the influence trace and `n σ²` over the trusted joint-frames, then the same per joint with
+        each joint's own noise variance (`noise_variance` of that joint alone)."""
         m = lanes.reliable & lanes.valid
         r2 = ((lanes.positions - lanes.observed) ** 2).sum(axis=-1)
-        rss = np.where(m, r2, 0.0).sum(axis=(1, 2))
-        n = 3.0 * m.sum(axis=(1, 2))
-        div = np.where(m, lanes.divergence, 0.0).sum(axis=(1, 2))
-        return np.stack([rss, n, div, n * self.noise_variance(lanes)], axis=-1)
+        rss_j = np.where(m, r2, 0.0).sum(axis=1)
+        n_j = 3.0 * m.sum(axis=1)
+        div_j = np.where(m, lanes.divergence, 0.0).sum(axis=1)
+        n_lanes, n_joints = m.shape[0], m.shape[2]
+        s2_j = noise_variance(lanes.observed.transpose(0, 2, 1, 3).reshape(n_lanes * n_joints, -1, 1, 3),
+                              m.transpose(0, 2, 1).reshape(n_lanes * n_joints, -1, 1)).reshape(n_lanes, n_joints)
+        s2_j = np.where(np.isfinite(s2_j), s2_j, self.noise_variance(lanes)[:, None])
+        s2_j = self.per_joint_noise(lanes, s2_j)
+        n = n_j.sum(axis=1)
+        total = np.stack([rss_j.sum(axis=1), n, div_j.sum(axis=1), n * self.noise_variance(lanes)], axis=-1)
+        per_joint = np.stack([rss_j, n_j, div_j, np.where(n_j > 0, n_j * s2_j, 0.0)], axis=-1)
+        return np.concatenate([total, per_joint.reshape(n_lanes, -1)], axis=-1)
 
     def noise_variance(self, lanes: Lanes) -> np.ndarray:
         """Per-lane noise variance per coordinate (m²) that the criterion assumes."""
         return noise_variance(lanes.observed, lanes.reliable & lanes.valid)
+
+    def per_joint_noise(self, lanes: Lanes, estimate: np.ndarray) -> np.ndarray:
+        """`[L, joints]` noise variance per coordinate (m²) of each joint the criterion assumes
+        (default `estimate`: each joint's own `noise_variance`, the lane's where it has none)."""
+        return estimate
+
+    @staticmethod
+    def joint_sums(stats: np.ndarray) -> tuple[np.ndarray, ...]:
+        """`(rss_j, n_j, div_j, nσ²_j)` `[..., joints]` from statistics `[..., 4 + 4·joints]`."""
+        j = stats[..., 4:]
+        return j[..., 0::4], j[..., 1::4], j[..., 2::4], j[..., 3::4]
 
 
 class GCV(AbstractInfluenceCriterion):
@@ -463,10 +486,13 @@ class GCV(AbstractInfluenceCriterion):
 class SURE(AbstractInfluenceCriterion):
     """`"sure"`: Stein's unbiased risk estimate of the mean squared error to the truth,
     `(RSS − nσ² + 2σ² tr A)/n`, reported as the RMS joint error `sqrt(3·max(SURE, 0))` (m); σ is
-    `sigma` (m, per coordinate) or estimated from the observations (`noise_variance`)."""
+    `sigma` (m, per coordinate) or estimated from the observations (`noise_variance`). With
+    `per_joint`, each joint has its own σ_j (`noise_variance` of that joint; hands are noisier than
+    the torso): `Σ_j (RSS_j − n_j σ_j² + 2 σ_j² tr A_j) / n`."""
 
     probes_: int = 2
     sigma: float | None = None
+    per_joint: bool = False
     name: ClassVar[str] = "sure"
 
     def noise_variance(self, lanes):
@@ -474,7 +500,16 @@ class SURE(AbstractInfluenceCriterion):
             return np.full(lanes.positions.shape[0], float(self.sigma) ** 2)
         return noise_variance(lanes.observed, lanes.reliable & lanes.valid)
 
+    def per_joint_noise(self, lanes, estimate):
+        return estimate if self.sigma is None else np.full_like(estimate, float(self.sigma) ** 2)
+
     def value(self, stats):
+        if self.per_joint:  # heteroscedastic: Σ_j (RSS_j − n_j σ_j² + 2 σ_j² div_j) / n
+            rss, n, div, ns2 = self.joint_sums(stats)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                s2 = np.where(n > 0, ns2 / n, 0.0)
+                risk = (rss - ns2 + 2.0 * s2 * div).sum(axis=-1) / n.sum(axis=-1)
+                return np.sqrt(3.0 * np.maximum(risk, 0.0))
         rss, n, div, ns2 = stats[..., 0], stats[..., 1], stats[..., 2], stats[..., 3]
         with np.errstate(invalid="ignore", divide="ignore"):
             s2 = ns2 / n
@@ -482,6 +517,47 @@ class SURE(AbstractInfluenceCriterion):
 
     def baseline(self, scored):
         return None
+
+
+class Discrepancy(AbstractInfluenceCriterion):
+    """`"discrepancy"`: Morozov's discrepancy principle: of the points whose mean squared residual
+    to the trusted observations (m² per coordinate) stays within `tau` times the noise variance
+    estimated from the data (`noise_variance`, or `sigma` m), the one with the fewest effective
+    degrees of freedom `tr A / n` (the strongest regularisation; `tr A` from Hutchinson probes as
+    in `GCV`; with `per_joint`, the noise
+    level is each joint's own, as `SURE`'s). Value: `tr A / n` where admissible, else `1 + RSS / (n · tau · σ²)` (above every
+    admissible value, and lower the nearer the residual is to the noise level): a rule, not an
+    estimate of the error, so its pick is the minimum (`MinimumPick`)."""
+
+    probes_: int = 2
+    tau: float = 1.0
+    sigma: float | None = None
+    per_joint: bool = False
+    name: ClassVar[str] = "discrepancy"
+    unit: ClassVar[str] = ""
+
+    def __check_init__(self):
+        if not self.tau > 0.0:
+            raise ValueError(f"discrepancy tau must be > 0, got {self.tau}")
+
+    def noise_variance(self, lanes):
+        if self.sigma is not None:
+            return np.full(lanes.positions.shape[0], float(self.sigma) ** 2)
+        return noise_variance(lanes.observed, lanes.reliable & lanes.valid)
+
+    def per_joint_noise(self, lanes, estimate):
+        return estimate if self.sigma is None else np.full_like(estimate, float(self.sigma) ** 2)
+
+    def default_pick(self):
+        return MinimumPick()
+
+    def value(self, stats):
+        rss, n, div, ns2 = stats[..., 0], stats[..., 1], stats[..., 2], stats[..., 3]
+        if self.per_joint:  # the noise level Σ_j n_j σ_j² of each joint's own σ_j
+            ns2 = self.joint_sums(stats)[3].sum(axis=-1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            excess = rss / (self.tau * ns2)
+            return np.where(excess <= 1.0, div / n, 1.0 + excess)
 
 
 class BoneVariance(AbstractCriterion):
@@ -637,7 +713,8 @@ class SignificancePick(AbstractPickRule):
 
 
 CRITERION_TYPES: dict[str, type[AbstractCriterion]] = {
-    c.name: c for c in (GroundTruthError, GCV, SURE, BlockHoldout, PointHoldout, BoneVariance, EnergyPerFrame)
+    c.name: c for c in (GroundTruthError, GCV, SURE, Discrepancy, BlockHoldout, PointHoldout, BoneVariance,
+                        EnergyPerFrame)
 }
 # Names the functions below accept in place of a criterion object.
 CRITERIA = tuple(CRITERION_TYPES)
@@ -711,7 +788,9 @@ class GridResult:
       from `best_index` where the rule kept a weight at its configured value); `steps`: `[*grid]`
       each point's distance from the config's weights in grid steps (`grid_steps`);
       `all_units`: name → the criterion's units (`AbstractCriterion.units`: `[*grid, clips, U]`
-      numerators and denominators, or None), for `picked`.
+      numerators and denominators, or None), for `picked`; `all_statistics`: name → `[*grid,
+      clips, k]` each criterion's per-clip statistics (`AbstractCriterion.statistics`), from which
+      `value` recomputes it (e.g. another `tau` or `sigma`) without solving again.
     """
 
     criterion: str
@@ -739,6 +818,7 @@ class GridResult:
     minimum_index: tuple[int, ...] | None = None
     steps: np.ndarray | None = None
     all_units: dict[str, Any] = dataclasses.field(default_factory=dict)
+    all_statistics: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
 
     def picked(self, rule: AbstractPickRule, name: str | None = None) -> tuple[int, ...]:
         """The point `rule` picks from criterion `name`'s values (default the selecting one's),
@@ -1092,6 +1172,7 @@ def _evaluate(
         "values": {k: by_name[k].value(s.sum(axis=1)) for k, s in stats.items()},
         "per_clip": {k: by_name[k].value(s) for k, s in stats.items()},
         "units": {k: by_name[k].units(s) for k, s in stats.items()},
+        "statistics": stats,
         "baseline": baseline,
         "converged": converged,
         "solves": n_points * n_clips * len(groups),
@@ -1177,6 +1258,7 @@ def _grid_result(criterion: AbstractCriterion, l1, l2, shape, evaluated, n_clips
         minimum_index=tuple(int(i) for i in minimum),
         steps=steps,
         all_units=all_units,
+        all_statistics={k: cut(st) for k, st in evaluated.get("statistics", {}).items()},
     )
 
 

@@ -231,8 +231,39 @@ def test_gcv_and_sure_formulas_on_known_statistics():
     assert np.sqrt(est[0]) == pytest.approx(0.004, rel=0.1)
 
 
+def test_per_joint_sure_and_discrepancy_on_known_statistics():
+    rng = np.random.default_rng(1)
+    t = np.linspace(0, 1, 300)[None, :, None, None]
+    motion = np.sin(2 * np.pi * t) * np.ones((1, 300, 21, 3))
+    sigma = np.where(np.arange(21) < 10, 0.002, 0.008)[None, None, :, None]  # two noise levels
+    obs = motion + sigma * rng.normal(size=motion.shape)
+    fit = 0.5 * obs + 0.5 * motion  # residual (y − x̂) = noise / 2; tr A: 1/2 per coordinate
+    lanes = _lanes(fit, obs, np.full((1, 300, 21), 1.5), np.ones((1, 300, 21), bool))
+    st = search.SURE(per_joint=True).statistics(lanes)
+    rss_j, n_j, _, ns2_j = search.SURE.joint_sums(st)
+    assert st.shape == (1, 4 + 4 * 21) and rss_j.sum() == pytest.approx(st[0, 0])
+    # Each joint's own noise level is recovered (the lane's single one lies between the two).
+    np.testing.assert_allclose(np.sqrt(ns2_j / n_j)[0], sigma.ravel(), rtol=0.15)
+    # The true risk of x̂ = (y + x) / 2 is σ²/4 per coordinate: per-joint SURE finds it.
+    true = np.sqrt(3 * np.mean(sigma.ravel() ** 2) / 4)
+    assert search.SURE(per_joint=True).value(st)[0] == pytest.approx(true, rel=0.15)
+    # Discrepancy: the residual σ²/4 is within τ σ² for τ ≥ 1/4 (value tr A / n = 1/2), beyond it below.
+    assert search.Discrepancy(per_joint=True).value(st)[0] == pytest.approx(0.5)
+    assert search.Discrepancy(per_joint=True, tau=0.2).value(st)[0] == pytest.approx(1 + 0.25 / 0.2, rel=0.15)
+    assert search.Discrepancy.default_pick(search.Discrepancy()) == search.MinimumPick()
+    with pytest.raises(ValueError, match="tau"):
+        search.Discrepancy(tau=0.0)
+
+
+def test_cli_criterion_names_are_the_library_s():
+    from skeljax._cli.search import CRITERION_NAMES
+
+    assert CRITERION_NAMES == search.CRITERIA  # spelled out so that the parser does not import skeljax.search
+
+
 def test_criteria_by_name_and_report_only():
-    assert set(search.CRITERIA) >= {"mpjpe", "holdout", "block_holdout", "gcv", "sure", "bone_variance", "energy"}
+    assert set(search.CRITERIA) >= {"mpjpe", "holdout", "block_holdout", "gcv", "sure", "discrepancy",
+                                    "bone_variance", "energy"}
     assert isinstance(search.as_criterion("block_holdout", 0.2), search.BlockHoldout)
     assert search.as_criterion("block_holdout", 0.2).fraction == 0.2
     assert not search.BoneVariance.selects and not search.EnergyPerFrame.selects and search.GCV.selects

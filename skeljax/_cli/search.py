@@ -16,6 +16,10 @@ from ._common import (
     write_json,
 )
 
+# `skeljax.search.CRITERIA`, spelled out so that building the parser does not import skeljax.search
+# (~130 ms of every CLI start); tests/test_search.py checks that the two agree.
+CRITERION_NAMES = ("mpjpe", "gcv", "sure", "discrepancy", "block_holdout", "holdout", "bone_variance", "energy")
+
 # A trailing role word a file stem may carry: `take_raw.npz` pairs with `take_clean.npz` (and with `take.npz`).
 _ROLE_SUFFIX = re.compile(r"[_\-.](raw|noisy|input|clean|gt|truth|ground_truth|groundtruth|reference|ref)$", re.IGNORECASE)
 
@@ -493,8 +497,6 @@ def run(args) -> int:
 
 def register_parser(subparsers) -> None:
     """Register `skeljax search FILES… [--reference FILES…] [--ratios …] [--accel-ratios …] [-o results.json]`."""
-    from ..search import CRITERIA
-
     p = subparsers.add_parser(
         "search", help="choose λ2/λ1 and λ_accel/λ1: a batched grid search, with or without ground truth",
         description="Refine every body of FILES at each point of a λ2/λ1 × λ_accel/λ1 grid (λ1 fixed) in one "
@@ -512,7 +514,7 @@ def register_parser(subparsers) -> None:
                    help="λ2/λ1 values, or LO:HI:N for N log-spaced ones (default 1:1000:7)")
     p.add_argument("--accel-ratios", nargs="+", metavar="R",
                    help="λ_accel/λ1 values or LO:HI:N (default 0.25:4:5; one value fixes it)")
-    p.add_argument("--criterion", choices=CRITERIA,
+    p.add_argument("--criterion", choices=CRITERION_NAMES,
                    help="default: mpjpe with --reference, block_holdout without (bone_variance, energy: report only)")
     p.add_argument("--write-config", type=Path, metavar="FILE",
                    help="write the picked configuration (TOML for .toml, else JSON) for refine/batch --config")
