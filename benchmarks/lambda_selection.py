@@ -59,7 +59,7 @@ import accuracy  # clip generation and severity presets shared with the accuracy
 from skeljax import RefineConfig, search, synth
 from skeljax.search import WINDOWS
 
-CANDIDATES = ("gcv", "sure", "discrepancy", "holdout", "block_holdout")
+CANDIDATES = ("gcv", "sure", "discrepancy", "holdout", "block_holdout", "bracket")
 INFLUENCE = ("gcv", "sure", "discrepancy")
 # Variants recomputed from the saved statistics of one solve (no solves of their own): row label →
 # (the criterion whose statistics they take, the variant). Tuned factors (tau) are marked as such.
@@ -70,18 +70,23 @@ VARIANTS = {
     "discrepancy[τ=4]": ("sure", search.Discrepancy(tau=4.0)),
     "discrepancy[per joint, τ=2]": ("sure", search.Discrepancy(per_joint=True, tau=2.0)),
 }
-# Picks that take each weight from a different criterion: label → (λ2's criterion, λ_accel's).
+# Picks that take each weight from a different criterion: label → (λ_accel's criterion, λ2's). λ_accel
+# is the minimum of its criterion; λ2 is picked by the λ2 criterion within that λ_accel (its minimum,
+# and its `SignificancePick` anchored at the default λ2 there).
 AXIS_SPLITS = {
-    "split[λ2: block_holdout, λacc: gcv]": ("block_holdout", "gcv"),
-    "split[λ2: gcv, λacc: block_holdout]": ("gcv", "block_holdout"),
-    "split[λ2: block_holdout, λacc: sure[per joint]]": ("block_holdout", "sure[per joint]"),
-    "split[λ2: sure[per joint], λacc: block_holdout]": ("sure[per joint]", "block_holdout"),
+    "split[λacc: gcv, λ2: block_holdout]": ("gcv", "block_holdout"),
+    "split[λacc: sure[per joint], λ2: block_holdout]": ("sure[per joint]", "block_holdout"),
+    "split[λacc: block_holdout, λ2: gcv]": ("block_holdout", "gcv"),
 }
+# A bracket of two criteria biased in opposite directions on λ_accel (the influence criteria
+# under-smooth correlated noise, hidden blocks reward interpolating across gaps): λ_accel at the
+# mean of their minima's grid indices (rounded towards the default's), then λ2 as in AXIS_SPLITS.
+BRACKETS = {"bracket[λacc: gcv | block_holdout, λ2: block_holdout]": (("gcv", "block_holdout"), "block_holdout")}
 # Significance levels of the `SignificancePick` rules reported beside every candidate's minimum.
 ALPHAS = (0.05, 0.2)
 
 
-def rules(alphas, windows=(False, True)) -> dict:
+def rules(alphas, windows=(False,)) -> dict:
     """Row label suffix → pick rule."""
     out = {"": search.MinimumPick()}
     for a in alphas:
@@ -92,7 +97,9 @@ def rules(alphas, windows=(False, True)) -> dict:
 
 def candidates(names, probes: int, block: int) -> list:
     make = {"gcv": lambda: search.GCV(probes_=probes), "sure": lambda: search.SURE(probes_=probes),
-            "discrepancy": lambda: search.Discrepancy(probes_=probes), "holdout": search.PointHoldout, "block_holdout": lambda: search.BlockHoldout(block=block)}
+            "discrepancy": lambda: search.Discrepancy(probes_=probes), "holdout": search.PointHoldout,
+            "block_holdout": lambda: search.BlockHoldout(block=block),
+            "bracket": lambda: search.Bracket(under=search.GCV(probes_=probes), over=search.BlockHoldout(block=block))}
     return [make[n]() for n in names]
 
 
@@ -184,19 +191,56 @@ def add_variants(units: dict, severity: str) -> None:
         units[f"{severity}/{label}/per_clip"] = crit.value(st)
 
 
-def split_pick(units: dict, severity: str, lam2_from: str, accel_from: str) -> tuple[int, int] | None:
-    """λ_accel from the minimum of `accel_from`, then λ2 from `lam2_from`'s minimum at that λ_accel
-    (grids `[λ2, λ_accel]`); None where either is missing."""
-    a, b = units.get(f"{severity}/{accel_from}/values"), units.get(f"{severity}/{lam2_from}/values")
-    if a is None or b is None:
-        return None
-    j = np.unravel_index(int(np.nanargmin(np.where(np.isfinite(a), a, np.nan))), a.shape)[1]
-    i = int(np.nanargmin(np.where(np.isfinite(b[:, j]), b[:, j], np.nan)))
-    return i, int(j)
+def _argmin(v: np.ndarray) -> tuple[int, ...]:
+    return np.unravel_index(int(np.argmin(np.where(np.isfinite(v), v, np.inf))), v.shape)
+
+
+def slice_rows(units: dict, severity: str, weights: dict, l1: float, default: float, alphas) -> dict:
+    """Rows of the `AXIS_SPLITS` and `BRACKETS` picks (grids `[λ2, λ_accel]`)."""
+    gt = units[f"{severity}/mpjpe/values"]
+    best = float(np.nanmin(gt))
+    steps = units[f"{severity}/steps"]
+    accel = weights["lambda_accel"][0] / l1
+    j_default = int(np.argmin(np.abs(np.log(accel))))  # the default's λ_accel/λ1 = 1
+    choices = {}
+    for label, (accel_from, lam2_from) in AXIS_SPLITS.items():
+        if f"{severity}/{accel_from}/values" in units:
+            choices[label] = (int(_argmin(units[f"{severity}/{accel_from}/values"])[1]), lam2_from)
+    for label, (sources, lam2_from) in BRACKETS.items():
+        if all(f"{severity}/{c}/values" in units for c in sources):
+            js = [int(_argmin(units[f"{severity}/{c}/values"])[1]) for c in sources]
+            mean = float(np.mean(js))
+            j = int(np.floor(mean) if mean > j_default else np.ceil(mean))  # rounded towards the default
+            choices[label] = (j, lam2_from)
+    rows = {}
+    for label, (j, lam2_from) in choices.items():
+        if f"{severity}/{lam2_from}/values" not in units:
+            continue
+        v = units[f"{severity}/{lam2_from}/values"]
+        inside = np.zeros(v.shape, bool)
+        inside[:, j] = True
+        vs = np.where(inside, v, np.nan)
+        pc = np.where(inside[..., None], units[f"{severity}/{lam2_from}/per_clip"], np.nan)
+        u = ((units[f"{severity}/{lam2_from}/num"], units[f"{severity}/{lam2_from}/den"])
+             if f"{severity}/{lam2_from}/num" in units else None)
+        st = np.where(inside, steps, 1e9)  # the anchor: the default λ2 within the slice
+        for suffix, rule in rules(alphas, (False,)).items():
+            idx = search._pick(rule, vs, pc, u, st)
+            rows[label + suffix] = {
+                "criterion": label,
+                "rule": repr(rule),
+                "pick": {"lambda2_over_lambda1": float(weights["lambda2"][idx]) / l1,
+                         "lambda_accel_over_lambda1": float(weights["lambda_accel"][idx]) / l1},
+                "mpjpe_mm": 1e3 * float(gt[idx]),
+                "ratio_to_best": float(gt[idx]) / best,
+                "ratio_to_default": float(gt[idx]) / default,
+                "on_edge": any(i in (0, n - 1) for i, n in zip(idx, gt.shape)),
+            }
+    return rows
 
 
 def table_rows(units: dict, severity: str, labels, alphas, weights: dict, l1: float, default: float,
-               windows=(False, True)) -> dict:
+               windows=(False,)) -> dict:
     """One row per (criterion, pick rule), from the per-clip and per-unit arrays of `units`."""
     gt = units[f"{severity}/mpjpe/values"]
     best = float(np.nanmin(gt))
@@ -207,7 +251,8 @@ def table_rows(units: dict, severity: str, labels, alphas, weights: dict, l1: fl
         v = units[f"{severity}/{label}/values"]
         u = (units[f"{severity}/{label}/num"], units[f"{severity}/{label}/den"]) \
             if f"{severity}/{label}/num" in units else None
-        idx = search._pick(rule, v, units[f"{severity}/{label}/per_clip"], u, steps)
+        st = np.where(np.isfinite(v), steps, np.inf)  # as weight_grid: undefined points are never the anchor
+        idx = search._pick(rule, v, units[f"{severity}/{label}/per_clip"], u, st)
         rows[label + suffix] = {
             "criterion": label,
             "rule": repr(rule),
@@ -219,20 +264,7 @@ def table_rows(units: dict, severity: str, labels, alphas, weights: dict, l1: fl
             "on_edge": any(i in (0, n - 1) for i, n in zip(idx, v.shape)),
             "values": [[None if not np.isfinite(x) else float(x) for x in row] for row in v],
         }
-    for label, (lam2_from, accel_from) in AXIS_SPLITS.items():
-        idx = split_pick(units, severity, lam2_from, accel_from)
-        if idx is None:
-            continue
-        rows[label] = {
-            "criterion": label,
-            "rule": "MinimumPick per axis",
-            "pick": {"lambda2_over_lambda1": float(weights["lambda2"][idx]) / l1,
-                     "lambda_accel_over_lambda1": float(weights["lambda_accel"][idx]) / l1},
-            "mpjpe_mm": 1e3 * float(gt[idx]),
-            "ratio_to_best": float(gt[idx]) / best,
-            "ratio_to_default": float(gt[idx]) / default,
-            "on_edge": any(i in (0, n - 1) for i, n in zip(idx, gt.shape)),
-        }
+    rows.update(slice_rows(units, severity, weights, l1, default, alphas))
     return rows
 
 

@@ -81,6 +81,7 @@ __all__ = [
     "AbstractPickRule",
     "BlockHoldout",
     "BoneVariance",
+    "Bracket",
     "Discrepancy",
     "EnergyPerFrame",
     "GridResult",
@@ -92,6 +93,7 @@ __all__ = [
     "SignificancePick",
     "TuneResult",
     "as_criterion",
+    "bracket_level",
     "criterion_and_grad",
     "grid",
     "grid_steps",
@@ -560,6 +562,75 @@ class Discrepancy(AbstractInfluenceCriterion):
             return np.where(excess <= 1.0, div / n, 1.0 + excess)
 
 
+def bracket_level(under: np.ndarray, over: np.ndarray, axis: int, default: int) -> int:
+    """The grid index along `axis` between two criteria's minima (`under`'s and `over`'s, grids of
+    the same shape): the mean of their indices, rounded towards `default` (the config's index).
+    NaN values are never minima."""
+    def at_min(v):
+        v = np.asarray(v, dtype=np.float64)
+        return int(np.unravel_index(int(np.argmin(np.where(np.isfinite(v), v, np.inf))), v.shape)[axis])
+
+    mean = 0.5 * (at_min(under) + at_min(over))
+    return int(math.floor(mean) if mean > default else math.ceil(mean))
+
+
+class Bracket(AbstractCriterion):
+    """`"bracket"`: `weight` (λ_accel) between two criteria biased in opposite directions, the
+    others by one of them. On the benchmark clips the influence criteria (`under`, `GCV`)
+    under-smooth (they assume white noise; the jitter is temporally correlated) and hidden blocks
+    (`over`, `BlockHoldout`) over-smooth (they reward interpolating across a gap, not denoising the
+    observed frames): `weight`'s level is the mean of the two minima's grid indices, rounded towards
+    the config's (`bracket_level`); within that level the other weights are `over`'s pick (its
+    `default_pick`, anchored at the config's weights there). Value: `over`'s at that level, NaN
+    elsewhere. Needs both criteria's solves (with `GCV`: its Hutchinson probes); a grid without
+    `weight` as an axis reduces it to `over`. A heuristic measured on the benchmark
+    (benchmarks/results/lambda_selection.md), not an estimate of the error."""
+
+    under: AbstractCriterion = eqx.field(default_factory=lambda: GCV())
+    over: AbstractCriterion = eqx.field(default_factory=lambda: BlockHoldout())
+    weight: str = "lambda_accel"
+    name: ClassVar[str] = "bracket"
+
+    def components(self) -> tuple[AbstractCriterion, AbstractCriterion]:
+        """The criteria solved for it: `over` (the pick within the level) first, then `under`."""
+        return self.over, self.under
+
+    def share_key(self):
+        return None
+
+    def statistics(self, lanes):
+        raise TypeError("Bracket has no statistics of its own: weight_grid combines its components' values")
+
+    def value(self, stats):
+        raise TypeError("Bracket has no statistics of its own: weight_grid combines its components' values")
+
+    def default_pick(self):
+        return self.over.default_pick()
+
+    def combine(self, evaluated: dict, names: list[str], shape: tuple[int, ...], points: dict) -> dict:
+        """`evaluated` (of `_evaluate`, over the grid's points then the config's) with this
+        criterion's values, per-clip values and units added under its name."""
+        n = int(np.prod(shape))
+        over, under = self.over.name, self.under.name
+        inside = np.ones(n + 1, bool)
+        if self.weight in names and shape[names.index(self.weight)] > 1:
+            axis = names.index(self.weight)
+            w = np.asarray(points[self.weight], dtype=np.float64)
+            levels = w[:n].reshape(shape)
+            along = np.moveaxis(levels, axis, 0).reshape(shape[axis], -1)[:, 0]  # the axis's values
+            default = int(np.argmin(np.abs(np.log(along) - math.log(w[n]))))
+            j = bracket_level(evaluated["values"][under][:n].reshape(shape),
+                              evaluated["values"][over][:n].reshape(shape), axis, default)
+            inside[:n] = (np.indices(shape)[axis] == j).ravel()
+        out = dict(evaluated)
+        out["values"] = {**evaluated["values"], self.name: np.where(inside, evaluated["values"][over], np.nan)}
+        out["per_clip"] = {**evaluated["per_clip"],
+                           self.name: np.where(inside[:, None], evaluated["per_clip"][over], np.nan)}
+        out["units"] = {**evaluated["units"], self.name: evaluated["units"][over]}
+        out["baseline"] = {**evaluated["baseline"], self.name: None}
+        return out
+
+
 class BoneVariance(AbstractCriterion):
     """`"bone_variance"` (report only): the paper's Fig. 11 number, the sum over bones of the
     variance over frames of the refined bone length (m²), averaged over clips. It falls as λ2/λ1
@@ -713,8 +784,8 @@ class SignificancePick(AbstractPickRule):
 
 
 CRITERION_TYPES: dict[str, type[AbstractCriterion]] = {
-    c.name: c for c in (GroundTruthError, GCV, SURE, Discrepancy, BlockHoldout, PointHoldout, BoneVariance,
-                        EnergyPerFrame)
+    c.name: c for c in (GroundTruthError, GCV, SURE, Discrepancy, BlockHoldout, PointHoldout, Bracket,
+                        BoneVariance, EnergyPerFrame)
 }
 # Names the functions below accept in place of a criterion object.
 CRITERIA = tuple(CRITERION_TYPES)
@@ -727,6 +798,8 @@ def as_criterion(criterion: AbstractCriterion | str, holdout_fraction: float = D
     if criterion not in CRITERION_TYPES:
         raise ValueError(f"criterion must be one of {CRITERIA} or an AbstractCriterion, got {criterion!r}")
     cls = CRITERION_TYPES[criterion]
+    if cls is Bracket:
+        return Bracket(over=BlockHoldout(fraction=holdout_fraction))
     return cls(fraction=holdout_fraction) if cls in (PointHoldout, BlockHoldout) else cls()
 
 
@@ -825,7 +898,9 @@ class GridResult:
         e.g. a report criterion's pick, or another rule's, without solving again."""
         name = self.criterion if name is None else name
         steps = np.zeros(self.values.shape) if self.steps is None else self.steps
-        return _pick(rule, self.all_values[name], self.all_per_clip[name], self.all_units.get(name), steps)
+        values = self.all_values[name]
+        steps = np.where(np.isfinite(values), steps, np.inf)  # undefined points are never the anchor
+        return _pick(rule, values, self.all_per_clip[name], self.all_units.get(name), steps)
 
     def near_best(self, tolerance: float = 0.01) -> np.ndarray:
         """Bool `[*grid]`: the points whose value is within `tolerance` (relative) of the lowest."""
@@ -932,10 +1007,15 @@ def _bone_variance(positions: np.ndarray, frame_mask: np.ndarray, topology: Topo
 def _criteria(criterion, references, holdout_fraction, report=()) -> list[AbstractCriterion]:
     """The selecting criterion, then what is reported beside it."""
     out = [as_criterion(criterion, holdout_fraction)]
+    parts = list(out[0].components()) if isinstance(out[0], Bracket) else []
     extra = [GroundTruthError()] if references is not None else []
-    for c in (*extra, *(as_criterion(r, holdout_fraction) for r in report), BoneVariance(), EnergyPerFrame()):
+    reported = [as_criterion(r, holdout_fraction) for r in report]
+    for c in (*parts, *extra, *reported, BoneVariance(), EnergyPerFrame()):
         if all(c.name != o.name for o in out):
             out.append(c)
+    for c in reported:  # a reported Bracket needs its parts' solves too
+        if isinstance(c, Bracket):
+            out += [p for p in c.components() if all(p.name != o.name for o in out)]
     return out
 
 
@@ -1102,6 +1182,7 @@ def _evaluate(
     float | None}, "converged": [points, clips]}` (convergence of the first criterion's solves).
     With `dask` (a `distributed.Client`) the blocks are solved on its workers (`skeljax._dask`)."""
     config = RefineConfig() if config is None else config
+    criteria = [c for c in criteria if not isinstance(c, Bracket)]  # combined from its parts' values
     if strategy not in ("vmap", "loop", "threads"):
         raise ValueError(f"strategy must be 'vmap', 'loop' or 'threads', got {strategy!r}")
     if not clips:
@@ -1228,7 +1309,8 @@ def _grid_result(criterion: AbstractCriterion, l1, l2, shape, evaluated, n_clips
 
     all_units = {k: None if u is None else (cut(u[0]), cut(u[1])) for k, u in evaluated["units"].items()}
     per_clip = evaluated["per_clip"][name][:n].reshape(*shape, n_clips)
-    best = _pick(pick, values, per_clip, all_units[name], steps)
+    # Points where the criterion is undefined (a Bracket's outside its level) are never the anchor.
+    best = _pick(pick, values, per_clip, all_units[name], np.where(np.isfinite(values), steps, np.inf))
     l1, l2 = np.asarray(l1)[:n].reshape(shape), np.asarray(l2)[:n].reshape(shape)
     with np.errstate(invalid="ignore", divide="ignore"):
         ratios = l2 / l1
@@ -1418,6 +1500,9 @@ def weight_grid(
                 clips, points, crit, references, config, seed=seed, bucket_sizes=bucket_sizes, chunk=chunk,
                 devices=devices, strategy=strategy, dask=client,
             )
+    for c in crit:
+        if isinstance(c, Bracket):
+            evaluated = c.combine(evaluated, names, mesh[0].shape, points)
     return _grid_result(crit[0], l1, l2, mesh[0].shape, evaluated, len(clips), time.perf_counter() - start,
                         points, extra_point=True, pick=pick)
 

@@ -117,3 +117,36 @@ def test_search_command_checks_the_pick_level(tmp_path):
     skeljax.write(tmp_path / "take.npz", noisy.clip)
     with pytest.raises(skeljax.InputError, match="--pick-alpha"):
         run_search([tmp_path / "take.npz"], pick_alpha=0.7, output=None)
+
+
+def test_bracket_level_is_the_rounded_mean_of_the_two_minima():
+    under = np.array([[1.0, 2.0, 3.0, 4.0, 5.0]] * 3)  # minimum at λ_accel index 0
+    over = np.array([[5.0, 4.0, 3.0, 2.0, 1.0]] * 3)  # at index 4
+    assert search.bracket_level(under, over, axis=1, default=2) == 2
+    over = np.array([[5.0, 4.0, 3.0, 1.0, 2.0]] * 3)  # index 3: mean 1.5, rounded towards the default
+    assert search.bracket_level(under, over, axis=1, default=2) == 2
+    assert search.bracket_level(under, over, axis=1, default=0) == 1
+    over[:, 0] = np.nan  # undefined values are never minima
+    assert search.bracket_level(over, over, axis=1, default=0) == 3
+
+
+def test_bracket_combines_its_parts_values_at_the_level():
+    shape = (3, 5)
+    l2, la = np.meshgrid([1.0, 5.0, 31.25], [0.25, 0.5, 1.0, 2.0, 4.0], indexing="ij")
+    points = {"lambda2": np.append(l2.ravel(), 5.0), "lambda_accel": np.append(la.ravel(), 1.0)}
+    under = np.tile([1.0, 2.0, 3.0, 4.0, 5.0], (3, 1))  # minimum at λ_accel 0.25
+    over = np.tile([5.0, 4.0, 2.0, 1.0, 3.0], (3, 1)) + np.array([[0.0], [-0.5], [0.1]])  # at 2, λ2 index 1
+    ev = {
+        "values": {"gcv": np.append(under.ravel(), 3.0), "block_holdout": np.append(over.ravel(), 1.5)},
+        "per_clip": {"gcv": np.append(under.ravel(), 3.0)[:, None], "block_holdout": np.append(over.ravel(), 1.5)[:, None]},
+        "units": {"gcv": None, "block_holdout": None},
+        "baseline": {"gcv": None, "block_holdout": None},
+    }
+    out = search.Bracket().combine(ev, ["lambda2", "lambda_accel"], shape, points)
+    v = out["values"]["bracket"][:15].reshape(shape)
+    # mean of indices 0 and 3 is 1.5, rounded towards the default's index 2: λ_accel/λ1 = 1
+    assert np.isfinite(v[:, 2]).all() and np.isnan(np.delete(v, 2, axis=1)).all()
+    np.testing.assert_array_equal(v[:, 2], over[:, 2])
+    assert out["values"]["bracket"][15] == 1.5  # the config's own point keeps its value
+    assert search.as_criterion("bracket", 0.2).over.fraction == 0.2
+    assert search.Bracket().default_pick() == search.SignificancePick()

@@ -18,7 +18,8 @@ from ._common import (
 
 # `skeljax.search.CRITERIA`, spelled out so that building the parser does not import skeljax.search
 # (~130 ms of every CLI start); tests/test_search.py checks that the two agree.
-CRITERION_NAMES = ("mpjpe", "gcv", "sure", "discrepancy", "block_holdout", "holdout", "bone_variance", "energy")
+CRITERION_NAMES = ("mpjpe", "gcv", "sure", "discrepancy", "block_holdout", "holdout", "bracket", "bone_variance",
+                   "energy")
 
 # A trailing role word a file stem may carry: `take_raw.npz` pairs with `take_clean.npz` (and with `take.npz`).
 _ROLE_SUFFIX = re.compile(r"[_\-.](raw|noisy|input|clean|gt|truth|ground_truth|groundtruth|reference|ref)$", re.IGNORECASE)
@@ -357,7 +358,7 @@ def run_search(
             "frames": int(sum(c.n_frames for c in clips)),
             "config": config.summary(),
             "criterion_options": {k: v for k, v in _options(crit).items()},
-            "holdout_fraction": holdout_fraction if criterion in ("holdout", "block_holdout") else None,
+            "holdout_fraction": holdout_fraction if criterion in ("holdout", "block_holdout", "bracket") else None,
             "seed": seed,
             "engine": engine,
             "rounds": rounds,
@@ -400,8 +401,17 @@ def _rounds(clips, refs, crit, config, l1, r2, ra, widen, seed, strategy, dask, 
 
 
 def _criterion(crit_type, holdout_fraction, probes, block):
-    from ..search import AbstractInfluenceCriterion, BlockHoldout, PointHoldout
+    from ..search import (
+        GCV,
+        AbstractInfluenceCriterion,
+        BlockHoldout,
+        Bracket,
+        PointHoldout,
+    )
 
+    if crit_type is Bracket:
+        return Bracket(under=_criterion(GCV, holdout_fraction, probes, block),
+                       over=_criterion(BlockHoldout, holdout_fraction, probes, block))
     if crit_type is BlockHoldout:
         return BlockHoldout(fraction=holdout_fraction, **({} if block is None else {"block": block}))
     if crit_type is PointHoldout:
@@ -414,7 +424,11 @@ def _criterion(crit_type, holdout_fraction, probes, block):
 def _options(crit) -> dict:
     import dataclasses
 
-    return {f.name: getattr(crit, f.name) for f in dataclasses.fields(crit)}
+    import equinox as eqx
+
+    # a part that is itself a criterion (a Bracket's): its class and options
+    return {f.name: ({"criterion": v.name, **_options(v)} if isinstance(v, eqx.Module) else v)
+            for f in dataclasses.fields(crit) for v in [getattr(crit, f.name)]}
 
 
 def _label(name: str) -> str:
