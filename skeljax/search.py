@@ -18,7 +18,11 @@ keeps the paper's 2-D (λ1, λ2) grid (λ1 = 0.2, λ2 = 8.25 was its outcome).
   divided by `(1 − tr A / n)²`, with the trace of the influence matrix `A = ∂x̂/∂y` estimated by
   Hutchinson probes through the differentiable solve; `SURE` (`"sure"`): Stein's unbiased risk
   estimate with the same trace and a noise level estimated from the observations
-  (`noise_variance`) or given. Both assume white noise.
+  (`noise_variance`) or given, with `per_joint` each joint's own. Both assume white noise.
+  `Discrepancy` (`"discrepancy"`): Morozov's principle, the strongest regularisation whose
+  residual stays within the noise level.
+- `Bracket` (`"bracket"`): λ_accel between the minima of two criteria biased in opposite
+  directions (`GCV` under-smooths, `BlockHoldout` over-smooths), λ2 by block holdout there.
 - `BoneVariance` (`"bone_variance"`), `EnergyPerFrame` (`"energy"`): report only (`selects` is
   False): the first always falls with λ2/λ1, the second scales with the weights.
 

@@ -328,6 +328,31 @@ def test_search_without_reference_picks_and_writes_a_config(tmp_path, pair):
         run_search([tmp_path / "take_raw.npz"], criterion="energy", write_config_to=tmp_path / "x.toml", output=None)
 
 
+@pytest.mark.slow  # GCV's probes compile a linearised solve (≈ 1 min on 2 cores): `pytest -m slow`
+def test_search_with_the_bracket_criterion(tmp_path, pair):
+    _, clip = pair
+    skeljax.write(tmp_path / "take.npz", clip)
+    log = tmp_path / "log.txt"
+    with open(log, "w") as fh:
+        rc = run_search([tmp_path / "take.npz"], criterion="bracket", ratios=[2.0, 8.0], accel_ratios=[0.5, 1.0, 2.0],
+                        widen=0, probes=1, output=tmp_path / "b.json", config=TIGHT,
+                        write_config_to=tmp_path / "picked.toml", out=fh, strategy="loop")
+    assert rc == 0
+    data = json.loads((tmp_path / "b.json").read_text())
+    values = np.array([np.nan if v is None else v for v in data["values"]]).reshape(data["shape"])
+    level = np.isfinite(values).all(axis=0)
+    assert level.sum() == 1 and np.isnan(values[:, ~level]).all()  # one λ_accel level, chosen by the bracket
+    gcv = np.array(data["all_values"]["gcv"]).reshape(data["shape"])
+    bh = np.array(data["all_values"]["block_holdout"]).reshape(data["shape"])
+    j = search.bracket_level(gcv, bh, axis=1, default=1)
+    assert level[j]
+    np.testing.assert_allclose(values[:, j], bh[:, j])
+    assert data["best"]["index"][1] == j
+    assert data["criterion_options"]["over"]["criterion"] == "block_holdout"
+    picked = skeljax.RefineConfig.load(tmp_path / "picked.toml")
+    assert float(picked.lambda_accel) == pytest.approx(data["best"]["weights"]["lambda_accel"])
+
+
 def test_pairing_by_stem(tmp_path):
     from skeljax._cli.search import pair_key, pair_references
 
