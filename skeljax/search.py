@@ -11,7 +11,7 @@ keeps the paper's 2-D (λ1, λ2) grid (λ1 = 0.2, λ2 = 8.25 was its outcome).
 
 - `GroundTruthError` (`"mpjpe"`): mean per-joint position error (m) against ground-truth
   `references`. Use it whenever ground truth exists.
-- `BlockHoldout` (`"block_holdout"`, the default of `skeljax search` without references): hide
+- `BlockHoldout` (`"block_holdout"`): hide
   blocks of 10 frames of single joints, score the refinement's distance to them; `PointHoldout`
   (`"holdout"`) hides single joint-frames instead (it rewards the least smoothing).
 - `GCV` (`"gcv"`): generalised cross-validation, the residual to the trusted observations
@@ -21,8 +21,9 @@ keeps the paper's 2-D (λ1, λ2) grid (λ1 = 0.2, λ2 = 8.25 was its outcome).
   (`noise_variance`) or given, with `per_joint` each joint's own. Both assume white noise.
   `Discrepancy` (`"discrepancy"`): Morozov's principle, the strongest regularisation whose
   residual stays within the noise level.
-- `Bracket` (`"bracket"`): λ_accel between the minima of two criteria biased in opposite
-  directions (`GCV` under-smooths, `BlockHoldout` over-smooths), λ2 by block holdout there.
+- `Bracket` (`"bracket"`, the default of `skeljax search` without references): λ_accel between
+  the minima of two criteria biased in opposite directions (`GCV` under-smooths, `BlockHoldout`
+  over-smooths), λ2 by block holdout there.
 - `BoneVariance` (`"bone_variance"`), `EnergyPerFrame` (`"energy"`): report only (`selects` is
   False): the first always falls with λ2/λ1, the second scales with the weights.
 
@@ -123,7 +124,7 @@ DEFAULT_ACCEL_RATIOS = tuple(float(r) for r in np.geomspace(0.25, 4.0, 5))
 DEFAULT_HOLDOUT_FRACTION = 0.1
 # The criterion `skeljax search` selects with when no ground truth is given
 # (benchmarks/results/lambda_selection.md).
-DEFAULT_CRITERION = "block_holdout"
+DEFAULT_CRITERION = "bracket"
 # Time windows per clip: the units over which a distance criterion's standard error is estimated.
 WINDOWS = 4
 

@@ -295,13 +295,14 @@ def test_search_without_reference_picks_and_writes_a_config(tmp_path, pair):
     skeljax.write(tmp_path / "take_clean.npz", clean)
     log = tmp_path / "log.txt"
     with open(log, "w") as fh:
-        rc = run_search([tmp_path / "take_raw.npz"], ratios=[2.0, 8.0], accel_ratios=[0.5, 2.0], widen=1,
+        rc = run_search([tmp_path / "take_raw.npz"], criterion="block_holdout", ratios=[2.0, 8.0],
+                        accel_ratios=[0.5, 2.0], widen=1,
                         output=tmp_path / "s.json", config=TIGHT, write_config_to=tmp_path / "picked.toml", out=fh,
                         strategy="loop")
     assert rc == 0
     text = log.read_text()
     data = json.loads((tmp_path / "s.json").read_text())
-    assert data["criterion"] == search.DEFAULT_CRITERION and data["selects"]
+    assert data["criterion"] == "block_holdout" and data["selects"]
     assert data["per_clip_best"][0]["weights"] and "lambda_accel" in data["weights"]
     assert set(data["within_1pct"]) == {"lambda2", "lambda_accel"}
     picked = skeljax.RefineConfig.load(tmp_path / "picked.toml")
@@ -334,11 +335,12 @@ def test_search_with_the_bracket_criterion(tmp_path, pair):
     skeljax.write(tmp_path / "take.npz", clip)
     log = tmp_path / "log.txt"
     with open(log, "w") as fh:
-        rc = run_search([tmp_path / "take.npz"], criterion="bracket", ratios=[2.0, 8.0], accel_ratios=[0.5, 1.0, 2.0],
+        rc = run_search([tmp_path / "take.npz"], ratios=[2.0, 8.0], accel_ratios=[0.5, 1.0, 2.0],  # the default
                         widen=0, probes=1, output=tmp_path / "b.json", config=TIGHT,
                         write_config_to=tmp_path / "picked.toml", out=fh, strategy="loop")
     assert rc == 0
     data = json.loads((tmp_path / "b.json").read_text())
+    assert data["criterion"] == search.DEFAULT_CRITERION == "bracket"
     values = np.array([np.nan if v is None else v for v in data["values"]]).reshape(data["shape"])
     level = np.isfinite(values).all(axis=0)
     assert level.sum() == 1 and np.isnan(values[:, ~level]).all()  # one λ_accel level, chosen by the bracket

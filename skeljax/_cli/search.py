@@ -253,7 +253,7 @@ def run_search(
 
     `criterion` defaults to `"mpjpe"` with `references` (files of ground-truth positions, paired
     with the inputs by file stem, or by position with `pair_by_position`), `DEFAULT_CRITERION`
-    (`"block_holdout"`) without.
+    (`"bracket"`) without.
     `ratios`/`accel_ratios`: λ2/λ1 and λ_accel/λ1 values (`accel_ratios` of one value fixes it;
     default `DEFAULT_SEARCH_RATIOS` × `DEFAULT_ACCEL_RATIOS`). When the best sits on the grid's
     edge the grid is widened there up to `widen` times. `dask`: solve on a Dask cluster (`local:N`,
@@ -445,11 +445,13 @@ def _print_table(result, clips, crit, config, l1, out) -> None:
     import numpy as np
 
     unit = result.unit
-    names = [result.criterion] + [k for k in ("mpjpe", "bone_variance", "energy")
+    parts = ("block_holdout", "gcv") if result.criterion == "bracket" else ()  # what the bracket combines
+    names = [result.criterion] + [k for k in (*parts, "mpjpe", "bone_variance", "energy")
                                   if k in result.all_values and k != result.criterion]
     heads = {"mpjpe": "MPJPE (mm)", "holdout": "holdout (mm)", "block_holdout": "block hold (mm)",
-             "gcv": "GCV (mm)", "sure": "SURE (mm)", "bone_variance": "bone var (m²)", "energy": "energy/frame"}
-    in_mm = {"mpjpe", "holdout", "block_holdout", "gcv", "sure"}
+             "gcv": "GCV (mm)", "sure": "SURE (mm)", "bracket": "bracket (mm)", "bone_variance": "bone var (m²)",
+             "energy": "energy/frame"}
+    in_mm = {"mpjpe", "holdout", "block_holdout", "gcv", "sure", "bracket"}
     accel = "lambda_accel" in result.weights
     print(f"{len(clips)} clips, {sum(c.n_frames for c in clips)} frames; criterion {result.criterion}"
           f"{'' if result.selects else ' (report only: it cannot select)'}; λ1 = {l1:g}", file=out)
@@ -515,8 +517,8 @@ def register_parser(subparsers) -> None:
         "search", help="choose λ2/λ1 and λ_accel/λ1: a batched grid search, with or without ground truth",
         description="Refine every body of FILES at each point of a λ2/λ1 × λ_accel/λ1 grid (λ1 fixed) in one "
                     "batched computation and score it: against --reference ground truth (MPJPE) or, without "
-                    "one, by hiding blocks of 10 frames of single joints and scoring their prediction "
-                    "(block_holdout; gcv and sure estimate the risk through the solve instead).",
+                    "one, by bracket: λ_accel/λ1 between the picks of gcv (the risk through the solve) and "
+                    "block_holdout (hidden blocks of 10 frames of single joints), λ2/λ1 by block_holdout there.",
     )
     p.add_argument("files", nargs="+", type=Path, metavar="FILES")
     p.add_argument("--reference", nargs="+", type=Path, metavar="FILES",
@@ -529,7 +531,7 @@ def register_parser(subparsers) -> None:
     p.add_argument("--accel-ratios", nargs="+", metavar="R",
                    help="λ_accel/λ1 values or LO:HI:N (default 0.25:4:5; one value fixes it)")
     p.add_argument("--criterion", choices=CRITERION_NAMES,
-                   help="default: mpjpe with --reference, block_holdout without (bone_variance, energy: report only)")
+                   help="default: mpjpe with --reference, bracket without (bone_variance, energy: report only)")
     p.add_argument("--write-config", type=Path, metavar="FILE",
                    help="write the picked configuration (TOML for .toml, else JSON) for refine/batch --config")
     p.add_argument("--widen", type=int, default=2, metavar="N",
