@@ -15,8 +15,15 @@ every candidate criterion in one pass (`search.weight_grid(..., report=...)`):
 - `gcv`, `sure`: generalised cross-validation / Stein's unbiased risk estimate with the influence
   matrix trace from Hutchinson probes through the differentiable solve (forward mode, implicit
   function theorem); `sure` with the noise level estimated from the data (`noise_variance`);
-- `holdout`: single hidden joint-frames (the former default), `block_holdout`: hidden blocks of
-  `--block` frames of single joints.
+- `holdout`: single hidden joint-frames (the first default), `block_holdout`: hidden blocks of
+  `--block` frames of single joints;
+- `discrepancy`: Morozov's principle (the fewest degrees of freedom whose residual is within the
+  estimated noise level); `bracket` (the default of `skeljax search` without references): λ_accel
+  between gcv's and block_holdout's picks, λ2 by block_holdout there;
+- from the same solves, without solving again: `VARIANTS` (per-joint noise, other τ), the
+  `AXIS_SPLITS` (λ_accel from one criterion, λ2 from another) and `BRACKETS` rows.
+
+`--stride N` keeps every N-th segment (a shorter run; the result file says so in its command).
 
 **Reported** per severity and criterion: the pick, its ground-truth MPJPE, and its ratio to the
 ground-truth best of the grid and to the default configuration (the goal: within 2 % of the best,
@@ -29,7 +36,7 @@ criterion, as `skeljax search` picks one configuration for a dataset).
 level alpha, then the criterion's minimum; all from the same solves (`--repick`: again from the saved
 `<stem>_units.npz`, without solving).
 
-Run: `python benchmarks/lambda_selection.py [--quick] [--criteria block_holdout ...] [--alphas 0.05 0.2]
+Run: `python benchmarks/lambda_selection.py [--quick] [--stride 2] [--criteria block_holdout ...] [--alphas 0.05 0.2]
 [--severities mild ...] [--probes 2] [--block 10] [--stem NAME] [--out benchmarks/results]`; the
 JSON and Markdown are rewritten after every severity, the per-unit statistics go to
 `<stem>_units.npz` (for trying other pick rules offline).
