@@ -15,8 +15,15 @@ every candidate criterion in one pass (`search.weight_grid(..., report=...)`):
 - `gcv`, `sure`: generalised cross-validation / Stein's unbiased risk estimate with the influence
   matrix trace from Hutchinson probes through the differentiable solve (forward mode, implicit
   function theorem); `sure` with the noise level estimated from the data (`noise_variance`);
-- `holdout`: single hidden joint-frames (the former default), `block_holdout`: hidden blocks of
-  `--block` frames of single joints.
+- `holdout`: single hidden joint-frames (the first default), `block_holdout`: hidden blocks of
+  `--block` frames of single joints;
+- `discrepancy`: Morozov's principle (the fewest degrees of freedom whose residual is within the
+  estimated noise level); `bracket` (the default of `skeljax search` without references): λ_accel
+  between gcv's and block_holdout's picks, λ2 by block_holdout there;
+- from the same solves, without solving again: `VARIANTS` (per-joint noise, other τ), the
+  `AXIS_SPLITS` (λ_accel from one criterion, λ2 from another) and `BRACKETS` rows.
+
+`--stride N` keeps every N-th segment (a shorter run; the result file says so in its command).
 
 **Reported** per severity and criterion: the pick, its ground-truth MPJPE, and its ratio to the
 ground-truth best of the grid and to the default configuration (the goal: within 2 % of the best,
@@ -29,7 +36,7 @@ criterion, as `skeljax search` picks one configuration for a dataset).
 level alpha, then the criterion's minimum; all from the same solves (`--repick`: again from the saved
 `<stem>_units.npz`, without solving).
 
-Run: `python benchmarks/lambda_selection.py [--quick] [--criteria block_holdout ...] [--alphas 0.05 0.2]
+Run: `python benchmarks/lambda_selection.py [--quick] [--stride 2] [--criteria block_holdout ...] [--alphas 0.05 0.2]
 [--severities mild ...] [--probes 2] [--block 10] [--stem NAME] [--out benchmarks/results]`; the
 JSON and Markdown are rewritten after every severity, the per-unit statistics go to
 `<stem>_units.npz` (for trying other pick rules offline).
@@ -59,12 +66,34 @@ import accuracy  # clip generation and severity presets shared with the accuracy
 from skeljax import RefineConfig, search, synth
 from skeljax.search import WINDOWS
 
-CANDIDATES = ("gcv", "sure", "holdout", "block_holdout")
+CANDIDATES = ("gcv", "sure", "discrepancy", "holdout", "block_holdout", "bracket")
+INFLUENCE = ("gcv", "sure", "discrepancy")
+# Variants recomputed from the saved statistics of one solve (no solves of their own): row label →
+# (the criterion whose statistics they take, the variant). Tuned factors (tau) are marked as such.
+VARIANTS = {
+    "sure[per joint]": ("sure", search.SURE(per_joint=True)),
+    "discrepancy[per joint]": ("sure", search.Discrepancy(per_joint=True)),
+    "discrepancy[τ=2]": ("sure", search.Discrepancy(tau=2.0)),
+    "discrepancy[τ=4]": ("sure", search.Discrepancy(tau=4.0)),
+    "discrepancy[per joint, τ=2]": ("sure", search.Discrepancy(per_joint=True, tau=2.0)),
+}
+# Picks that take each weight from a different criterion: label → (λ_accel's criterion, λ2's). λ_accel
+# is the minimum of its criterion; λ2 is picked by the λ2 criterion within that λ_accel (its minimum,
+# and its `SignificancePick` anchored at the default λ2 there).
+AXIS_SPLITS = {
+    "split[λacc: gcv, λ2: block_holdout]": ("gcv", "block_holdout"),
+    "split[λacc: sure[per joint], λ2: block_holdout]": ("sure[per joint]", "block_holdout"),
+    "split[λacc: block_holdout, λ2: gcv]": ("block_holdout", "gcv"),
+}
+# A bracket of two criteria biased in opposite directions on λ_accel (the influence criteria
+# under-smooth correlated noise, hidden blocks reward interpolating across gaps): λ_accel at the
+# mean of their minima's grid indices (rounded towards the default's), then λ2 as in AXIS_SPLITS.
+BRACKETS = {"bracket[λacc: gcv | block_holdout, λ2: block_holdout]": (("gcv", "block_holdout"), "block_holdout")}
 # Significance levels of the `SignificancePick` rules reported beside every candidate's minimum.
 ALPHAS = (0.05, 0.2)
 
 
-def rules(alphas, windows=(False, True)) -> dict:
+def rules(alphas, windows=(False,)) -> dict:
     """Row label suffix → pick rule."""
     out = {"": search.MinimumPick()}
     for a in alphas:
@@ -75,14 +104,16 @@ def rules(alphas, windows=(False, True)) -> dict:
 
 def candidates(names, probes: int, block: int) -> list:
     make = {"gcv": lambda: search.GCV(probes_=probes), "sure": lambda: search.SURE(probes_=probes),
-            "holdout": search.PointHoldout, "block_holdout": lambda: search.BlockHoldout(block=block)}
+            "discrepancy": lambda: search.Discrepancy(probes_=probes), "holdout": search.PointHoldout,
+            "block_holdout": lambda: search.BlockHoldout(block=block),
+            "bracket": lambda: search.Bracket(under=search.GCV(probes_=probes), over=search.BlockHoldout(block=block))}
     return [make[n]() for n in names]
 
 
 def run(data: Path, quick: bool, ratios, accel_ratios, probes: int, blocks, strategy: str,
-        names=CANDIDATES, alphas=ALPHAS, severities=None, log=print, partial=None) -> dict:
+        names=CANDIDATES, alphas=ALPHAS, severities=None, log=print, partial=None, stride: int = 1) -> dict:
     t0 = time.perf_counter()
-    segments = accuracy.load_segments(data, quick)
+    segments = accuracy.load_segments(data, quick)[::stride]
     config = RefineConfig()
     l1 = float(config.lambda1)
     axes = {"lambda2": [r * l1 for r in ratios], "lambda_accel": [a * l1 for a in accel_ratios]}
@@ -93,6 +124,7 @@ def run(data: Path, quick: bool, ratios, accel_ratios, probes: int, blocks, stra
     out, units = {}, {}
     result = {
         "quick": quick,
+        "stride": stride,
         "segments": [{"name": s.name, "frames": s.clean.n_frames} for s in segments],
         "ratios": list(ratios),
         "accel_ratios": list(accel_ratios),
@@ -134,7 +166,11 @@ def run(data: Path, quick: bool, ratios, accel_ratios, probes: int, blocks, stra
                 units[f"{severity}/{label}/num"], units[f"{severity}/{label}/den"] = u
             units[f"{severity}/{label}/values"] = gg.all_values[name]
             units[f"{severity}/{label}/per_clip"] = gg.all_per_clip[name]
-        rows = table_rows(units, severity, list(grids), alphas, g.weights, l1, default)
+            if name in INFLUENCE:  # [*grid, clips, k]: the variants recompute their values from these
+                units[f"{severity}/{label}/stats"] = gg.all_statistics[name]
+        add_variants(units, severity)
+        labels = list(grids) + [v for v in VARIANTS if f"{severity}/{v}/values" in units]
+        rows = table_rows(units, severity, labels, alphas, g.weights, l1, default)
         out[severity] = {
             "raw_mpjpe_mm": 1e3 * g.baseline["mpjpe"],
             "default_mpjpe_mm": 1e3 * default,
@@ -152,8 +188,66 @@ def run(data: Path, quick: bool, ratios, accel_ratios, probes: int, blocks, stra
     return result, units
 
 
+def add_variants(units: dict, severity: str) -> None:
+    """The `VARIANTS`' values and per-clip values, from their source criterion's statistics."""
+    for label, (source, crit) in VARIANTS.items():
+        st = units.get(f"{severity}/{source}/stats")
+        if st is None:
+            continue
+        units[f"{severity}/{label}/values"] = crit.value(st.sum(axis=-2))
+        units[f"{severity}/{label}/per_clip"] = crit.value(st)
+
+
+def _argmin(v: np.ndarray) -> tuple[int, ...]:
+    return np.unravel_index(int(np.argmin(np.where(np.isfinite(v), v, np.inf))), v.shape)
+
+
+def slice_rows(units: dict, severity: str, weights: dict, l1: float, default: float, alphas) -> dict:
+    """Rows of the `AXIS_SPLITS` and `BRACKETS` picks (grids `[λ2, λ_accel]`)."""
+    gt = units[f"{severity}/mpjpe/values"]
+    best = float(np.nanmin(gt))
+    steps = units[f"{severity}/steps"]
+    accel = weights["lambda_accel"][0] / l1
+    j_default = int(np.argmin(np.abs(np.log(accel))))  # the default's λ_accel/λ1 = 1
+    choices = {}
+    for label, (accel_from, lam2_from) in AXIS_SPLITS.items():
+        if f"{severity}/{accel_from}/values" in units:
+            choices[label] = (int(_argmin(units[f"{severity}/{accel_from}/values"])[1]), lam2_from)
+    for label, (sources, lam2_from) in BRACKETS.items():
+        if all(f"{severity}/{c}/values" in units for c in sources):
+            js = [int(_argmin(units[f"{severity}/{c}/values"])[1]) for c in sources]
+            mean = float(np.mean(js))
+            j = int(np.floor(mean) if mean > j_default else np.ceil(mean))  # rounded towards the default
+            choices[label] = (j, lam2_from)
+    rows = {}
+    for label, (j, lam2_from) in choices.items():
+        if f"{severity}/{lam2_from}/values" not in units:
+            continue
+        v = units[f"{severity}/{lam2_from}/values"]
+        inside = np.zeros(v.shape, bool)
+        inside[:, j] = True
+        vs = np.where(inside, v, np.nan)
+        pc = np.where(inside[..., None], units[f"{severity}/{lam2_from}/per_clip"], np.nan)
+        u = ((units[f"{severity}/{lam2_from}/num"], units[f"{severity}/{lam2_from}/den"])
+             if f"{severity}/{lam2_from}/num" in units else None)
+        st = np.where(inside, steps, 1e9)  # the anchor: the default λ2 within the slice
+        for suffix, rule in rules(alphas, (False,)).items():
+            idx = search._pick(rule, vs, pc, u, st)
+            rows[label + suffix] = {
+                "criterion": label,
+                "rule": repr(rule),
+                "pick": {"lambda2_over_lambda1": float(weights["lambda2"][idx]) / l1,
+                         "lambda_accel_over_lambda1": float(weights["lambda_accel"][idx]) / l1},
+                "mpjpe_mm": 1e3 * float(gt[idx]),
+                "ratio_to_best": float(gt[idx]) / best,
+                "ratio_to_default": float(gt[idx]) / default,
+                "on_edge": any(i in (0, n - 1) for i, n in zip(idx, gt.shape)),
+            }
+    return rows
+
+
 def table_rows(units: dict, severity: str, labels, alphas, weights: dict, l1: float, default: float,
-               windows=(False, True)) -> dict:
+               windows=(False,)) -> dict:
     """One row per (criterion, pick rule), from the per-clip and per-unit arrays of `units`."""
     gt = units[f"{severity}/mpjpe/values"]
     best = float(np.nanmin(gt))
@@ -164,7 +258,8 @@ def table_rows(units: dict, severity: str, labels, alphas, weights: dict, l1: fl
         v = units[f"{severity}/{label}/values"]
         u = (units[f"{severity}/{label}/num"], units[f"{severity}/{label}/den"]) \
             if f"{severity}/{label}/num" in units else None
-        idx = search._pick(rule, v, units[f"{severity}/{label}/per_clip"], u, steps)
+        st = np.where(np.isfinite(v), steps, np.inf)  # as weight_grid: undefined points are never the anchor
+        idx = search._pick(rule, v, units[f"{severity}/{label}/per_clip"], u, st)
         rows[label + suffix] = {
             "criterion": label,
             "rule": repr(rule),
@@ -176,6 +271,7 @@ def table_rows(units: dict, severity: str, labels, alphas, weights: dict, l1: fl
             "on_edge": any(i in (0, n - 1) for i, n in zip(idx, v.shape)),
             "values": [[None if not np.isfinite(x) else float(x) for x in row] for row in v],
         }
+    rows.update(slice_rows(units, severity, weights, l1, default, alphas))
     return rows
 
 
@@ -186,7 +282,9 @@ def repick(result: dict, units: dict, alphas, windows=(False, True)) -> dict:
     weights = {"lambda2": mesh[0], "lambda_accel": mesh[1]}
     for sev, r in result["results"].items():
         labels = [k.split("/")[1] for k in units if k.startswith(f"{sev}/") and k.endswith("/values")]
+        add_variants(units, sev)
         labels = [k for k in labels if k != "mpjpe"]
+        labels += [v for v in VARIANTS if f"{sev}/{v}/values" in units and v not in labels]
         r["criteria"] = table_rows(units, sev, labels, alphas, weights, l1, r["default_mpjpe_mm"] / 1e3, windows)
     result["alphas"] = list(alphas)
     return result
@@ -255,6 +353,7 @@ def main(argv=None) -> int:
                    help="with --repick: only the rules with clips as units (a units file without windows)")
     p.add_argument("--repick", action="store_true",
                    help="recompute the rows of <stem>.json from <stem>_units.npz (no solves)")
+    p.add_argument("--stride", type=int, default=1, help="every N-th segment only (a shorter run)")
     p.add_argument("--severities", nargs="+", choices=synth.SEVERITIES, default=None)
     p.add_argument("--probes", type=int, default=1)
     p.add_argument("--block", type=int, nargs="+", default=[10],
@@ -285,7 +384,8 @@ def main(argv=None) -> int:
         command = result.get("command", command)  # the run's own
     else:
         result, units = run(args.data, args.quick, args.ratios, args.accel_ratios, args.probes, args.block,
-                            args.strategy, args.criteria, args.alphas, args.severities, partial=write)
+                            args.strategy, args.criteria, args.alphas, args.severities, partial=write,
+                            stride=args.stride)
     write(result, units)
     if not args.no_write:
         print(f"wrote {args.out / (stem + '.md')}, .json and _units.npz ({result['wall_seconds']:.0f} s)")

@@ -11,14 +11,19 @@ keeps the paper's 2-D (λ1, λ2) grid (λ1 = 0.2, λ2 = 8.25 was its outcome).
 
 - `GroundTruthError` (`"mpjpe"`): mean per-joint position error (m) against ground-truth
   `references`. Use it whenever ground truth exists.
-- `BlockHoldout` (`"block_holdout"`, the default of `skeljax search` without references): hide
+- `BlockHoldout` (`"block_holdout"`): hide
   blocks of 10 frames of single joints, score the refinement's distance to them; `PointHoldout`
   (`"holdout"`) hides single joint-frames instead (it rewards the least smoothing).
 - `GCV` (`"gcv"`): generalised cross-validation, the residual to the trusted observations
   divided by `(1 − tr A / n)²`, with the trace of the influence matrix `A = ∂x̂/∂y` estimated by
   Hutchinson probes through the differentiable solve; `SURE` (`"sure"`): Stein's unbiased risk
   estimate with the same trace and a noise level estimated from the observations
-  (`noise_variance`) or given. Both assume white noise.
+  (`noise_variance`) or given, with `per_joint` each joint's own. Both assume white noise.
+  `Discrepancy` (`"discrepancy"`): Morozov's principle, the strongest regularisation whose
+  residual stays within the noise level.
+- `Bracket` (`"bracket"`, the default of `skeljax search` without references): λ_accel between
+  the minima of two criteria biased in opposite directions (`GCV` under-smooths, `BlockHoldout`
+  over-smooths), λ2 by block holdout there.
 - `BoneVariance` (`"bone_variance"`), `EnergyPerFrame` (`"energy"`): report only (`selects` is
   False): the first always falls with λ2/λ1, the second scales with the weights.
 
@@ -81,6 +86,8 @@ __all__ = [
     "AbstractPickRule",
     "BlockHoldout",
     "BoneVariance",
+    "Bracket",
+    "Discrepancy",
     "EnergyPerFrame",
     "GridResult",
     "GroundTruthError",
@@ -91,6 +98,7 @@ __all__ = [
     "SignificancePick",
     "TuneResult",
     "as_criterion",
+    "bracket_level",
     "criterion_and_grad",
     "grid",
     "grid_steps",
@@ -116,7 +124,7 @@ DEFAULT_ACCEL_RATIOS = tuple(float(r) for r in np.geomspace(0.25, 4.0, 5))
 DEFAULT_HOLDOUT_FRACTION = 0.1
 # The criterion `skeljax search` selects with when no ground truth is given
 # (benchmarks/results/lambda_selection.md).
-DEFAULT_CRITERION = "block_holdout"
+DEFAULT_CRITERION = "bracket"
 # Time windows per clip: the units over which a distance criterion's standard error is estimated.
 WINDOWS = 4
 
@@ -435,16 +443,38 @@ class AbstractInfluenceCriterion(AbstractCriterion):
         return self.probes_
 
     def statistics(self, lanes: Lanes) -> np.ndarray:
+        """`[L, 4 + 4·joints]`: the residual sum of squares (m²), the count of scored coordinates,
+        the influence trace and `n σ²` over the trusted joint-frames, then the same per joint with
+        each joint's own noise variance (`noise_variance` of that joint alone)."""
         m = lanes.reliable & lanes.valid
         r2 = ((lanes.positions - lanes.observed) ** 2).sum(axis=-1)
-        rss = np.where(m, r2, 0.0).sum(axis=(1, 2))
-        n = 3.0 * m.sum(axis=(1, 2))
-        div = np.where(m, lanes.divergence, 0.0).sum(axis=(1, 2))
-        return np.stack([rss, n, div, n * self.noise_variance(lanes)], axis=-1)
+        rss_j = np.where(m, r2, 0.0).sum(axis=1)
+        n_j = 3.0 * m.sum(axis=1)
+        div_j = np.where(m, lanes.divergence, 0.0).sum(axis=1)
+        n_lanes, n_joints = m.shape[0], m.shape[2]
+        s2_j = noise_variance(lanes.observed.transpose(0, 2, 1, 3).reshape(n_lanes * n_joints, -1, 1, 3),
+                              m.transpose(0, 2, 1).reshape(n_lanes * n_joints, -1, 1)).reshape(n_lanes, n_joints)
+        s2_j = np.where(np.isfinite(s2_j), s2_j, self.noise_variance(lanes)[:, None])
+        s2_j = self.per_joint_noise(lanes, s2_j)
+        n = n_j.sum(axis=1)
+        total = np.stack([rss_j.sum(axis=1), n, div_j.sum(axis=1), n * self.noise_variance(lanes)], axis=-1)
+        per_joint = np.stack([rss_j, n_j, div_j, np.where(n_j > 0, n_j * s2_j, 0.0)], axis=-1)
+        return np.concatenate([total, per_joint.reshape(n_lanes, -1)], axis=-1)
 
     def noise_variance(self, lanes: Lanes) -> np.ndarray:
         """Per-lane noise variance per coordinate (m²) that the criterion assumes."""
         return noise_variance(lanes.observed, lanes.reliable & lanes.valid)
+
+    def per_joint_noise(self, lanes: Lanes, estimate: np.ndarray) -> np.ndarray:
+        """`[L, joints]` noise variance per coordinate (m²) of each joint the criterion assumes
+        (default `estimate`: each joint's own `noise_variance`, the lane's where it has none)."""
+        return estimate
+
+    @staticmethod
+    def joint_sums(stats: np.ndarray) -> tuple[np.ndarray, ...]:
+        """`(rss_j, n_j, div_j, nσ²_j)` `[..., joints]` from statistics `[..., 4 + 4·joints]`."""
+        j = stats[..., 4:]
+        return j[..., 0::4], j[..., 1::4], j[..., 2::4], j[..., 3::4]
 
 
 class GCV(AbstractInfluenceCriterion):
@@ -463,10 +493,13 @@ class GCV(AbstractInfluenceCriterion):
 class SURE(AbstractInfluenceCriterion):
     """`"sure"`: Stein's unbiased risk estimate of the mean squared error to the truth,
     `(RSS − nσ² + 2σ² tr A)/n`, reported as the RMS joint error `sqrt(3·max(SURE, 0))` (m); σ is
-    `sigma` (m, per coordinate) or estimated from the observations (`noise_variance`)."""
+    `sigma` (m, per coordinate) or estimated from the observations (`noise_variance`). With
+    `per_joint`, each joint has its own σ_j (`noise_variance` of that joint; hands are noisier than
+    the torso): `Σ_j (RSS_j − n_j σ_j² + 2 σ_j² tr A_j) / n`."""
 
     probes_: int = 2
     sigma: float | None = None
+    per_joint: bool = False
     name: ClassVar[str] = "sure"
 
     def noise_variance(self, lanes):
@@ -474,7 +507,16 @@ class SURE(AbstractInfluenceCriterion):
             return np.full(lanes.positions.shape[0], float(self.sigma) ** 2)
         return noise_variance(lanes.observed, lanes.reliable & lanes.valid)
 
+    def per_joint_noise(self, lanes, estimate):
+        return estimate if self.sigma is None else np.full_like(estimate, float(self.sigma) ** 2)
+
     def value(self, stats):
+        if self.per_joint:  # heteroscedastic: Σ_j (RSS_j − n_j σ_j² + 2 σ_j² div_j) / n
+            rss, n, div, ns2 = self.joint_sums(stats)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                s2 = np.where(n > 0, ns2 / n, 0.0)
+                risk = (rss - ns2 + 2.0 * s2 * div).sum(axis=-1) / n.sum(axis=-1)
+                return np.sqrt(3.0 * np.maximum(risk, 0.0))
         rss, n, div, ns2 = stats[..., 0], stats[..., 1], stats[..., 2], stats[..., 3]
         with np.errstate(invalid="ignore", divide="ignore"):
             s2 = ns2 / n
@@ -482,6 +524,116 @@ class SURE(AbstractInfluenceCriterion):
 
     def baseline(self, scored):
         return None
+
+
+class Discrepancy(AbstractInfluenceCriterion):
+    """`"discrepancy"`: Morozov's discrepancy principle: of the points whose mean squared residual
+    to the trusted observations (m² per coordinate) stays within `tau` times the noise variance
+    estimated from the data (`noise_variance`, or `sigma` m), the one with the fewest effective
+    degrees of freedom `tr A / n` (the strongest regularisation; `tr A` from Hutchinson probes as
+    in `GCV`; with `per_joint`, the noise
+    level is each joint's own, as `SURE`'s). Value: `tr A / n` where admissible, else `1 + RSS / (n · tau · σ²)` (above every
+    admissible value, and lower the nearer the residual is to the noise level): a rule, not an
+    estimate of the error, so its pick is the minimum (`MinimumPick`)."""
+
+    probes_: int = 2
+    tau: float = 1.0
+    sigma: float | None = None
+    per_joint: bool = False
+    name: ClassVar[str] = "discrepancy"
+    unit: ClassVar[str] = ""
+
+    def __check_init__(self):
+        if not self.tau > 0.0:
+            raise ValueError(f"discrepancy tau must be > 0, got {self.tau}")
+
+    def noise_variance(self, lanes):
+        if self.sigma is not None:
+            return np.full(lanes.positions.shape[0], float(self.sigma) ** 2)
+        return noise_variance(lanes.observed, lanes.reliable & lanes.valid)
+
+    def per_joint_noise(self, lanes, estimate):
+        return estimate if self.sigma is None else np.full_like(estimate, float(self.sigma) ** 2)
+
+    def default_pick(self):
+        return MinimumPick()
+
+    def value(self, stats):
+        rss, n, div, ns2 = stats[..., 0], stats[..., 1], stats[..., 2], stats[..., 3]
+        if self.per_joint:  # the noise level Σ_j n_j σ_j² of each joint's own σ_j
+            ns2 = self.joint_sums(stats)[3].sum(axis=-1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            excess = rss / (self.tau * ns2)
+            return np.where(excess <= 1.0, div / n, 1.0 + excess)
+
+
+def bracket_level(under: np.ndarray, over: np.ndarray, axis: int, default: int) -> int:
+    """The grid index along `axis` between two criteria's minima (`under`'s and `over`'s, grids of
+    the same shape): the mean of their indices, rounded towards `default` (the config's index).
+    NaN values are never minima."""
+    def at_min(v):
+        v = np.asarray(v, dtype=np.float64)
+        return int(np.unravel_index(int(np.argmin(np.where(np.isfinite(v), v, np.inf))), v.shape)[axis])
+
+    mean = 0.5 * (at_min(under) + at_min(over))
+    return int(math.floor(mean) if mean > default else math.ceil(mean))
+
+
+class Bracket(AbstractCriterion):
+    """`"bracket"`: `weight` (λ_accel) between two criteria biased in opposite directions, the
+    others by one of them. On the benchmark clips the influence criteria (`under`, `GCV`)
+    under-smooth (they assume white noise; the jitter is temporally correlated) and hidden blocks
+    (`over`, `BlockHoldout`) over-smooth (they reward interpolating across a gap, not denoising the
+    observed frames): `weight`'s level is the mean of the two minima's grid indices, rounded towards
+    the config's (`bracket_level`); within that level the other weights are `over`'s pick (its
+    `default_pick`, anchored at the config's weights there). Value: `over`'s at that level, NaN
+    elsewhere. Needs both criteria's solves (with `GCV`: its Hutchinson probes); a grid without
+    `weight` as an axis reduces it to `over`. A heuristic measured on the benchmark
+    (benchmarks/results/lambda_selection.md), not an estimate of the error."""
+
+    under: AbstractCriterion = eqx.field(default_factory=lambda: GCV())
+    over: AbstractCriterion = eqx.field(default_factory=lambda: BlockHoldout())
+    weight: str = "lambda_accel"
+    name: ClassVar[str] = "bracket"
+
+    def components(self) -> tuple[AbstractCriterion, AbstractCriterion]:
+        """The criteria solved for it: `over` (the pick within the level) first, then `under`."""
+        return self.over, self.under
+
+    def share_key(self):
+        return None
+
+    def statistics(self, lanes):
+        raise TypeError("Bracket has no statistics of its own: weight_grid combines its components' values")
+
+    def value(self, stats):
+        raise TypeError("Bracket has no statistics of its own: weight_grid combines its components' values")
+
+    def default_pick(self):
+        return self.over.default_pick()
+
+    def combine(self, evaluated: dict, names: list[str], shape: tuple[int, ...], points: dict) -> dict:
+        """`evaluated` (of `_evaluate`, over the grid's points then the config's) with this
+        criterion's values, per-clip values and units added under its name."""
+        n = int(np.prod(shape))
+        over, under = self.over.name, self.under.name
+        inside = np.ones(n + 1, bool)
+        if self.weight in names and shape[names.index(self.weight)] > 1:
+            axis = names.index(self.weight)
+            w = np.asarray(points[self.weight], dtype=np.float64)
+            levels = w[:n].reshape(shape)
+            along = np.moveaxis(levels, axis, 0).reshape(shape[axis], -1)[:, 0]  # the axis's values
+            default = int(np.argmin(np.abs(np.log(along) - math.log(w[n]))))
+            j = bracket_level(evaluated["values"][under][:n].reshape(shape),
+                              evaluated["values"][over][:n].reshape(shape), axis, default)
+            inside[:n] = (np.indices(shape)[axis] == j).ravel()
+        out = dict(evaluated)
+        out["values"] = {**evaluated["values"], self.name: np.where(inside, evaluated["values"][over], np.nan)}
+        out["per_clip"] = {**evaluated["per_clip"],
+                           self.name: np.where(inside[:, None], evaluated["per_clip"][over], np.nan)}
+        out["units"] = {**evaluated["units"], self.name: evaluated["units"][over]}
+        out["baseline"] = {**evaluated["baseline"], self.name: None}
+        return out
 
 
 class BoneVariance(AbstractCriterion):
@@ -637,7 +789,8 @@ class SignificancePick(AbstractPickRule):
 
 
 CRITERION_TYPES: dict[str, type[AbstractCriterion]] = {
-    c.name: c for c in (GroundTruthError, GCV, SURE, BlockHoldout, PointHoldout, BoneVariance, EnergyPerFrame)
+    c.name: c for c in (GroundTruthError, GCV, SURE, Discrepancy, BlockHoldout, PointHoldout, Bracket,
+                        BoneVariance, EnergyPerFrame)
 }
 # Names the functions below accept in place of a criterion object.
 CRITERIA = tuple(CRITERION_TYPES)
@@ -650,6 +803,8 @@ def as_criterion(criterion: AbstractCriterion | str, holdout_fraction: float = D
     if criterion not in CRITERION_TYPES:
         raise ValueError(f"criterion must be one of {CRITERIA} or an AbstractCriterion, got {criterion!r}")
     cls = CRITERION_TYPES[criterion]
+    if cls is Bracket:
+        return Bracket(over=BlockHoldout(fraction=holdout_fraction))
     return cls(fraction=holdout_fraction) if cls in (PointHoldout, BlockHoldout) else cls()
 
 
@@ -711,7 +866,9 @@ class GridResult:
       from `best_index` where the rule kept a weight at its configured value); `steps`: `[*grid]`
       each point's distance from the config's weights in grid steps (`grid_steps`);
       `all_units`: name → the criterion's units (`AbstractCriterion.units`: `[*grid, clips, U]`
-      numerators and denominators, or None), for `picked`.
+      numerators and denominators, or None), for `picked`; `all_statistics`: name → `[*grid,
+      clips, k]` each criterion's per-clip statistics (`AbstractCriterion.statistics`), from which
+      `value` recomputes it (e.g. another `tau` or `sigma`) without solving again.
     """
 
     criterion: str
@@ -739,13 +896,16 @@ class GridResult:
     minimum_index: tuple[int, ...] | None = None
     steps: np.ndarray | None = None
     all_units: dict[str, Any] = dataclasses.field(default_factory=dict)
+    all_statistics: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
 
     def picked(self, rule: AbstractPickRule, name: str | None = None) -> tuple[int, ...]:
         """The point `rule` picks from criterion `name`'s values (default the selecting one's),
         e.g. a report criterion's pick, or another rule's, without solving again."""
         name = self.criterion if name is None else name
         steps = np.zeros(self.values.shape) if self.steps is None else self.steps
-        return _pick(rule, self.all_values[name], self.all_per_clip[name], self.all_units.get(name), steps)
+        values = self.all_values[name]
+        steps = np.where(np.isfinite(values), steps, np.inf)  # undefined points are never the anchor
+        return _pick(rule, values, self.all_per_clip[name], self.all_units.get(name), steps)
 
     def near_best(self, tolerance: float = 0.01) -> np.ndarray:
         """Bool `[*grid]`: the points whose value is within `tolerance` (relative) of the lowest."""
@@ -852,10 +1012,15 @@ def _bone_variance(positions: np.ndarray, frame_mask: np.ndarray, topology: Topo
 def _criteria(criterion, references, holdout_fraction, report=()) -> list[AbstractCriterion]:
     """The selecting criterion, then what is reported beside it."""
     out = [as_criterion(criterion, holdout_fraction)]
+    parts = list(out[0].components()) if isinstance(out[0], Bracket) else []
     extra = [GroundTruthError()] if references is not None else []
-    for c in (*extra, *(as_criterion(r, holdout_fraction) for r in report), BoneVariance(), EnergyPerFrame()):
+    reported = [as_criterion(r, holdout_fraction) for r in report]
+    for c in (*parts, *extra, *reported, BoneVariance(), EnergyPerFrame()):
         if all(c.name != o.name for o in out):
             out.append(c)
+    for c in reported:  # a reported Bracket needs its parts' solves too
+        if isinstance(c, Bracket):
+            out += [p for p in c.components() if all(p.name != o.name for o in out)]
     return out
 
 
@@ -1022,6 +1187,7 @@ def _evaluate(
     float | None}, "converged": [points, clips]}` (convergence of the first criterion's solves).
     With `dask` (a `distributed.Client`) the blocks are solved on its workers (`skeljax._dask`)."""
     config = RefineConfig() if config is None else config
+    criteria = [c for c in criteria if not isinstance(c, Bracket)]  # combined from its parts' values
     if strategy not in ("vmap", "loop", "threads"):
         raise ValueError(f"strategy must be 'vmap', 'loop' or 'threads', got {strategy!r}")
     if not clips:
@@ -1092,6 +1258,7 @@ def _evaluate(
         "values": {k: by_name[k].value(s.sum(axis=1)) for k, s in stats.items()},
         "per_clip": {k: by_name[k].value(s) for k, s in stats.items()},
         "units": {k: by_name[k].units(s) for k, s in stats.items()},
+        "statistics": stats,
         "baseline": baseline,
         "converged": converged,
         "solves": n_points * n_clips * len(groups),
@@ -1147,7 +1314,8 @@ def _grid_result(criterion: AbstractCriterion, l1, l2, shape, evaluated, n_clips
 
     all_units = {k: None if u is None else (cut(u[0]), cut(u[1])) for k, u in evaluated["units"].items()}
     per_clip = evaluated["per_clip"][name][:n].reshape(*shape, n_clips)
-    best = _pick(pick, values, per_clip, all_units[name], steps)
+    # Points where the criterion is undefined (a Bracket's outside its level) are never the anchor.
+    best = _pick(pick, values, per_clip, all_units[name], np.where(np.isfinite(values), steps, np.inf))
     l1, l2 = np.asarray(l1)[:n].reshape(shape), np.asarray(l2)[:n].reshape(shape)
     with np.errstate(invalid="ignore", divide="ignore"):
         ratios = l2 / l1
@@ -1177,6 +1345,7 @@ def _grid_result(criterion: AbstractCriterion, l1, l2, shape, evaluated, n_clips
         minimum_index=tuple(int(i) for i in minimum),
         steps=steps,
         all_units=all_units,
+        all_statistics={k: cut(st) for k, st in evaluated.get("statistics", {}).items()},
     )
 
 
@@ -1336,6 +1505,9 @@ def weight_grid(
                 clips, points, crit, references, config, seed=seed, bucket_sizes=bucket_sizes, chunk=chunk,
                 devices=devices, strategy=strategy, dask=client,
             )
+    for c in crit:
+        if isinstance(c, Bracket):
+            evaluated = c.combine(evaluated, names, mesh[0].shape, points)
     return _grid_result(crit[0], l1, l2, mesh[0].shape, evaluated, len(clips), time.perf_counter() - start,
                         points, extra_point=True, pick=pick)
 

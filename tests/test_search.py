@@ -231,8 +231,39 @@ def test_gcv_and_sure_formulas_on_known_statistics():
     assert np.sqrt(est[0]) == pytest.approx(0.004, rel=0.1)
 
 
+def test_per_joint_sure_and_discrepancy_on_known_statistics():
+    rng = np.random.default_rng(1)
+    t = np.linspace(0, 1, 300)[None, :, None, None]
+    motion = np.sin(2 * np.pi * t) * np.ones((1, 300, 21, 3))
+    sigma = np.where(np.arange(21) < 10, 0.002, 0.008)[None, None, :, None]  # two noise levels
+    obs = motion + sigma * rng.normal(size=motion.shape)
+    fit = 0.5 * obs + 0.5 * motion  # residual (y − x̂) = noise / 2; tr A: 1/2 per coordinate
+    lanes = _lanes(fit, obs, np.full((1, 300, 21), 1.5), np.ones((1, 300, 21), bool))
+    st = search.SURE(per_joint=True).statistics(lanes)
+    rss_j, n_j, _, ns2_j = search.SURE.joint_sums(st)
+    assert st.shape == (1, 4 + 4 * 21) and rss_j.sum() == pytest.approx(st[0, 0])
+    # Each joint's own noise level is recovered (the lane's single one lies between the two).
+    np.testing.assert_allclose(np.sqrt(ns2_j / n_j)[0], sigma.ravel(), rtol=0.15)
+    # The true risk of x̂ = (y + x) / 2 is σ²/4 per coordinate: per-joint SURE finds it.
+    true = np.sqrt(3 * np.mean(sigma.ravel() ** 2) / 4)
+    assert search.SURE(per_joint=True).value(st)[0] == pytest.approx(true, rel=0.15)
+    # Discrepancy: the residual σ²/4 is within τ σ² for τ ≥ 1/4 (value tr A / n = 1/2), beyond it below.
+    assert search.Discrepancy(per_joint=True).value(st)[0] == pytest.approx(0.5)
+    assert search.Discrepancy(per_joint=True, tau=0.2).value(st)[0] == pytest.approx(1 + 0.25 / 0.2, rel=0.15)
+    assert search.Discrepancy.default_pick(search.Discrepancy()) == search.MinimumPick()
+    with pytest.raises(ValueError, match="tau"):
+        search.Discrepancy(tau=0.0)
+
+
+def test_cli_criterion_names_are_the_library_s():
+    from skeljax._cli.search import CRITERION_NAMES
+
+    assert CRITERION_NAMES == search.CRITERIA  # spelled out so that the parser does not import skeljax.search
+
+
 def test_criteria_by_name_and_report_only():
-    assert set(search.CRITERIA) >= {"mpjpe", "holdout", "block_holdout", "gcv", "sure", "bone_variance", "energy"}
+    assert set(search.CRITERIA) >= {"mpjpe", "holdout", "block_holdout", "gcv", "sure", "discrepancy",
+                                    "bone_variance", "energy"}
     assert isinstance(search.as_criterion("block_holdout", 0.2), search.BlockHoldout)
     assert search.as_criterion("block_holdout", 0.2).fraction == 0.2
     assert not search.BoneVariance.selects and not search.EnergyPerFrame.selects and search.GCV.selects
@@ -264,13 +295,14 @@ def test_search_without_reference_picks_and_writes_a_config(tmp_path, pair):
     skeljax.write(tmp_path / "take_clean.npz", clean)
     log = tmp_path / "log.txt"
     with open(log, "w") as fh:
-        rc = run_search([tmp_path / "take_raw.npz"], ratios=[2.0, 8.0], accel_ratios=[0.5, 2.0], widen=1,
+        rc = run_search([tmp_path / "take_raw.npz"], criterion="block_holdout", ratios=[2.0, 8.0],
+                        accel_ratios=[0.5, 2.0], widen=1,
                         output=tmp_path / "s.json", config=TIGHT, write_config_to=tmp_path / "picked.toml", out=fh,
                         strategy="loop")
     assert rc == 0
     text = log.read_text()
     data = json.loads((tmp_path / "s.json").read_text())
-    assert data["criterion"] == search.DEFAULT_CRITERION and data["selects"]
+    assert data["criterion"] == "block_holdout" and data["selects"]
     assert data["per_clip_best"][0]["weights"] and "lambda_accel" in data["weights"]
     assert set(data["within_1pct"]) == {"lambda2", "lambda_accel"}
     picked = skeljax.RefineConfig.load(tmp_path / "picked.toml")
@@ -295,6 +327,32 @@ def test_search_without_reference_picks_and_writes_a_config(tmp_path, pair):
     assert json.loads((tmp_path / "bv.json").read_text())["best"] is None
     with pytest.raises(skeljax.InputError, match="report-only"):
         run_search([tmp_path / "take_raw.npz"], criterion="energy", write_config_to=tmp_path / "x.toml", output=None)
+
+
+@pytest.mark.slow  # GCV's probes compile a linearised solve (≈ 1 min on 2 cores): `pytest -m slow`
+def test_search_with_the_bracket_criterion(tmp_path, pair):
+    _, clip = pair
+    skeljax.write(tmp_path / "take.npz", clip)
+    log = tmp_path / "log.txt"
+    with open(log, "w") as fh:
+        rc = run_search([tmp_path / "take.npz"], ratios=[2.0, 8.0], accel_ratios=[0.5, 1.0, 2.0],  # the default
+                        widen=0, probes=1, output=tmp_path / "b.json", config=TIGHT,
+                        write_config_to=tmp_path / "picked.toml", out=fh, strategy="loop")
+    assert rc == 0
+    data = json.loads((tmp_path / "b.json").read_text())
+    assert data["criterion"] == search.DEFAULT_CRITERION == "bracket"
+    values = np.array([np.nan if v is None else v for v in data["values"]]).reshape(data["shape"])
+    level = np.isfinite(values).all(axis=0)
+    assert level.sum() == 1 and np.isnan(values[:, ~level]).all()  # one λ_accel level, chosen by the bracket
+    gcv = np.array(data["all_values"]["gcv"]).reshape(data["shape"])
+    bh = np.array(data["all_values"]["block_holdout"]).reshape(data["shape"])
+    j = search.bracket_level(gcv, bh, axis=1, default=1)
+    assert level[j]
+    np.testing.assert_allclose(values[:, j], bh[:, j])
+    assert data["best"]["index"][1] == j
+    assert data["criterion_options"]["over"]["criterion"] == "block_holdout"
+    picked = skeljax.RefineConfig.load(tmp_path / "picked.toml")
+    assert float(picked.lambda_accel) == pytest.approx(data["best"]["weights"]["lambda_accel"])
 
 
 def test_pairing_by_stem(tmp_path):

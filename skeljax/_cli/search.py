@@ -16,6 +16,11 @@ from ._common import (
     write_json,
 )
 
+# `skeljax.search.CRITERIA`, spelled out so that building the parser does not import skeljax.search
+# (~130 ms of every CLI start); tests/test_search.py checks that the two agree.
+CRITERION_NAMES = ("mpjpe", "gcv", "sure", "discrepancy", "block_holdout", "holdout", "bracket", "bone_variance",
+                   "energy")
+
 # A trailing role word a file stem may carry: `take_raw.npz` pairs with `take_clean.npz` (and with `take.npz`).
 _ROLE_SUFFIX = re.compile(r"[_\-.](raw|noisy|input|clean|gt|truth|ground_truth|groundtruth|reference|ref)$", re.IGNORECASE)
 
@@ -248,7 +253,7 @@ def run_search(
 
     `criterion` defaults to `"mpjpe"` with `references` (files of ground-truth positions, paired
     with the inputs by file stem, or by position with `pair_by_position`), `DEFAULT_CRITERION`
-    (`"block_holdout"`) without.
+    (`"bracket"`) without.
     `ratios`/`accel_ratios`: λ2/λ1 and λ_accel/λ1 values (`accel_ratios` of one value fixes it;
     default `DEFAULT_SEARCH_RATIOS` × `DEFAULT_ACCEL_RATIOS`). When the best sits on the grid's
     edge the grid is widened there up to `widen` times. `dask`: solve on a Dask cluster (`local:N`,
@@ -353,7 +358,7 @@ def run_search(
             "frames": int(sum(c.n_frames for c in clips)),
             "config": config.summary(),
             "criterion_options": {k: v for k, v in _options(crit).items()},
-            "holdout_fraction": holdout_fraction if criterion in ("holdout", "block_holdout") else None,
+            "holdout_fraction": holdout_fraction if criterion in ("holdout", "block_holdout", "bracket") else None,
             "seed": seed,
             "engine": engine,
             "rounds": rounds,
@@ -396,8 +401,17 @@ def _rounds(clips, refs, crit, config, l1, r2, ra, widen, seed, strategy, dask, 
 
 
 def _criterion(crit_type, holdout_fraction, probes, block):
-    from ..search import AbstractInfluenceCriterion, BlockHoldout, PointHoldout
+    from ..search import (
+        GCV,
+        AbstractInfluenceCriterion,
+        BlockHoldout,
+        Bracket,
+        PointHoldout,
+    )
 
+    if crit_type is Bracket:
+        return Bracket(under=_criterion(GCV, holdout_fraction, probes, block),
+                       over=_criterion(BlockHoldout, holdout_fraction, probes, block))
     if crit_type is BlockHoldout:
         return BlockHoldout(fraction=holdout_fraction, **({} if block is None else {"block": block}))
     if crit_type is PointHoldout:
@@ -410,7 +424,11 @@ def _criterion(crit_type, holdout_fraction, probes, block):
 def _options(crit) -> dict:
     import dataclasses
 
-    return {f.name: getattr(crit, f.name) for f in dataclasses.fields(crit)}
+    import equinox as eqx
+
+    # a part that is itself a criterion (a Bracket's): its class and options
+    return {f.name: ({"criterion": v.name, **_options(v)} if isinstance(v, eqx.Module) else v)
+            for f in dataclasses.fields(crit) for v in [getattr(crit, f.name)]}
 
 
 def _label(name: str) -> str:
@@ -427,11 +445,13 @@ def _print_table(result, clips, crit, config, l1, out) -> None:
     import numpy as np
 
     unit = result.unit
-    names = [result.criterion] + [k for k in ("mpjpe", "bone_variance", "energy")
+    parts = ("block_holdout", "gcv") if result.criterion == "bracket" else ()  # what the bracket combines
+    names = [result.criterion] + [k for k in (*parts, "mpjpe", "bone_variance", "energy")
                                   if k in result.all_values and k != result.criterion]
     heads = {"mpjpe": "MPJPE (mm)", "holdout": "holdout (mm)", "block_holdout": "block hold (mm)",
-             "gcv": "GCV (mm)", "sure": "SURE (mm)", "bone_variance": "bone var (m²)", "energy": "energy/frame"}
-    in_mm = {"mpjpe", "holdout", "block_holdout", "gcv", "sure"}
+             "gcv": "GCV (mm)", "sure": "SURE (mm)", "bracket": "bracket (mm)", "bone_variance": "bone var (m²)",
+             "energy": "energy/frame"}
+    in_mm = {"mpjpe", "holdout", "block_holdout", "gcv", "sure", "bracket"}
     accel = "lambda_accel" in result.weights
     print(f"{len(clips)} clips, {sum(c.n_frames for c in clips)} frames; criterion {result.criterion}"
           f"{'' if result.selects else ' (report only: it cannot select)'}; λ1 = {l1:g}", file=out)
@@ -493,14 +513,12 @@ def run(args) -> int:
 
 def register_parser(subparsers) -> None:
     """Register `skeljax search FILES… [--reference FILES…] [--ratios …] [--accel-ratios …] [-o results.json]`."""
-    from ..search import CRITERIA
-
     p = subparsers.add_parser(
         "search", help="choose λ2/λ1 and λ_accel/λ1: a batched grid search, with or without ground truth",
         description="Refine every body of FILES at each point of a λ2/λ1 × λ_accel/λ1 grid (λ1 fixed) in one "
                     "batched computation and score it: against --reference ground truth (MPJPE) or, without "
-                    "one, by hiding blocks of 10 frames of single joints and scoring their prediction "
-                    "(block_holdout; gcv and sure estimate the risk through the solve instead).",
+                    "one, by bracket: λ_accel/λ1 between the picks of gcv (the risk through the solve) and "
+                    "block_holdout (hidden blocks of 10 frames of single joints), λ2/λ1 by block_holdout there.",
     )
     p.add_argument("files", nargs="+", type=Path, metavar="FILES")
     p.add_argument("--reference", nargs="+", type=Path, metavar="FILES",
@@ -512,8 +530,8 @@ def register_parser(subparsers) -> None:
                    help="λ2/λ1 values, or LO:HI:N for N log-spaced ones (default 1:1000:7)")
     p.add_argument("--accel-ratios", nargs="+", metavar="R",
                    help="λ_accel/λ1 values or LO:HI:N (default 0.25:4:5; one value fixes it)")
-    p.add_argument("--criterion", choices=CRITERIA,
-                   help="default: mpjpe with --reference, block_holdout without (bone_variance, energy: report only)")
+    p.add_argument("--criterion", choices=CRITERION_NAMES,
+                   help="default: mpjpe with --reference, bracket without (bone_variance, energy: report only)")
     p.add_argument("--write-config", type=Path, metavar="FILE",
                    help="write the picked configuration (TOML for .toml, else JSON) for refine/batch --config")
     p.add_argument("--widen", type=int, default=2, metavar="N",
