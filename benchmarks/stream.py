@@ -75,6 +75,67 @@ def latency_case(delay: int, dtype: str, repeats: int, data: Path, steps: int | 
     }
 
 
+def solver_variants(cases: list[int] | None = None) -> dict:
+    """The window solvers compared side by side (`--solvers`): `{label: StreamOptions}` at delay 3
+    (`cases`: the indices to keep; default all)."""
+    import skeljax
+
+    variants = {
+        "L-BFGS, 15 steps (before)": skeljax.StreamOptions(delay=3, solver=skeljax.WindowLBFGS(), max_steps=15),
+        "L-BFGS, 5 steps": skeljax.StreamOptions(delay=3, solver=skeljax.WindowLBFGS(), max_steps=5),
+        "Gauss-Newton-CG 2 x 8": skeljax.StreamOptions(delay=3, solver=skeljax.WindowGaussNewtonCG(cg_steps=8), max_steps=2),
+        "Gauss-Newton-CG 3 x 8": skeljax.StreamOptions(delay=3, solver=skeljax.WindowGaussNewtonCG(cg_steps=8), max_steps=3),
+        "Gauss-Newton-CG 2 x 16": skeljax.StreamOptions(delay=3, solver=skeljax.WindowGaussNewtonCG(cg_steps=16), max_steps=2),
+    }
+    return {k: v for i, (k, v) in enumerate(variants.items()) if cases is None or i in cases}
+
+
+def solver_latency(repeats: int, data: Path, cases: list[int] | None = None) -> list[dict]:
+    """The window solvers' cost per frame side by side: one `Stream` per `solver_variants()` entry
+    (float32, default configuration), fed the same frames in turn in one process; wall and CPU
+    time of each `push`, after the first `window` frames."""
+    import numpy as np
+
+    import skeljax
+
+    clip = skeljax.read(data / NTU)[0]
+    variants = solver_variants(cases)
+    streams = {k: skeljax.Stream(clip.topology, options=o, fps=clip.fps, dtype="float32") for k, o in variants.items()}
+    wall, cpu = {k: [] for k in streams}, {k: [] for k in streams}
+    load = os.getloadavg()[0]
+    period = clip.n_frames / clip.fps
+    for r in range(repeats):
+        for i in range(clip.n_frames):
+            for k, stream in streams.items():
+                w0, c0 = time.perf_counter(), time.process_time()
+                stream.push(clip.positions[i], clip.states[i], r * period + clip.times[i])
+                wall[k].append(time.perf_counter() - w0)
+                cpu[k].append(time.process_time() - c0)
+    out = []
+    for k, stream in streams.items():
+        warm = stream.options.frames
+        w, c = 1e3 * np.asarray(wall[k][warm:]), 1e3 * np.asarray(cpu[k][warm:])
+        out.append({"case": k, "frames": len(w), "load_avg_1min": load,
+                    "latency_ms": {q: float(f(w)) for q, f in (("p50", np.median), ("p99", lambda a: np.percentile(a, 99)), ("max", np.max))},
+                    "cpu_ms": {q: float(f(c)) for q, f in (("p50", np.median), ("p99", lambda a: np.percentile(a, 99)), ("max", np.max))}})
+    for row in out:
+        row["cpu_p50_vs_first"] = row["cpu_ms"]["p50"] / out[0]["cpu_ms"]["p50"]
+    return out
+
+
+def format_solvers(rows: list[dict], markdown: bool = False) -> str:
+    heads = ("p50 ms", "p99 ms", "max ms", "CPU p50 ms", "CPU p99 ms", "CPU max ms", "CPU p50 / first")
+    vals = [(r["case"], r["latency_ms"]["p50"], r["latency_ms"]["p99"], r["latency_ms"]["max"], r["cpu_ms"]["p50"],
+             r["cpu_ms"]["p99"], r["cpu_ms"]["max"], r["cpu_p50_vs_first"]) for r in rows]
+    if markdown:
+        out = ["| delay 3, float32 | " + " | ".join(heads) + " |", "|---|" + "---:|" * len(heads)]
+        out += ["| " + v[0] + " | " + " | ".join(f"{x:.2f}" for x in v[1:]) + " |" for v in vals]
+    else:
+        out = [f"{'solver':<28}" + "".join(f"{h:>16}" for h in heads)]
+        out += [f"{v[0]:<28}" + "".join(f"{x:16.2f}" for x in v[1:]) for v in vals]
+    return "\n".join(out) + "\n"
+
+
 def latency_ablation(repeats: int, data: Path) -> list[dict]:
     """What each stage costs per frame, side by side: four `Stream`s at delay 3 (float32) fed the
     same frames in turn in one process, so that the machine's load hits them alike: the default;
@@ -118,6 +179,12 @@ def latency_ablation(repeats: int, data: Path) -> list[dict]:
     return out
 
 
+def list_severities() -> list[str]:
+    from skeljax import synth
+
+    return list(synth.SEVERITIES)
+
+
 def format_ablation(rows: list[dict], markdown: bool = False) -> str:
     if markdown:
         out = ["| delay 3, float32 | CPU p50 ms | CPU p99 ms | p50 / default |", "|---|---:|---:|---:|"]
@@ -129,8 +196,9 @@ def format_ablation(rows: list[dict], markdown: bool = False) -> str:
 
 
 def accuracy(delays: list[int], quick: bool, data: Path, severities: list[str] | None = None, log=print,
-             partial=None) -> dict:
-    """Offline vs online on `benchmarks/accuracy.py`'s ground-truth benchmark (float64)."""
+             partial=None, online: dict | None = None) -> dict:
+    """Offline vs online on `benchmarks/accuracy.py`'s ground-truth benchmark (float64); `online`:
+    `{label: StreamOptions}` instead of the delays' defaults."""
     sys.path.insert(0, str(HERE))
     import accuracy as acc  # sets jax_enable_x64, as for the offline benchmark
     import numpy as np
@@ -144,8 +212,9 @@ def accuracy(delays: list[int], quick: bool, data: Path, severities: list[str] |
     config = skeljax.RefineConfig()
     # Each delay with the default options, and delay 3 with the prediction term as offline (the ablation
     # of StreamOptions.prediction_scale).
-    online = {f"online delay {d}": skeljax.StreamOptions(delay=d) for d in delays}
-    online["online delay 3, prediction as offline"] = skeljax.StreamOptions(delay=3, prediction_scale=1.0)
+    if online is None:
+        online = {f"online delay {d}": skeljax.StreamOptions(delay=d) for d in delays}
+        online["online delay 3, prediction as offline"] = skeljax.StreamOptions(delay=3, prediction_scale=1.0)
     methods = ["raw", "offline", *online]
     results, pools_all = {}, {m: [] for m in methods}
     seconds = {m: 0.0 for m in methods}
@@ -233,7 +302,35 @@ def main(argv=None) -> int:
     p.add_argument("--fast-steps", type=int, default=5, help="also time delay 3 with this step cap (0: skip)")
     p.add_argument("--ablation", action="store_true",
                    help="only the side-by-side cost of the stages (writes stream_latency_ablation.md/.json)")
+    p.add_argument("--solvers", action="store_true",
+                   help="only the window solvers side by side: latency (float32) and accuracy at delay 3 "
+                        "(writes stream_solvers[_quick].md/.json)")
+    p.add_argument("--solver-cases", dest="solver_cases", type=int, nargs="*", default=None,
+                   help="with --solvers: the indices of solver_variants() to run (default all)")
     args = p.parse_args(argv)
+    if args.solvers:
+        t0 = time.perf_counter()
+        command = "python benchmarks/stream.py " + " ".join(argv if argv is not None else sys.argv[1:])
+        stem = args.stem or ("stream_solvers_quick" if args.quick else "stream_solvers")
+        rows = solver_latency(args.repeats, args.data, args.solver_cases)
+        print(format_solvers(rows), flush=True)
+        acc_result = None if args.skip_accuracy else accuracy(
+            [3], args.quick, args.data, args.severities or ([] if not args.quick else list_severities()),
+            online=solver_variants(args.solver_cases))
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / f"{stem}.json").write_text(json.dumps({"latency": rows, "accuracy": acc_result, "command": command,
+                                                           "wall_seconds": time.perf_counter() - t0}, indent=1))
+        md = ["# Online refinement: the window solvers side by side", "", f"Command: `{command}`  ",
+              (f"Wall time {time.perf_counter() - t0:.0f} s on {os.cpu_count()} CPU cores (shared; 1-minute load average "
+               f"{rows[0]['load_avg_1min']:.1f}). See `solver_latency` in `benchmarks/stream.py`: the streams take the same "
+               "frames in turn in one process, so the ratios hold under load; absolute times do not."), "",
+              "## Latency per frame (25 joints, NTU recording, after the first window)", "", format_solvers(rows, markdown=True)]
+        if acc_result:
+            md += ["## Accuracy against ground truth (float64; benchmarks/accuracy.py's segments and seeds)", ""]
+            md += [format_accuracy(t, title, markdown=True) for title, t in acc_result["results"].items()]
+        (args.out / f"{stem}.md").write_text("\n".join(md) + "\n")
+        print(f"wrote {args.out / (stem + '.md')}", flush=True)
+        return 0
     if args.ablation:
         t0 = time.perf_counter()
         rows = latency_ablation(args.repeats, args.data)

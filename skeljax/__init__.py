@@ -135,6 +135,10 @@ _LAZY = {
     "Stream": ("skeljax._stream", "Stream"),
     "StreamFrame": ("skeljax._stream", "StreamFrame"),
     "StreamOptions": ("skeljax._stream", "StreamOptions"),
+    "AbstractWindowSolver": ("skeljax._window", "AbstractWindowSolver"),
+    "WindowGaussNewton": ("skeljax._window", "WindowGaussNewton"),
+    "WindowGaussNewtonCG": ("skeljax._window", "WindowGaussNewtonCG"),
+    "WindowLBFGS": ("skeljax._window", "WindowLBFGS"),
 }
 
 

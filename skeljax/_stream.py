@@ -39,7 +39,7 @@ from ._energy import (
     SymmetricBoneLengthTerm,
 )
 from ._refine import ClipArrays, prepare
-from ._solve import initial_unknowns, solve
+from ._solve import initial_unknowns
 from ._swaps import AbstractSwapRepair, OnlineSwaps
 from ._topology import Topology, get_topology
 from ._trust import (
@@ -49,6 +49,7 @@ from ._trust import (
     joint_tracked,
     reference_bone_lengths,
 )
+from ._window import AbstractWindowSolver, WindowGaussNewtonCG
 
 
 class StreamOptions(eqx.Module):
@@ -64,7 +65,13 @@ class StreamOptions(eqx.Module):
       `RefineConfig.reference.init_frames` is not used by a stream.
     - `length_memory`: time constant of the running length estimate, frames (its forgetting
       factor is `1 − 1/length_memory`).
-    - `max_steps`: solver step cap per frame (bounds the latency; a warm start needs few).
+    - `solver`: the window solver, an `AbstractWindowSolver`: `WindowGaussNewtonCG()` (the
+      default: a fixed number of Levenberg–Marquardt steps on an explicit Gauss–Newton model,
+      each solved by a fixed number of preconditioned CG iterations), `WindowGaussNewton()` (the
+      same steps solved exactly along the bone tree; slower on a CPU) or `WindowLBFGS()` (the
+      configuration's optimistix solver, as offline; the stream's solver before 2026-12-16).
+    - `max_steps`: solver steps per frame (bounds the latency; a warm start needs few); `None`:
+      the solver's `default_steps` (the Gauss–Newton solvers: 3, `WindowLBFGS`: 15).
     - `max_gap`: dropped frames (a timestamp gap) up to this many are filled with empty frames and
       refined from their neighbours; a longer gap restarts the window (lengths are kept).
     - `hold_lengths`: the bone-length term (`SymmetricBoneLengthTerm`, `PerBoneLengthTerm`) pulls
@@ -82,10 +89,11 @@ class StreamOptions(eqx.Module):
     window: int | None = eqx.field(default=None, static=True)
     init_frames: int = eqx.field(default=30, static=True)
     length_memory: float = eqx.field(default=3000.0, static=True)
-    max_steps: int = eqx.field(default=15, static=True)
+    max_steps: int | None = eqx.field(default=None, static=True)
     max_gap: int = eqx.field(default=10, static=True)
     hold_lengths: bool = eqx.field(default=True, static=True)
     prediction_scale: float = eqx.field(default=0.0, static=True)
+    solver: AbstractWindowSolver = eqx.field(default_factory=WindowGaussNewtonCG, static=True)
 
     def __check_init__(self):
         if self.delay < 0:
@@ -94,13 +102,20 @@ class StreamOptions(eqx.Module):
             raise ValueError(f"window must be ≥ delay + 4 = {self.delay + 4} frames, got {self.window}")
         if not self.prediction_scale >= 0:
             raise ValueError(f"prediction_scale must be ≥ 0, got {self.prediction_scale}")
-        if self.init_frames < 1 or self.max_steps < 1 or self.max_gap < 0 or not self.length_memory >= 1:
+        if not isinstance(self.solver, AbstractWindowSolver):
+            raise TypeError(f"solver must be an AbstractWindowSolver, got {type(self.solver).__name__}")
+        if self.init_frames < 1 or self.steps < 1 or self.max_gap < 0 or not self.length_memory >= 1:
             raise ValueError("init_frames and max_steps must be ≥ 1, max_gap ≥ 0, length_memory ≥ 1")
 
     @property
     def frames(self) -> int:
         """The window length in frames."""
         return self.delay + 13 if self.window is None else self.window
+
+    @property
+    def steps(self) -> int:
+        """The solver steps per frame (`max_steps`, or the solver's default)."""
+        return self.solver.default_steps if self.max_steps is None else self.max_steps
 
 
 class StreamState(eqx.Module):
@@ -290,8 +305,8 @@ def stream_step(
     joints0 = jnp.where(solved[:, None, None], prev, prepared.y0[0])
     terms = _window_terms(config.terms, reference, topology, options)
     y0 = initial_unknowns(terms, joints0, prepared.data)
-    sol = solve(terms, y0, prepared.data, solver=config.solver, max_steps=options.max_steps)
-    joints = jnp.where(mask[:, None, None], sol.y[0], 0.0)
+    sol = options.solver.for_config(config)(terms, y0, prepared.data, options.steps)
+    joints = jnp.where(mask[:, None, None], sol.joints, 0.0)
     new_state = StreamState(
         positions=pos, valid=val, states=sts, frame_mask=mask, solution=joints, solved=mask,
         reliable=prepared.reliable, length_num=num, length_den=den, reference=reference, seen=seen, swaps=swap_carry,
@@ -301,11 +316,22 @@ def stream_step(
     return new_state, out
 
 
-@functools.partial(jax.jit, static_argnames=("static", "topology", "options"))
+@functools.lru_cache(maxsize=32)
+def _program(static, topology: Topology, options: StreamOptions):
+    """The jitted per-frame step for one (static configuration part, topology, options): a
+    `jax.jit` over the state, the frame and the configuration's array leaves only. Made once per
+    key and shared by every `Stream` with it, so a call hashes no static argument (the
+    configuration's static part took ≈ 0.2 ms to hash on every frame)."""
+
+    def step(state, positions, valid, states, fps, dynamic):
+        return stream_step(state, positions, valid, states, fps, eqx.combine(dynamic, static), topology, options)
+
+    return jax.jit(step)
+
+
 def _compiled_step(state, positions, valid, states, fps, dynamic, static, topology, options):
-    # `jax.jit` over the configuration's array leaves (its static part hashed): less dispatch
-    # overhead per frame than `eqx.filter_jit` (measured ≈ 0.3 ms less).
-    return stream_step(state, positions, valid, states, fps, eqx.combine(dynamic, static), topology, options)
+    """`stream_step` through the shared jitted program (`_program`)."""
+    return _program(static, topology, options)(state, positions, valid, states, fps, dynamic)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -370,6 +396,7 @@ class Stream:
         self._dtype = np.dtype(dtype or jnp.result_type(float))
         self._dynamic, self._static = eqx.partition(self.config, eqx.is_array)
         self._fps = np.asarray(self.fps, self._dtype)
+        self._step = _program(self._static, self.topology, self.options)
         self.reset(keep_lengths=False)
 
     # -- state -------------------------------------------------------------------------
@@ -436,9 +463,7 @@ class Stream:
         return out
 
     def _advance(self, pos, valid, states, index, t, received) -> list[StreamFrame]:
-        self._state, result = _compiled_step(
-            self._state, pos, valid, states, self._fps, self._dynamic, self._static, self.topology, self.options
-        )
+        self._state, result = self._step(self._state, pos, valid, states, self._fps, self._dynamic)
         w = self.options.frames
         self._times = (self._times + [(index, t, received)])[-w:]
         self._pending = min(self._pending + 1, w)

@@ -162,6 +162,11 @@ def test_options_are_checked_and_serialise():
         StreamOptions(prediction_scale=-1.0)
     opts = StreamOptions(delay=1, window=12, max_steps=3, prediction_scale=0.5)
     assert from_dict(to_dict(opts)) == opts
+    for solver in (skeljax.WindowLBFGS(), skeljax.WindowGaussNewton(), skeljax.WindowGaussNewtonCG(cg_steps=4)):
+        assert from_dict(to_dict(StreamOptions(solver=solver))) == StreamOptions(solver=solver)
+    assert StreamOptions().steps == 3 and StreamOptions(solver=skeljax.WindowLBFGS()).steps == 15
+    with pytest.raises((TypeError, ValueError), match="solver"):   # beartype in tests, the check otherwise
+        StreamOptions(solver="lbfgs")
     assert skeljax.Stream is Stream and skeljax.StreamOptions is StreamOptions
 
 
@@ -219,3 +224,76 @@ def test_live_view_publishes_raw_and_refined(clips, capsys):
         view.refined(0, frame)
     finally:
         view.close()
+
+
+@pytest.fixture(scope="module")
+def window_problem():
+    """One window's energy (the stream's terms: lengths held, no prediction term) on a corrupted
+    16-frame clip, from its prepared initial guess."""
+    import dataclasses
+
+    from skeljax._refine import ClipArrays, prepare
+    from skeljax._solve import initial_unknowns
+    from skeljax._stream import _window_terms
+
+    clean = synth.demo_motion(16 / 30, 30, seed=5)
+    noisy = synth.corrupt(clean, "moderate", seed=6).clip
+    config = skeljax.RefineConfig()
+    prepared = prepare(ClipArrays.from_clip(noisy), dataclasses.replace(config, fill=None, swaps=None), noisy.topology)
+    terms = _window_terms(config.terms, prepared.reference_lengths, noisy.topology, OPTIONS)
+    return terms, initial_unknowns(terms, prepared.y0[0], prepared.data), prepared.data
+
+
+def test_gauss_newton_window_solvers_agree_with_a_converged_lbfgs(window_problem):
+    import optimistix as optx
+
+    from skeljax._energy import energy
+    from skeljax._solve import solve
+    from skeljax._window import WindowGaussNewton, WindowGaussNewtonCG, WindowLBFGS
+
+    terms, y0, data = window_problem
+    assert y0[0].dtype == np.float64
+    ref = solve(terms, y0, data, solver=optx.LBFGS(rtol=1e-13, atol=1e-13), max_steps=5000)
+    value = lambda x: float(energy(terms, (x, y0[1]), data))
+    exact = WindowGaussNewton()(terms, y0, data, 25)
+    inexact = WindowGaussNewtonCG(cg_steps=4)(terms, y0, data, 40)
+    for sol in (exact, inexact):
+        assert bool(sol.converged)
+        np.testing.assert_allclose(sol.joints, ref.y[0], atol=1e-5)   # 0.01 mm
+        assert value(sol.joints) <= value(ref.y[0]) * (1 + 1e-9)
+    # The default's two steps already get most of the way (the window's initial guess is poor:
+    # in a stream the warm start is the previous window's solution).
+    e0, e_ref = value(y0[0]), value(ref.y[0])
+    two = value(WindowGaussNewtonCG()(terms, y0, data, 2).joints)
+    assert e_ref < two < e0 and (two - e_ref) < 0.5 * (e0 - e_ref)
+    assert isinstance(WindowLBFGS().for_config(skeljax.RefineConfig()).solver, optx.LBFGS)
+
+
+def test_joint_tree_factor_solves_its_system():
+    from skeljax._window import JointTreeFactor
+
+    topo = skeljax.get_topology("kinect_v2")
+    children = tuple(c for _, c in topo.bones)
+    parents = tuple(p for p, _ in topo.bones)
+    f, j = 4, topo.n_joints
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(j, 3 * f, 3 * f))
+    blocks = np.einsum("jab,jcb->jac", a, a) + 3 * f * np.eye(3 * f)
+    s = rng.normal(size=(len(children), f, 3, 3))
+    springs = np.einsum("bfij,bfkj->bfik", s, s)
+    # The dense matrix: joint blocks plus the springs on both ends, -S between a bone's joints.
+    full = np.zeros((j, f, 3, j, f, 3))
+    for k in range(j):
+        full[k, :, :, k] = blocks[k].reshape(f, 3, f, 3)
+    for b, (c, p) in enumerate(zip(children, parents)):
+        for t in range(f):
+            full[c, t, :, c, t] += springs[b, t]
+            full[p, t, :, p, t] += springs[b, t]
+            full[c, t, :, p, t] -= springs[b, t]
+            full[p, t, :, c, t] -= springs[b, t]
+    with_springs = np.stack([full[k, :, :, k].reshape(3 * f, 3 * f) for k in range(j)]).reshape(j, f, 3, f, 3)
+    factor = JointTreeFactor.factor(jax.numpy.asarray(with_springs), jax.numpy.asarray(springs), children, parents)
+    v = rng.normal(size=(f, j, 3))
+    x = np.asarray(factor(jax.numpy.asarray(v)))
+    h = full.transpose(1, 0, 2, 4, 3, 5).reshape(f * j * 3, f * j * 3)
+    np.testing.assert_allclose(h @ x.reshape(-1), v.reshape(-1), atol=1e-9)

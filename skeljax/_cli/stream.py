@@ -79,7 +79,7 @@ def run(args) -> int:
     latencies = []
     wall0, t0 = time.perf_counter(), timeline[0][0] if timeline else 0.0
     print(f"stream: {len(clips)} bodies, {len(timeline)} frames at {fps:g} fps, delay {options.delay}, "
-          f"window {options.frames} frames, ≤ {options.max_steps} solver steps per frame"
+          f"window {options.frames} frames, {options.steps} solver steps per frame"
           + (" (paced by timestamps)" if args.realtime else ""), flush=True)
     for t, bodies in timeline:
         if args.realtime:
@@ -127,8 +127,9 @@ def register_parser(sub) -> None:
     p.add_argument("--output-format", help="output format (default: from the output extension)")
     p.add_argument("--delay", type=int, default=3, help="frames between input and output (default 3, as the paper; 0 allowed)")
     p.add_argument("--window", type=int, default=None, help="frames per fixed-lag solve (default delay + 13)")
-    p.add_argument("--steps", type=int, default=15,
-                   help="solver steps per frame, warm-started (default 15; fewer: faster, less accurate; "
+    p.add_argument("--steps", type=int, default=None,
+                   help="solver steps per frame, warm-started (default: the window solver's, 3 Gauss-Newton steps; "
+                        "fewer: faster, less accurate; "
                         "--max-steps is the offline cap and is not used here)")
     p.add_argument("--max-gap", dest="max_gap", type=int, default=10,
                    help="dropped frames up to this many are filled in; a longer gap restarts the window (default 10)")
