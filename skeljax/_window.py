@@ -197,7 +197,7 @@ class WindowGaussNewton(AbstractWindowSolver):
     energy falls; otherwise the damping grows and the next step retries (Nielsen's rule).
 
     **Fields:** `damping`: the initial `μ` of `Λ = μ·diag(H) + floor`; `atol`: `converged` when
-    the last step moved no joint by more than this (metres).
+    the last proposed step moves no joint by more than this (metres).
     """
 
     damping: float = 1e-4
@@ -237,7 +237,7 @@ class WindowGaussNewton(AbstractWindowSolver):
             ok = jnp.isfinite(e_new) & (e_new < e)
             x = jnp.where(ok, x + delta, x)
             mu = jnp.where(ok, mu / 3.0, mu * 4.0)
-            moved = jnp.where(ok, jnp.max(jnp.abs(delta)), 0.0)
+            moved = jnp.max(jnp.abs(delta))  # the proposed step: small once converged
             return (x, jnp.where(ok, e_new, e), mu, moved), None
 
         init = (x0, jnp.asarray(jnp.inf, dtype), jnp.asarray(self.damping, dtype), jnp.asarray(jnp.inf, dtype))
@@ -315,7 +315,7 @@ class WindowGaussNewtonCG(AbstractWindowSolver):
             ok = jnp.isfinite(e_new) & (e_new < e)
             x = jnp.where(ok, x + delta, x)
             mu = jnp.where(ok, mu / 3.0, mu * 4.0)
-            moved = jnp.where(ok, jnp.max(jnp.abs(delta)), 0.0)
+            moved = jnp.max(jnp.abs(delta))  # the proposed step: small once converged
             return (x, mu, moved), None
 
         init = (x0, jnp.asarray(self.damping, dtype), jnp.asarray(jnp.inf, dtype))
