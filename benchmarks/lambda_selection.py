@@ -233,17 +233,24 @@ def slice_rows(units: dict, severity: str, weights: dict, l1: float, default: fl
         st = np.where(inside, steps, 1e9)  # the anchor: the default λ2 within the slice
         for suffix, rule in rules(alphas, (False,)).items():
             idx = search._pick(rule, vs, pc, u, st)
-            rows[label + suffix] = {
-                "criterion": label,
-                "rule": repr(rule),
-                "pick": {"lambda2_over_lambda1": float(weights["lambda2"][idx]) / l1,
-                         "lambda_accel_over_lambda1": float(weights["lambda_accel"][idx]) / l1},
-                "mpjpe_mm": 1e3 * float(gt[idx]),
-                "ratio_to_best": float(gt[idx]) / best,
-                "ratio_to_default": float(gt[idx]) / default,
-                "on_edge": any(i in (0, n - 1) for i, n in zip(idx, gt.shape)),
-            }
+            rows[label + suffix] = pick_row(label, rule, idx, gt, best, default, weights, l1)
     return rows
+
+
+def pick_row(label: str, rule, idx: tuple, gt: np.ndarray, best: float, default: float, weights: dict,
+             l1: float) -> dict:
+    """One pick's row: the grid point `idx`, its ground-truth MPJPE and the ratios to the grid's
+    best and to the default configuration."""
+    return {
+        "criterion": label,
+        "rule": repr(rule),
+        "pick": {"lambda2_over_lambda1": float(weights["lambda2"][idx]) / l1,
+                 "lambda_accel_over_lambda1": float(weights["lambda_accel"][idx]) / l1},
+        "mpjpe_mm": 1e3 * float(gt[idx]),
+        "ratio_to_best": float(gt[idx]) / best,
+        "ratio_to_default": float(gt[idx]) / default,
+        "on_edge": any(i in (0, n - 1) for i, n in zip(idx, gt.shape)),
+    }
 
 
 def table_rows(units: dict, severity: str, labels, alphas, weights: dict, l1: float, default: float,
@@ -261,14 +268,7 @@ def table_rows(units: dict, severity: str, labels, alphas, weights: dict, l1: fl
         st = np.where(np.isfinite(v), steps, np.inf)  # as weight_grid: undefined points are never the anchor
         idx = search._pick(rule, v, units[f"{severity}/{label}/per_clip"], u, st)
         rows[label + suffix] = {
-            "criterion": label,
-            "rule": repr(rule),
-            "pick": {"lambda2_over_lambda1": float(weights["lambda2"][idx]) / l1,
-                     "lambda_accel_over_lambda1": float(weights["lambda_accel"][idx]) / l1},
-            "mpjpe_mm": 1e3 * float(gt[idx]),
-            "ratio_to_best": float(gt[idx]) / best,
-            "ratio_to_default": float(gt[idx]) / default,
-            "on_edge": any(i in (0, n - 1) for i, n in zip(idx, v.shape)),
+            **pick_row(label, rule, idx, gt, best, default, weights, l1),
             "values": [[None if not np.isfinite(x) else float(x) for x in row] for row in v],
         }
     rows.update(slice_rows(units, severity, weights, l1, default, alphas))

@@ -490,7 +490,22 @@ class GCV(AbstractInfluenceCriterion):
             return np.sqrt(3.0 * (rss / n) / (1.0 - div / n) ** 2)
 
 
-class SURE(AbstractInfluenceCriterion):
+class AbstractNoiseLevelCriterion(AbstractInfluenceCriterion):
+    """An influence criterion that needs the noise level: `sigma` (m, per coordinate) where given,
+    else the estimate from the observations (`noise_variance`; per joint, each joint's own)."""
+
+    sigma: eqx.AbstractVar[float | None]
+
+    def noise_variance(self, lanes):
+        if self.sigma is not None:
+            return np.full(lanes.positions.shape[0], float(self.sigma) ** 2)
+        return super().noise_variance(lanes)
+
+    def per_joint_noise(self, lanes, estimate):
+        return estimate if self.sigma is None else np.full_like(estimate, float(self.sigma) ** 2)
+
+
+class SURE(AbstractNoiseLevelCriterion):
     """`"sure"`: Stein's unbiased risk estimate of the mean squared error to the truth,
     `(RSS − nσ² + 2σ² tr A)/n`, reported as the RMS joint error `sqrt(3·max(SURE, 0))` (m); σ is
     `sigma` (m, per coordinate) or estimated from the observations (`noise_variance`). With
@@ -501,14 +516,6 @@ class SURE(AbstractInfluenceCriterion):
     sigma: float | None = None
     per_joint: bool = False
     name: ClassVar[str] = "sure"
-
-    def noise_variance(self, lanes):
-        if self.sigma is not None:
-            return np.full(lanes.positions.shape[0], float(self.sigma) ** 2)
-        return noise_variance(lanes.observed, lanes.reliable & lanes.valid)
-
-    def per_joint_noise(self, lanes, estimate):
-        return estimate if self.sigma is None else np.full_like(estimate, float(self.sigma) ** 2)
 
     def value(self, stats):
         if self.per_joint:  # heteroscedastic: Σ_j (RSS_j − n_j σ_j² + 2 σ_j² div_j) / n
@@ -526,7 +533,7 @@ class SURE(AbstractInfluenceCriterion):
         return None
 
 
-class Discrepancy(AbstractInfluenceCriterion):
+class Discrepancy(AbstractNoiseLevelCriterion):
     """`"discrepancy"`: Morozov's discrepancy principle: of the points whose mean squared residual
     to the trusted observations (m² per coordinate) stays within `tau` times the noise variance
     estimated from the data (`noise_variance`, or `sigma` m), the one with the fewest effective
@@ -546,14 +553,6 @@ class Discrepancy(AbstractInfluenceCriterion):
     def __check_init__(self):
         if not self.tau > 0.0:
             raise ValueError(f"discrepancy tau must be > 0, got {self.tau}")
-
-    def noise_variance(self, lanes):
-        if self.sigma is not None:
-            return np.full(lanes.positions.shape[0], float(self.sigma) ** 2)
-        return noise_variance(lanes.observed, lanes.reliable & lanes.valid)
-
-    def per_joint_noise(self, lanes, estimate):
-        return estimate if self.sigma is None else np.full_like(estimate, float(self.sigma) ** 2)
 
     def default_pick(self):
         return MinimumPick()
