@@ -125,7 +125,7 @@ from ._topology import (
     load_topology as load_topology,
 )
 
-__version__ = "0.2.0"
+__version__ = "0.3.0"
 
 # Imported on first use (PEP 562), so that `skeljax refine` does not pay for them at start-up.
 _LAZY = {
