@@ -290,12 +290,9 @@ SCENE_UPDATE_SCHEMA = {
 # ---------------------------------------------------------------------------------------
 
 def _library() -> str:
-    try:
-        from importlib.metadata import version
+    from .. import __version__  # the package's own (an editable install's metadata can be stale)
 
-        return f"skeljax/{version('skeljax')}"
-    except Exception:  # not installed as a distribution
-        return "skeljax"
+    return f"skeljax/{__version__}"
 
 
 def _nullable(values: np.ndarray) -> list:
