@@ -85,10 +85,17 @@ AXIS_SPLITS = {
     "split[λacc: sure[per joint], λ2: block_holdout]": ("sure[per joint]", "block_holdout"),
     "split[λacc: block_holdout, λ2: gcv]": ("block_holdout", "gcv"),
 }
-# A bracket of two criteria biased in opposite directions on λ_accel (the influence criteria
-# under-smooth correlated noise, hidden blocks reward interpolating across gaps): λ_accel at the
-# mean of their minima's grid indices (rounded towards the default's), then λ2 as in AXIS_SPLITS.
-BRACKETS = {"bracket[λacc: gcv | block_holdout, λ2: block_holdout]": (("gcv", "block_holdout"), "block_holdout")}
+# Brackets of two criteria biased in opposite directions on λ_accel (the influence criteria
+# under-smooth correlated noise, hidden blocks reward interpolating across gaps): λ_accel by
+# `search.bracket_level` of the two criteria's values, then λ2 as in AXIS_SPLITS. Label → (the
+# `search.Bracket` whose rule it is: its `keep_straddled`, (under, over), λ2's criterion). The
+# `bracket` rows are always recomputed from the parts' values here (not read from a stored
+# `bracket` grid), so that a `--repick` of a run solved before a rule change shows today's rule.
+BRACKETS = {
+    "bracket": (search.Bracket(), ("gcv", "block_holdout"), "block_holdout"),
+    "bracket[midpoint always: the rule before]": (search.Bracket(keep_straddled=False), ("gcv", "block_holdout"),
+                                                  "block_holdout"),
+}
 # Significance levels of the `SignificancePick` rules reported beside every candidate's minimum.
 ALPHAS = (0.05, 0.2)
 
@@ -111,9 +118,13 @@ def candidates(names, probes: int, block: int) -> list:
 
 
 def run(data: Path, quick: bool, ratios, accel_ratios, probes: int, blocks, strategy: str,
-        names=CANDIDATES, alphas=ALPHAS, severities=None, log=print, partial=None, stride: int = 1) -> dict:
+        names=CANDIDATES, alphas=ALPHAS, severities=None, log=print, partial=None, stride: int = 1,
+        which: str = "mocap", head: int | None = None) -> dict:
     t0 = time.perf_counter()
-    segments = accuracy.load_segments(data, quick)[::stride]
+    segments = accuracy.load_segments(data, quick, which)[::stride]
+    if head:  # every segment cut to its first `head` frames (shorter ones dropped): one padded length
+        segments = [accuracy.Segment(f"{s.name}[:{head}]", s.clean.frames(slice(0, head)))
+                    for s in segments if s.clean.n_frames >= head]
     config = RefineConfig()
     l1 = float(config.lambda1)
     axes = {"lambda2": [r * l1 for r in ratios], "lambda_accel": [a * l1 for a in accel_ratios]}
@@ -125,6 +136,8 @@ def run(data: Path, quick: bool, ratios, accel_ratios, probes: int, blocks, stra
     result = {
         "quick": quick,
         "stride": stride,
+        "which": which,
+        "head": head,
         "segments": [{"name": s.name, "frames": s.clean.n_frames} for s in segments],
         "ratios": list(ratios),
         "accel_ratios": list(accel_ratios),
@@ -169,7 +182,7 @@ def run(data: Path, quick: bool, ratios, accel_ratios, probes: int, blocks, stra
             if name in INFLUENCE:  # [*grid, clips, k]: the variants recompute their values from these
                 units[f"{severity}/{label}/stats"] = gg.all_statistics[name]
         add_variants(units, severity)
-        labels = list(grids) + [v for v in VARIANTS if f"{severity}/{v}/values" in units]
+        labels = [n for n in grids if n not in BRACKETS] + [v for v in VARIANTS if f"{severity}/{v}/values" in units]
         rows = table_rows(units, severity, labels, alphas, g.weights, l1, default)
         out[severity] = {
             "raw_mpjpe_mm": 1e3 * g.baseline["mpjpe"],
@@ -213,12 +226,10 @@ def slice_rows(units: dict, severity: str, weights: dict, l1: float, default: fl
     for label, (accel_from, lam2_from) in AXIS_SPLITS.items():
         if f"{severity}/{accel_from}/values" in units:
             choices[label] = (int(_argmin(units[f"{severity}/{accel_from}/values"])[1]), lam2_from)
-    for label, (sources, lam2_from) in BRACKETS.items():
+    for label, (bracket, sources, lam2_from) in BRACKETS.items():
         if all(f"{severity}/{c}/values" in units for c in sources):
-            js = [int(_argmin(units[f"{severity}/{c}/values"])[1]) for c in sources]
-            mean = float(np.mean(js))
-            j = int(np.floor(mean) if mean > j_default else np.ceil(mean))  # rounded towards the default
-            choices[label] = (j, lam2_from)
+            under, over = (units[f"{severity}/{c}/values"] for c in sources)
+            choices[label] = (search.bracket_level(under, over, 1, j_default, bracket.keep_straddled), lam2_from)
     rows = {}
     for label, (j, lam2_from) in choices.items():
         if f"{severity}/{lam2_from}/values" not in units:
@@ -283,7 +294,7 @@ def repick(result: dict, units: dict, alphas, windows=(False, True)) -> dict:
     for sev, r in result["results"].items():
         labels = [k.split("/")[1] for k in units if k.startswith(f"{sev}/") and k.endswith("/values")]
         add_variants(units, sev)
-        labels = [k for k in labels if k != "mpjpe"]
+        labels = [k for k in labels if k != "mpjpe" and k not in BRACKETS]  # brackets: from their parts
         labels += [v for v in VARIANTS if f"{sev}/{v}/values" in units and v not in labels]
         r["criteria"] = table_rows(units, sev, labels, alphas, weights, l1, r["default_mpjpe_mm"] / 1e3, windows)
     result["alphas"] = list(alphas)
@@ -320,7 +331,7 @@ def write_markdown(result: dict, path: Path, command: str) -> None:
         (f"Wall time: {result['wall_seconds']:.0f} s on {v['cpu_count']} shared CPU cores; jax {v['jax']}, "
          f"optimistix {v['optimistix']}, float64."),
         "",
-        (f"{len(result['segments'])} segments of `benchmarks/accuracy.py` "
+        (f"{len(result['segments'])} segments of `benchmarks/accuracy.py` (from `{result.get('which', 'mocap')}/`) "
         f"({sum(s['frames'] for s in result['segments'])} frames), each severity with the accuracy benchmark's "
         f"test seeds. Grid: λ2/λ1 ∈ {result['ratios']} × λ_accel/λ1 ∈ {result['accel_ratios']} at "
         f"λ1 = {result['lambda1']:g}, plus the default point (λ2/λ1 = 5, λ_accel/λ1 = 1). One pick per severity "
@@ -353,7 +364,13 @@ def main(argv=None) -> int:
                    help="with --repick: only the rules with clips as units (a units file without windows)")
     p.add_argument("--repick", action="store_true",
                    help="recompute the rows of <stem>.json from <stem>_units.npz (no solves)")
+    p.add_argument("--repick-to", default=None, metavar="STEM",
+                   help="with --repick: write the recomputed rows to STEM.json/.md (the run's own files untouched)")
     p.add_argument("--stride", type=int, default=1, help="every N-th segment only (a shorter run)")
+    p.add_argument("--which", default="mocap", choices=("mocap", "mocap_extra"),
+                   help="the data folder of the clips (mocap_extra: clips no benchmark tuned on, a held-out set)")
+    p.add_argument("--head", type=int, default=None,
+                   help="cut every segment to its first N frames (shorter ones dropped)")
     p.add_argument("--severities", nargs="+", choices=synth.SEVERITIES, default=None)
     p.add_argument("--probes", type=int, default=1)
     p.add_argument("--block", type=int, nargs="+", default=[10],
@@ -365,14 +382,15 @@ def main(argv=None) -> int:
     stem = args.stem or ("lambda_selection_quick" if args.quick else "lambda_selection")
     command = "python benchmarks/lambda_selection.py " + " ".join(argv if argv is not None else sys.argv[1:])
 
-    def write(result, units):
+    def write(result, units, to=stem):
         if args.no_write:
             return
         args.out.mkdir(parents=True, exist_ok=True)
         result.setdefault("command", command)
-        (args.out / f"{stem}.json").write_text(json.dumps(result, indent=1))
-        np.savez_compressed(args.out / f"{stem}_units.npz", **units)
-        write_markdown(result, args.out / f"{stem}.md", command)
+        (args.out / f"{to}.json").write_text(json.dumps(result, indent=1))
+        if to == stem:  # a --repick-to leaves the solves' statistics where they are
+            np.savez_compressed(args.out / f"{to}_units.npz", **units)
+        write_markdown(result, args.out / f"{to}.md", command)
 
     if args.repick:
         result = json.loads((args.out / f"{stem}.json").read_text())
@@ -381,14 +399,20 @@ def main(argv=None) -> int:
         result = repick(result, units, args.alphas, (False,) if args.clips_only else (False, True))
         for sev, r in result["results"].items():
             print(format_table(r, sev))
-        command = result.get("command", command)  # the run's own
+        if args.repick_to:
+            result["repicked_from"] = stem
+            command = f"{result.get('command', '')}; rows recomputed by `{command}`"
+        else:
+            command = result.get("command", command)  # the run's own
+        stem_out = args.repick_to or stem
     else:
+        stem_out = stem
         result, units = run(args.data, args.quick, args.ratios, args.accel_ratios, args.probes, args.block,
                             args.strategy, args.criteria, args.alphas, args.severities, partial=write,
-                            stride=args.stride)
-    write(result, units)
+                            stride=args.stride, which=args.which, head=args.head)
+    write(result, units, stem_out)
     if not args.no_write:
-        print(f"wrote {args.out / (stem + '.md')}, .json and _units.npz ({result['wall_seconds']:.0f} s)")
+        print(f"wrote {args.out / (stem_out + '.md')}, .json ({result['wall_seconds']:.0f} s)")
     return 0
 
 

@@ -566,15 +566,21 @@ class Discrepancy(AbstractNoiseLevelCriterion):
             return np.where(excess <= 1.0, div / n, 1.0 + excess)
 
 
-def bracket_level(under: np.ndarray, over: np.ndarray, axis: int, default: int) -> int:
+def bracket_level(under: np.ndarray, over: np.ndarray, axis: int, default: int, keep_straddled: bool = True) -> int:
     """The grid index along `axis` between two criteria's minima (`under`'s and `over`'s, grids of
-    the same shape): the mean of their indices, rounded towards `default` (the config's index).
-    NaN values are never minima."""
+    the same shape). With `keep_straddled`, `default` (the config's index) when the two minima
+    straddle it or one sits at it (the criteria bound the level from opposite sides, so the
+    interval between them holds it: nothing says to move); otherwise (both on one side, or without
+    `keep_straddled` always) the mean of their indices, rounded towards `default`. NaN values are
+    never minima."""
     def at_min(v):
         v = np.asarray(v, dtype=np.float64)
         return int(np.unravel_index(int(np.argmin(np.where(np.isfinite(v), v, np.inf))), v.shape)[axis])
 
-    mean = 0.5 * (at_min(under) + at_min(over))
+    low, high = at_min(under), at_min(over)
+    if keep_straddled and (low - default) * (high - default) <= 0:
+        return int(default)
+    mean = 0.5 * (low + high)
     return int(math.floor(mean) if mean > default else math.ceil(mean))
 
 
@@ -583,16 +589,21 @@ class Bracket(AbstractCriterion):
     others by one of them. On the benchmark clips the influence criteria (`under`, `GCV`)
     under-smooth (they assume white noise; the jitter is temporally correlated) and hidden blocks
     (`over`, `BlockHoldout`) over-smooth (they reward interpolating across a gap, not denoising the
-    observed frames): `weight`'s level is the mean of the two minima's grid indices, rounded towards
-    the config's (`bracket_level`); within that level the other weights are `over`'s pick (its
-    `default_pick`, anchored at the config's weights there). Value: `over`'s at that level, NaN
-    elsewhere. Needs both criteria's solves (with `GCV`: its Hutchinson probes); a grid without
+    observed frames), so the two minima bound the level from opposite sides: when they straddle
+    the config's level (or one sits at it) the level stays the config's (`keep_straddled`, the
+    default: measured on the quick benchmark, where the midpoint moved λ_accel/λ1 off 1 to 0.5 on
+    severe at 1 % cost, and confirmed on held-out clips); when both lie on one side it moves to the
+    mean of their grid indices, rounded towards the config's (`bracket_level`; always, with
+    `keep_straddled=False`, the rule before). Within that level the other weights are `over`'s
+    pick (its `default_pick`, anchored at the config's weights there). Value: `over`'s at that
+    level, NaN elsewhere. Needs both criteria's solves (with `GCV`: its Hutchinson probes); a grid without
     `weight` as an axis reduces it to `over`. A heuristic measured on the benchmark
     (benchmarks/results/lambda_selection.md), not an estimate of the error."""
 
     under: AbstractCriterion = eqx.field(default_factory=lambda: GCV())
     over: AbstractCriterion = eqx.field(default_factory=lambda: BlockHoldout())
     weight: str = "lambda_accel"
+    keep_straddled: bool = True
     name: ClassVar[str] = "bracket"
 
     def components(self) -> tuple[AbstractCriterion, AbstractCriterion]:
@@ -624,7 +635,7 @@ class Bracket(AbstractCriterion):
             along = np.moveaxis(levels, axis, 0).reshape(shape[axis], -1)[:, 0]  # the axis's values
             default = int(np.argmin(np.abs(np.log(along) - math.log(w[n]))))
             j = bracket_level(evaluated["values"][under][:n].reshape(shape),
-                              evaluated["values"][over][:n].reshape(shape), axis, default)
+                              evaluated["values"][over][:n].reshape(shape), axis, default, self.keep_straddled)
             inside[:n] = (np.indices(shape)[axis] == j).ravel()
         out = dict(evaluated)
         out["values"] = {**evaluated["values"], self.name: np.where(inside, evaluated["values"][over], np.nan)}

@@ -119,13 +119,20 @@ def test_search_command_checks_the_pick_level(tmp_path):
         run_search([tmp_path / "take.npz"], pick_alpha=0.7, output=None)
 
 
-def test_bracket_level_is_the_rounded_mean_of_the_two_minima():
+def test_bracket_level_keeps_a_straddled_default_else_the_rounded_mean():
     under = np.array([[1.0, 2.0, 3.0, 4.0, 5.0]] * 3)  # minimum at λ_accel index 0
     over = np.array([[5.0, 4.0, 3.0, 2.0, 1.0]] * 3)  # at index 4
-    assert search.bracket_level(under, over, axis=1, default=2) == 2
+    for d in (1, 2, 3):  # the minima straddle the default: it stays
+        assert search.bracket_level(under, over, axis=1, default=d) == d
+    assert search.bracket_level(under, over, axis=1, default=0) == 0  # one minimum at the default
+    assert search.bracket_level(under, over, axis=1, default=0, keep_straddled=False) == 2  # the rule before
     over = np.array([[5.0, 4.0, 3.0, 1.0, 2.0]] * 3)  # index 3: mean 1.5, rounded towards the default
-    assert search.bracket_level(under, over, axis=1, default=2) == 2
-    assert search.bracket_level(under, over, axis=1, default=0) == 1
+    assert search.bracket_level(under, over, axis=1, default=2, keep_straddled=False) == 2
+    assert search.bracket_level(under, over, axis=1, default=0, keep_straddled=False) == 1
+    # both minima on one side of the default (indices 0 and 3, default 4): the mean, rounded towards it
+    assert search.bracket_level(under, over, axis=1, default=4) == 2
+    low = np.array([[3.0, 1.0, 2.0, 4.0, 5.0]] * 3)  # index 1; with 0: mean 0.5, rounded up towards 2
+    assert search.bracket_level(under, low, axis=1, default=2) == 1
     over[:, 0] = np.nan  # undefined values are never minima
     assert search.bracket_level(over, over, axis=1, default=0) == 3
 
@@ -144,9 +151,13 @@ def test_bracket_combines_its_parts_values_at_the_level():
     }
     out = search.Bracket().combine(ev, ["lambda2", "lambda_accel"], shape, points)
     v = out["values"]["bracket"][:15].reshape(shape)
-    # mean of indices 0 and 3 is 1.5, rounded towards the default's index 2: λ_accel/λ1 = 1
+    # minima at indices 0 and 3 straddle the default's index 2: λ_accel/λ1 = 1 stays
     assert np.isfinite(v[:, 2]).all() and np.isnan(np.delete(v, 2, axis=1)).all()
     np.testing.assert_array_equal(v[:, 2], over[:, 2])
     assert out["values"]["bracket"][15] == 1.5  # the config's own point keeps its value
     assert search.as_criterion("bracket", 0.2).over.fraction == 0.2
     assert search.Bracket().default_pick() == search.SignificancePick()
+    # both minima below the default (under at 0, over moved to 1): the mean 0.5, rounded up to 1
+    ev["values"]["block_holdout"] = np.append(np.tile([3.0, 1.0, 2.0, 4.0, 5.0], (3, 1)).ravel(), 2.0)
+    v = search.Bracket().combine(ev, ["lambda2", "lambda_accel"], shape, points)["values"]["bracket"][:15]
+    assert np.isfinite(v.reshape(shape)[:, 1]).all() and np.isnan(v).sum() == 12
