@@ -88,13 +88,16 @@ AXIS_SPLITS = {
 # Brackets of two criteria biased in opposite directions on λ_accel (the influence criteria
 # under-smooth correlated noise, hidden blocks reward interpolating across gaps): λ_accel by
 # `search.bracket_level` of the two criteria's values, then λ2 as in AXIS_SPLITS. Label → (the
-# `search.Bracket` whose rule it is: its `keep_straddled`, (under, over), λ2's criterion). The
+# `search.Bracket` whose level rule it is, (under, over), λ2's criterion); `bracket`: the default. The
 # `bracket` rows are always recomputed from the parts' values here (not read from a stored
 # `bracket` grid), so that a `--repick` of a run solved before a rule change shows today's rule.
 BRACKETS = {
     "bracket": (search.Bracket(), ("gcv", "block_holdout"), "block_holdout"),
-    "bracket[midpoint always: the rule before]": (search.Bracket(keep_straddled=False), ("gcv", "block_holdout"),
-                                                  "block_holdout"),
+    "bracket[MidpointLevel: 0.3.0]": (search.Bracket(level=search.MidpointLevel()), ("gcv", "block_holdout"),
+                                      "block_holdout"),
+    "bracket[StraddleLevel]": (search.Bracket(level=search.StraddleLevel()), ("gcv", "block_holdout"),
+                               "block_holdout"),
+    "bracket[OverLevel]": (search.Bracket(level=search.OverLevel()), ("gcv", "block_holdout"), "block_holdout"),
 }
 # Significance levels of the `SignificancePick` rules reported beside every candidate's minimum.
 ALPHAS = (0.05, 0.2)
@@ -117,14 +120,22 @@ def candidates(names, probes: int, block: int) -> list:
     return [make[n]() for n in names]
 
 
-def run(data: Path, quick: bool, ratios, accel_ratios, probes: int, blocks, strategy: str,
-        names=CANDIDATES, alphas=ALPHAS, severities=None, log=print, partial=None, stride: int = 1,
-        which: str = "mocap", head: int | None = None) -> dict:
-    t0 = time.perf_counter()
-    segments = accuracy.load_segments(data, quick, which)[::stride]
-    if head:  # every segment cut to its first `head` frames (shorter ones dropped): one padded length
+def load(data: Path, quick: bool, which: str = "mocap", stride: int = 1, head: int | None = None,
+         offset: int = 0) -> list:
+    """The benchmark's segments: every `stride`-th from `offset` of `accuracy.load_segments`, with
+    `head` each cut to its first `head` frames (shorter ones dropped: one padded length)."""
+    segments = accuracy.load_segments(data, quick, which)[offset::stride]
+    if head:
         segments = [accuracy.Segment(f"{s.name}[:{head}]", s.clean.frames(slice(0, head)))
                     for s in segments if s.clean.n_frames >= head]
+    return segments
+
+
+def run(data: Path, quick: bool, ratios, accel_ratios, probes: int, blocks, strategy: str,
+        names=CANDIDATES, alphas=ALPHAS, severities=None, log=print, partial=None, stride: int = 1,
+        which: str = "mocap", head: int | None = None, offset: int = 0) -> dict:
+    t0 = time.perf_counter()
+    segments = load(data, quick, which, stride, head, offset)
     config = RefineConfig()
     l1 = float(config.lambda1)
     axes = {"lambda2": [r * l1 for r in ratios], "lambda_accel": [a * l1 for a in accel_ratios]}
@@ -138,6 +149,7 @@ def run(data: Path, quick: bool, ratios, accel_ratios, probes: int, blocks, stra
         "stride": stride,
         "which": which,
         "head": head,
+        "offset": offset,
         "segments": [{"name": s.name, "frames": s.clean.n_frames} for s in segments],
         "ratios": list(ratios),
         "accel_ratios": list(accel_ratios),
@@ -201,6 +213,75 @@ def run(data: Path, quick: bool, ratios, accel_ratios, probes: int, blocks, stra
     return result, units
 
 
+def run_tune(data: Path, quick: bool, against: dict, probes: int, block: int, steps: int, severities=None,
+             stride: int = 1, which: str = "mocap", head: int | None = None, offset: int = 0, log=print) -> dict:
+    """`search.tune` with the bracket (its λ_accel level on the coarse grid, λ2 by gradient steps on
+    block holdout, the significance guard) on the clips of a grid run (`against`: its result
+    JSON, the same clips and seeds), against that run's grid pick of the bracket."""
+    t0 = time.perf_counter()
+    segments = load(data, quick, which, stride, head, offset)
+    config = RefineConfig()
+    l1 = float(config.lambda1)
+    crit = search.Bracket(under=search.GCV(probes_=probes), over=search.BlockHoldout(block=block))
+    out = {}
+    for s_idx, severity in enumerate(synth.SEVERITIES):
+        if (severities and severity not in severities) or severity not in against["results"]:
+            continue
+        ts = time.perf_counter()
+        clips = [synth.corrupt(seg.clean, severity, 1000 * s_idx + i).clip for i, seg in enumerate(segments)]
+        refs = [seg.clean for seg in segments]
+        t = search.tune(clips, None, init=(), steps=steps, params=("lambda2", "lambda_accel"), criterion=crit,
+                        config=config, bucket_sizes=accuracy.BUCKETS)
+        g = search.weight_grid(clips, {"lambda2": [t.params["lambda2"]], "lambda_accel": [t.params["lambda_accel"]]},
+                               "mpjpe", refs, config, strategy="threads", bucket_sizes=accuracy.BUCKETS)
+        r = against["results"][severity]
+        grid_pick = r["criteria"][f"bracket [clips, α={against['alphas'][0]:g}]"]
+        mm = 1e3 * float(g.values[0, 0])
+        out[severity] = {
+            "tune": {"lambda2_over_lambda1": t.params["lambda2"] / l1,
+                     "lambda_accel_over_lambda1": t.params["lambda_accel"] / l1},
+            "tuned_lambda2_before_guard_over_lambda1": min(t.history, key=lambda h: h["value"])["params"]["lambda2"] / l1,
+            "history": t.history,
+            "mpjpe_mm": mm,
+            "ratio_to_best": mm / r["best_mpjpe_mm"],
+            "ratio_to_default": mm / r["default_mpjpe_mm"],
+            "grid_pick": grid_pick["pick"],
+            "grid_pick_mpjpe_mm": grid_pick["mpjpe_mm"],
+            "solves": t.solves,
+            "seconds": time.perf_counter() - ts,
+        }
+        log(f"{severity}: tune {out[severity]['tune']} (λ2/λ1 before the guard "
+            f"{out[severity]['tuned_lambda2_before_guard_over_lambda1']:.3g}), {mm:.3f} mm = "
+            f"{out[severity]['ratio_to_best']:.4f} × best, {out[severity]['ratio_to_default']:.4f} × default; "
+            f"grid pick {grid_pick['pick']} {grid_pick['mpjpe_mm']:.3f} mm ({out[severity]['seconds']:.0f} s)")
+    return {"against": against.get("command"), "steps": steps, "probes": probes, "block": block,
+            "results": out, "wall_seconds": time.perf_counter() - t0, "versions": accuracy.versions()}
+
+
+def write_tune_markdown(result: dict, path: Path, command: str) -> None:
+    v = result["versions"]
+    lines = ["# `search.tune` with the bracket against the grid's bracket pick", "",
+             f"Command: `{command}`  ",
+             (f"Wall time: {result['wall_seconds']:.0f} s on {v['cpu_count']} shared CPU cores; jax {v['jax']}, "
+             f"optimistix {v['optimistix']}, float64."), "",
+             (f"Clips, seeds and ratios of the grid run `{result['against']}`. `tune(criterion=Bracket())`: "
+             f"λ_accel by the bracket on the coarse grid 0.25…4 × the start, λ2 by {result['steps']} Adam steps on "
+             "block holdout at that level, the tuned λ2 kept only where block holdout's significance pick finds "
+             "it better than the start. MPJPE of the tuned configuration against ground truth, / the grid's "
+             "ground-truth best and / the default configuration."), "",
+             ("| severity | tune λ2/λ1 | tune λacc/λ1 | λ2/λ1 before the guard | MPJPE mm | / GT best | / default "
+             "| grid pick λ2/λ1, λacc/λ1 | grid pick MPJPE mm | s |"),
+             "|---|---:|---:|---:|---:|---:|---:|---|---:|---:|"]
+    for sev, r in result["results"].items():
+        gp = r["grid_pick"]
+        lines.append(f"| {sev} | {r['tune']['lambda2_over_lambda1']:.3g} | {r['tune']['lambda_accel_over_lambda1']:.3g} | "
+                     f"{r['tuned_lambda2_before_guard_over_lambda1']:.3g} | {r['mpjpe_mm']:.3f} | "
+                     f"{r['ratio_to_best']:.4f} | {r['ratio_to_default']:.4f} | "
+                     f"{gp['lambda2_over_lambda1']:.3g}, {gp['lambda_accel_over_lambda1']:.3g} | "
+                     f"{r['grid_pick_mpjpe_mm']:.3f} | {r['seconds']:.0f} |")
+    path.write_text("\n".join(lines) + "\n")
+
+
 def add_variants(units: dict, severity: str) -> None:
     """The `VARIANTS`' values and per-clip values, from their source criterion's statistics."""
     for label, (source, crit) in VARIANTS.items():
@@ -229,7 +310,7 @@ def slice_rows(units: dict, severity: str, weights: dict, l1: float, default: fl
     for label, (bracket, sources, lam2_from) in BRACKETS.items():
         if all(f"{severity}/{c}/values" in units for c in sources):
             under, over = (units[f"{severity}/{c}/values"] for c in sources)
-            choices[label] = (search.bracket_level(under, over, 1, j_default, bracket.keep_straddled), lam2_from)
+            choices[label] = (search.bracket_level(under, over, 1, j_default, bracket.level), lam2_from)
     rows = {}
     for label, (j, lam2_from) in choices.items():
         if f"{severity}/{lam2_from}/values" not in units:
@@ -366,9 +447,14 @@ def main(argv=None) -> int:
                    help="recompute the rows of <stem>.json from <stem>_units.npz (no solves)")
     p.add_argument("--repick-to", default=None, metavar="STEM",
                    help="with --repick: write the recomputed rows to STEM.json/.md (the run's own files untouched)")
+    p.add_argument("--tune", metavar="STEM", default=None,
+                   help="run search.tune with the bracket on the clips of the grid run STEM.json and compare its "
+                        "pick with that run's (writes <stem>.json/.md; give --stem)")
+    p.add_argument("--tune-steps", type=int, default=4, help="with --tune: Adam steps on λ2")
     p.add_argument("--stride", type=int, default=1, help="every N-th segment only (a shorter run)")
     p.add_argument("--which", default="mocap", choices=("mocap", "mocap_extra"),
                    help="the data folder of the clips (mocap_extra: clips no benchmark tuned on, a held-out set)")
+    p.add_argument("--offset", type=int, default=0, help="with --stride: start at this segment")
     p.add_argument("--head", type=int, default=None,
                    help="cut every segment to its first N frames (shorter ones dropped)")
     p.add_argument("--severities", nargs="+", choices=synth.SEVERITIES, default=None)
@@ -392,6 +478,17 @@ def main(argv=None) -> int:
             np.savez_compressed(args.out / f"{to}_units.npz", **units)
         write_markdown(result, args.out / f"{to}.md", command)
 
+    if args.tune:
+        against = json.loads((args.out / f"{args.tune}.json").read_text())
+        result = run_tune(args.data, against.get("quick", args.quick), against, args.probes, args.block[0],
+                          args.tune_steps, args.severities, against.get("stride", 1), against.get("which", "mocap"),
+                          against.get("head"), against.get("offset", 0))
+        if not args.no_write:
+            args.out.mkdir(parents=True, exist_ok=True)
+            (args.out / f"{stem}.json").write_text(json.dumps(result, indent=1))
+            write_tune_markdown(result, args.out / f"{stem}.md", command)
+            print(f"wrote {args.out / (stem + '.md')}, .json ({result['wall_seconds']:.0f} s)")
+        return 0
     if args.repick:
         result = json.loads((args.out / f"{stem}.json").read_text())
         with np.load(args.out / f"{stem}_units.npz") as z:
@@ -409,7 +506,7 @@ def main(argv=None) -> int:
         stem_out = stem
         result, units = run(args.data, args.quick, args.ratios, args.accel_ratios, args.probes, args.block,
                             args.strategy, args.criteria, args.alphas, args.severities, partial=write,
-                            stride=args.stride, which=args.which, head=args.head)
+                            stride=args.stride, which=args.which, head=args.head, offset=args.offset)
     write(result, units, stem_out)
     if not args.no_write:
         print(f"wrote {args.out / (stem_out + '.md')}, .json ({result['wall_seconds']:.0f} s)")

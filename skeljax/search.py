@@ -21,9 +21,10 @@ keeps the paper's 2-D (λ1, λ2) grid (λ1 = 0.2, λ2 = 8.25 was its outcome).
   (`noise_variance`) or given, with `per_joint` each joint's own. Both assume white noise.
   `Discrepancy` (`"discrepancy"`): Morozov's principle, the strongest regularisation whose
   residual stays within the noise level.
-- `Bracket` (`"bracket"`, the default of `skeljax search` without references): λ_accel between
+- `Bracket` (`"bracket"`, the default of `skeljax search` without references): λ_accel from
   the minima of two criteria biased in opposite directions (`GCV` under-smooths, `BlockHoldout`
-  over-smooths), λ2 by block holdout there.
+  over-smooths; `AbstractBracketLevel`: by default block holdout's level, shortened to GCV's
+  where GCV agrees on the direction), λ2 by block holdout there.
 - `BoneVariance` (`"bone_variance"`), `EnergyPerFrame` (`"energy"`): report only (`selects` is
   False): the first always falls with λ2/λ1, the second scales with the weights.
 
@@ -43,7 +44,8 @@ so a grid compiles once, not once per point (or one compiled solve per lane on C
 `tune` differentiates a distance criterion (`"mpjpe"`, `"holdout"`, `"block_holdout"`) with respect
 to log weights through the solve (optimistix's implicit adjoint with matrix-free CG,
 `skeljax._solve.implicit_adjoint`) and takes Adam steps on them; with `"block_holdout"` it needs no
-ground truth.
+ground truth; with `"bracket"` it follows the search's default rule (λ_accel by the bracket on a
+coarse grid, the rest by gradient steps on block holdout, guarded by its significance pick).
 """
 
 from __future__ import annotations
@@ -80,6 +82,7 @@ __all__ = [
     "DEFAULT_SEARCH_RATIOS",
     "GCV",
     "SURE",
+    "AbstractBracketLevel",
     "AbstractCriterion",
     "AbstractDistanceCriterion",
     "AbstractInfluenceCriterion",
@@ -92,10 +95,13 @@ __all__ = [
     "GridResult",
     "GroundTruthError",
     "Lanes",
+    "MidpointLevel",
     "MinimumPick",
+    "OverLevel",
     "PointHoldout",
     "Scored",
     "SignificancePick",
+    "StraddleLevel",
     "TuneResult",
     "as_criterion",
     "bracket_level",
@@ -566,44 +572,83 @@ class Discrepancy(AbstractNoiseLevelCriterion):
             return np.where(excess <= 1.0, div / n, 1.0 + excess)
 
 
-def bracket_level(under: np.ndarray, over: np.ndarray, axis: int, default: int, keep_straddled: bool = True) -> int:
-    """The grid index along `axis` between two criteria's minima (`under`'s and `over`'s, grids of
-    the same shape). With `keep_straddled`, `default` (the config's index) when the two minima
-    straddle it or one sits at it (the criteria bound the level from opposite sides, so the
-    interval between them holds it: nothing says to move); otherwise (both on one side, or without
-    `keep_straddled` always) the mean of their indices, rounded towards `default`. NaN values are
-    never minima."""
-    def at_min(v):
-        v = np.asarray(v, dtype=np.float64)
-        return int(np.unravel_index(int(np.argmin(np.where(np.isfinite(v), v, np.inf))), v.shape)[axis])
+class AbstractBracketLevel(eqx.Module):
+    """How `Bracket` sets its weight's level from the grid indices of its two criteria's minima
+    along that weight (`bracket_level`)."""
 
-    low, high = at_min(under), at_min(over)
-    if keep_straddled and (low - default) * (high - default) <= 0:
-        return int(default)
+    @abc.abstractmethod
+    def level(self, low: int, high: int, default: int) -> int:
+        """The level's index from `low` (`under`'s minimum's index), `high` (`over`'s) and
+        `default` (the config's)."""
+
+
+def _mean_towards(low: int, high: int, default: int) -> int:
     mean = 0.5 * (low + high)
     return int(math.floor(mean) if mean > default else math.ceil(mean))
 
 
+class MidpointLevel(AbstractBracketLevel):
+    """The mean of the two indices, rounded towards the config's (the rule before 0.3.1)."""
+
+    def level(self, low, high, default):
+        return _mean_towards(low, high, default)
+
+
+class StraddleLevel(AbstractBracketLevel):
+    """The config's index when the two minima straddle it or one sits at it (read as bounds from
+    opposite sides, the interval between them holds it); else the mean, rounded towards it."""
+
+    def level(self, low, high, default):
+        return int(default) if (low - default) * (high - default) <= 0 else _mean_towards(low, high, default)
+
+
+class OverLevel(AbstractBracketLevel):
+    """`over`'s index, unless `under`'s lies on the same side of the config's and nearer to it:
+    then `under`'s (the bracket's end nearest the config's). `over` decides the direction; `under`
+    only shortens a move that it agrees with."""
+
+    def level(self, low, high, default):
+        if (low - default) * (high - default) > 0 and abs(low - default) < abs(high - default):
+            return int(low)
+        return int(high)
+
+
+# `Bracket`'s rule for its weight's level (measured: benchmarks/results/lambda_selection*.md).
+DEFAULT_BRACKET_LEVEL: AbstractBracketLevel = OverLevel()
+
+
+def bracket_level(under: np.ndarray, over: np.ndarray, axis: int, default: int,
+                  rule: AbstractBracketLevel | None = None) -> int:
+    """The grid index along `axis` that `rule` (default `Bracket`'s default) sets from two
+    criteria's minima (`under`'s and `over`'s values, grids of the same shape; NaN values are
+    never minima) and `default` (the config's index)."""
+    def at_min(v):
+        v = np.asarray(v, dtype=np.float64)
+        return int(np.unravel_index(int(np.argmin(np.where(np.isfinite(v), v, np.inf))), v.shape)[axis])
+
+    rule = DEFAULT_BRACKET_LEVEL if rule is None else rule
+    return rule.level(at_min(under), at_min(over), int(default))
+
+
 class Bracket(AbstractCriterion):
-    """`"bracket"`: `weight` (λ_accel) between two criteria biased in opposite directions, the
-    others by one of them. On the benchmark clips the influence criteria (`under`, `GCV`)
+    """`"bracket"`: `weight` (λ_accel) from two criteria biased in opposite directions, the
+    others by one of them. On the benchmark clips the influence criteria (`under`, `GCV`) mostly
     under-smooth (they assume white noise; the jitter is temporally correlated) and hidden blocks
-    (`over`, `BlockHoldout`) over-smooth (they reward interpolating across a gap, not denoising the
-    observed frames), so the two minima bound the level from opposite sides: when they straddle
-    the config's level (or one sits at it) the level stays the config's (`keep_straddled`, the
-    default: measured on the quick benchmark, where the midpoint moved λ_accel/λ1 off 1 to 0.5 on
-    severe at 1 % cost, and confirmed on held-out clips); when both lie on one side it moves to the
-    mean of their grid indices, rounded towards the config's (`bracket_level`; always, with
-    `keep_straddled=False`, the rule before). Within that level the other weights are `over`'s
-    pick (its `default_pick`, anchored at the config's weights there). Value: `over`'s at that
-    level, NaN elsewhere. Needs both criteria's solves (with `GCV`: its Hutchinson probes); a grid without
-    `weight` as an axis reduces it to `over`. A heuristic measured on the benchmark
-    (benchmarks/results/lambda_selection.md), not an estimate of the error."""
+    (`over`, `BlockHoldout`) tend to over-smooth (they reward interpolating across a gap, not
+    denoising the observed frames). `level` (an `AbstractBracketLevel`, from the two minima's grid
+    indices along `weight`: `bracket_level`) sets the weight's level: `OverLevel` (default) takes
+    `over`'s, shortened to `under`'s where that lies on the same side of the config's and nearer
+    to it; `StraddleLevel` keeps the config's when the minima straddle it; `MidpointLevel`, the
+    rule of 0.3.0, their mean. Within that level the other weights are `over`'s pick (its
+    `default_pick`, anchored at the config's weights there). Value: `over`'s at that level, NaN
+    elsewhere. Needs both criteria's solves (with `GCV`: its Hutchinson probes); a grid without
+    `weight` as an axis reduces it to `over`. A rule measured on the benchmark clips
+    (benchmarks/results/lambda_selection*.md, README), not an estimate of the error."""
 
     under: AbstractCriterion = eqx.field(default_factory=lambda: GCV())
     over: AbstractCriterion = eqx.field(default_factory=lambda: BlockHoldout())
     weight: str = "lambda_accel"
-    keep_straddled: bool = True
+    level: AbstractBracketLevel = eqx.field(default_factory=lambda: DEFAULT_BRACKET_LEVEL)
     name: ClassVar[str] = "bracket"
 
     def components(self) -> tuple[AbstractCriterion, AbstractCriterion]:
@@ -635,7 +680,7 @@ class Bracket(AbstractCriterion):
             along = np.moveaxis(levels, axis, 0).reshape(shape[axis], -1)[:, 0]  # the axis's values
             default = int(np.argmin(np.abs(np.log(along) - math.log(w[n]))))
             j = bracket_level(evaluated["values"][under][:n].reshape(shape),
-                              evaluated["values"][over][:n].reshape(shape), axis, default, self.keep_straddled)
+                              evaluated["values"][over][:n].reshape(shape), axis, default, self.level)
             inside[:n] = (np.indices(shape)[axis] == j).ravel()
         out = dict(evaluated)
         out["values"] = {**evaluated["values"], self.name: np.where(inside, evaluated["values"][over], np.nan)}
@@ -1654,7 +1699,9 @@ class TuneResult:
     **Fields:** `params` (name → tuned value, the best point seen), `value` (its criterion),
     `config` (the `RefineConfig` with those values), `history` (one dict per step: `params`,
     `value`, `grad` d value / d log param, `converged`), `solves` (forward solves run; each also ran
-    one adjoint solve), `seconds`.
+    one adjoint solve), `seconds`. With a `Bracket` criterion also `level_grid` (the bracket's
+    coarse grid over its weight, a `GridResult`) and `guard` (the start against the tuned point,
+    `over`'s `GridResult` whose pick rule chose between them); None otherwise.
     """
 
     params: dict[str, float]
@@ -1663,6 +1710,8 @@ class TuneResult:
     history: list[dict]
     solves: int
     seconds: float
+    level_grid: GridResult | None = None
+    guard: GridResult | None = None
 
     @property
     def lambda1(self) -> float:
@@ -1673,6 +1722,11 @@ class TuneResult:
         return float(self.config.lambda2)
 
 
+# `tune` with a `Bracket`: its weight's coarse grid, as factors of the starting value (the grid of
+# `skeljax search`: λ_accel/λ1 0.25…4 around the default's 1).
+BRACKET_FACTORS = (0.25, 0.5, 1.0, 2.0, 4.0)
+
+
 def tune(
     clips: Sequence[Clip],
     references=None,
@@ -1681,12 +1735,13 @@ def tune(
     lr: float = 0.4,
     *,
     params: Sequence[str] = ("lambda1", "lambda2"),
-    criterion: AbstractDistanceCriterion | str = "mpjpe",
+    criterion: AbstractDistanceCriterion | Bracket | str = "mpjpe",
     config: RefineConfig | None = None,
     holdout_fraction: float = DEFAULT_HOLDOUT_FRACTION,
     seed: int = 0,
     bucket_sizes: Sequence[int] | None = None,
     strategy: str = "threads",
+    bracket_factors: Sequence[float] = BRACKET_FACTORS,
 ) -> TuneResult:
     """Tune continuous weights by gradient steps on their logarithms, differentiating the criterion
     through the solve.
@@ -1701,11 +1756,23 @@ def tune(
     - `params`: names of weights to tune (as `RefineConfig.weight` takes them: `"lambda1"`,
       `"lambda2"`, `"lambda_accel"`, or any term's name, a user's own included).
     - `criterion`: a distance criterion: `"mpjpe"` (default, needs `references`), or without
-      ground truth `"block_holdout"` / `BlockHoldout(...)` (or `"holdout"`).
+      ground truth `"block_holdout"` / `BlockHoldout(...)` (or `"holdout"`), or `"bracket"` /
+      `Bracket(...)`, the ground-truth-free default of `skeljax search` (below).
     - `config`: the other settings; default `RefineConfig()`.
     - `strategy`: `"threads"` (default: clips solved on one thread per CPU core) or `"loop"`.
+    - `bracket_factors`: with a `Bracket`, its weight's coarse grid as factors of the start value.
 
-    **Returns:** a `TuneResult` holding the best point seen.
+    With a `Bracket` (a rule over a grid, not a differentiable value) the search's rule is
+    followed in three stages: (1) its `weight` (λ_accel), when in `params`, is set by the bracket
+    on the coarse grid `bracket_factors` × its start value, the other weights at their start
+    (`weight_grid`, both parts' solves: GCV's probes included); (2) the other `params` are tuned
+    by gradient steps on the bracket's `over` criterion (block holdout) at that level; (3) the
+    tuned point replaces the start only where `over`'s pick rule (`SignificancePick`: a paired t
+    test over the clips) finds it better than the start (`weight_grid` over the corners of start
+    and tuned values, anchored at the start), as the grid search keeps a default that its
+    criterion's noise cannot beat.
+
+    **Returns:** a `TuneResult` holding the best point seen (with a `Bracket`: the guarded pick).
     """
     start = time.perf_counter()
     config = RefineConfig() if config is None else config
@@ -1715,6 +1782,13 @@ def tune(
         raise ValueError(f"{len(init)} initial values for {len(params)} parameters")
     if any(not (math.isfinite(v) and v > 0) for v in init):
         raise ValueError(f"initial values must be positive, got {init}")
+    crit = as_criterion(criterion, holdout_fraction)
+    if isinstance(crit, Bracket):
+        return _tune_bracketed(
+            clips, crit, _with_weights(config, params, init), params, steps, lr, start,
+            holdout_fraction=holdout_fraction, seed=seed, bucket_sizes=bucket_sizes, strategy=strategy,
+            factors=bracket_factors,
+        )
     theta = np.log(np.asarray(init, dtype=np.float64))
     m = np.zeros_like(theta)
     v = np.zeros_like(theta)
@@ -1749,4 +1823,45 @@ def tune(
         history=history,
         solves=int(steps) * len(clips),
         seconds=time.perf_counter() - start,
+    )
+
+
+def _tune_bracketed(clips, crit: Bracket, config: RefineConfig, params: tuple, steps: int, lr: float,
+                    start: float, *, holdout_fraction, seed, bucket_sizes, strategy, factors) -> TuneResult:
+    """`tune` with a `Bracket` (see there): `config` holds the start values of `params`."""
+    grid_args = {"holdout_fraction": holdout_fraction, "seed": seed, "bucket_sizes": bucket_sizes, "strategy": strategy}
+    solves, history, level_grid = 0, [], None
+    if crit.weight in params:
+        w0 = float(config.weight(crit.weight))
+        if not factors or any(not (math.isfinite(f) and f > 0) for f in factors):
+            raise ValueError(f"bracket factors must be positive, got {tuple(factors)}")
+        level_grid = weight_grid(clips, {crit.weight: [f * w0 for f in factors]}, crit, None, config, **grid_args)
+        level = float(level_grid.weights[crit.weight][level_grid.best_index])
+        config = _with_weights(config, [crit.weight], [level])
+        solves += level_grid.solves
+    rest = tuple(p for p in params if p != crit.weight)
+    guard = None
+    if rest and steps > 0:
+        starts = [float(config.weight(p)) for p in rest]
+        inner = tune(clips, None, starts, steps, lr, params=rest, criterion=crit.over, config=config,
+                     holdout_fraction=holdout_fraction, seed=seed, bucket_sizes=bucket_sizes,
+                     strategy=strategy)
+        fixed = {p: float(config.weight(p)) for p in params if p not in rest}  # the level, in every step's params
+        history = [{**h, "params": {**h["params"], **fixed}} for h in inner.history]
+        solves += inner.solves
+        axes = {p: sorted({s0, inner.params[p]}) for p, s0 in zip(rest, starts)}
+        guard = weight_grid(clips, axes, crit.over, None, config, pick=crit.default_pick(), **grid_args)
+        config = _with_weights(config, rest, [float(guard.weights[p][guard.best_index]) for p in rest])
+        value, solves = float(guard.values[guard.best_index]), solves + guard.solves
+    else:
+        value = float(level_grid.values[level_grid.best_index]) if level_grid is not None else math.nan
+    return TuneResult(
+        params={p: float(config.weight(p)) for p in params},
+        value=value,
+        config=config,
+        history=history,
+        solves=solves,
+        seconds=time.perf_counter() - start,
+        level_grid=level_grid,
+        guard=guard,
     )

@@ -119,22 +119,29 @@ def test_search_command_checks_the_pick_level(tmp_path):
         run_search([tmp_path / "take.npz"], pick_alpha=0.7, output=None)
 
 
-def test_bracket_level_keeps_a_straddled_default_else_the_rounded_mean():
+def test_bracket_level_rules():
+    mid, straddle, over = search.MidpointLevel(), search.StraddleLevel(), search.OverLevel()
+    # (under's minimum, over's, the default) → each rule's level
+    cases = {
+        (0, 4, 2): (2, 2, 4),  # straddled
+        (0, 3, 2): (2, 2, 3),  # straddled, mean 1.5 rounded towards the default
+        (0, 3, 0): (1, 0, 3),  # one at the default
+        (2, 0, 2): (1, 2, 0),  # under at the default: over decides
+        (1, 0, 2): (1, 1, 1),  # both below, under nearer: mean 0.5 rounded up; under's end
+        (0, 1, 2): (1, 1, 1),  # both below, over nearer
+        (0, 0, 2): (0, 0, 0),
+        (4, 3, 0): (3, 3, 3),  # both above: mean 3.5 rounded down; the nearer end
+    }
+    for (lo, hi, d), want in cases.items():
+        assert (mid.level(lo, hi, d), straddle.level(lo, hi, d), over.level(lo, hi, d)) == want, (lo, hi, d)
     under = np.array([[1.0, 2.0, 3.0, 4.0, 5.0]] * 3)  # minimum at λ_accel index 0
-    over = np.array([[5.0, 4.0, 3.0, 2.0, 1.0]] * 3)  # at index 4
-    for d in (1, 2, 3):  # the minima straddle the default: it stays
-        assert search.bracket_level(under, over, axis=1, default=d) == d
-    assert search.bracket_level(under, over, axis=1, default=0) == 0  # one minimum at the default
-    assert search.bracket_level(under, over, axis=1, default=0, keep_straddled=False) == 2  # the rule before
-    over = np.array([[5.0, 4.0, 3.0, 1.0, 2.0]] * 3)  # index 3: mean 1.5, rounded towards the default
-    assert search.bracket_level(under, over, axis=1, default=2, keep_straddled=False) == 2
-    assert search.bracket_level(under, over, axis=1, default=0, keep_straddled=False) == 1
-    # both minima on one side of the default (indices 0 and 3, default 4): the mean, rounded towards it
-    assert search.bracket_level(under, over, axis=1, default=4) == 2
-    low = np.array([[3.0, 1.0, 2.0, 4.0, 5.0]] * 3)  # index 1; with 0: mean 0.5, rounded up towards 2
-    assert search.bracket_level(under, low, axis=1, default=2) == 1
-    over[:, 0] = np.nan  # undefined values are never minima
-    assert search.bracket_level(over, over, axis=1, default=0) == 3
+    high = np.array([[5.0, 4.0, 3.0, 1.0, 2.0]] * 3)  # at index 3
+    assert search.bracket_level(under, high, axis=1, default=0, rule=mid) == 1
+    assert search.bracket_level(under, high, axis=1, default=0) == search.DEFAULT_BRACKET_LEVEL.level(0, 3, 0)
+    assert search.bracket_level(under.T, high.T, axis=0, default=4, rule=over) == 3
+    high[:, 0] = np.nan  # undefined values are never minima
+    assert search.bracket_level(high, high, axis=1, default=0, rule=mid) == 3
+    assert search.Bracket().level == search.DEFAULT_BRACKET_LEVEL
 
 
 def test_bracket_combines_its_parts_values_at_the_level():
@@ -149,15 +156,18 @@ def test_bracket_combines_its_parts_values_at_the_level():
         "units": {"gcv": None, "block_holdout": None},
         "baseline": {"gcv": None, "block_holdout": None},
     }
-    out = search.Bracket().combine(ev, ["lambda2", "lambda_accel"], shape, points)
+    out = search.Bracket(level=search.StraddleLevel()).combine(ev, ["lambda2", "lambda_accel"], shape, points)
     v = out["values"]["bracket"][:15].reshape(shape)
     # minima at indices 0 and 3 straddle the default's index 2: λ_accel/λ1 = 1 stays
     assert np.isfinite(v[:, 2]).all() and np.isnan(np.delete(v, 2, axis=1)).all()
     np.testing.assert_array_equal(v[:, 2], over[:, 2])
+    v3 = search.Bracket(level=search.OverLevel()).combine(ev, ["lambda2", "lambda_accel"], shape, points)
+    v3 = v3["values"]["bracket"][:15].reshape(shape)  # over's level: λ_accel/λ1 = 2
+    assert np.isfinite(v3[:, 3]).all() and np.isnan(np.delete(v3, 3, axis=1)).all()
     assert out["values"]["bracket"][15] == 1.5  # the config's own point keeps its value
     assert search.as_criterion("bracket", 0.2).over.fraction == 0.2
     assert search.Bracket().default_pick() == search.SignificancePick()
-    # both minima below the default (under at 0, over moved to 1): the mean 0.5, rounded up to 1
+    # both minima below the default (under at 0, over moved to 1): level 1 by every rule
     ev["values"]["block_holdout"] = np.append(np.tile([3.0, 1.0, 2.0, 4.0, 5.0], (3, 1)).ravel(), 2.0)
     v = search.Bracket().combine(ev, ["lambda2", "lambda_accel"], shape, points)["values"]["bracket"][:15]
     assert np.isfinite(v.reshape(shape)[:, 1]).all() and np.isnan(v).sum() == 12

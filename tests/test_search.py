@@ -378,6 +378,30 @@ def test_tune_without_ground_truth(pair):
         search.criterion_and_grad([clip], GRAD, None, "gcv")
 
 
+def test_tune_with_the_bracket_follows_the_grid_rule(pair):
+    # A Bracket whose under is point holdout (no GCV probes to compile; the default's under is GCV):
+    # λ_accel by the bracket on a coarse grid, λ2 by gradient steps on block holdout, then guarded.
+    _, clip = pair
+    crit = search.Bracket(under=search.PointHoldout(), over=search.BlockHoldout())
+    t = search.tune([clip], None, init=(), steps=1, params=("lambda2", "lambda_accel"), criterion=crit,
+                    config=GRAD, strategy="loop", bracket_factors=(0.5, 1.0, 2.0))
+    lg = t.level_grid
+    j = search.bracket_level(lg.all_values["holdout"], lg.all_values["block_holdout"], axis=0, default=1)
+    assert lg.best_index == (j,) and t.params["lambda_accel"] == pytest.approx(lg.weights["lambda_accel"][j])
+    assert float(t.config.lambda_accel) == pytest.approx(t.params["lambda_accel"])
+    assert len(t.history) == 1 and t.history[0]["params"]["lambda_accel"] == t.params["lambda_accel"]
+    # the guard: the start λ2 against the tuned one, by block holdout's significance pick (anchored at the start)
+    g = t.guard
+    start, tuned = float(GRAD.lambda2), min(t.history, key=lambda h: h["value"])["params"]["lambda2"]
+    assert sorted(g.weights["lambda2"]) == pytest.approx(sorted({start, tuned}))
+    assert g.pick == search.SignificancePick() and g.best_index == g.picked(search.SignificancePick())
+    assert t.params["lambda2"] == pytest.approx(float(g.weights["lambda2"][g.best_index]))
+    assert t.value == pytest.approx(float(g.values[g.best_index]))
+    assert t.solves == lg.solves + 1 + g.solves
+    with pytest.raises(ValueError, match="bracket factors"):
+        search.tune([clip], None, init=(), steps=1, params=("lambda_accel",), criterion=crit, bracket_factors=())
+
+
 def test_widened_extends_the_edge(pair):
     clean, clip = pair
     g = search.ratio_grid([clip], [0.5, 2.0, 8.0, 41.25], "mpjpe", [clean], TIGHT)
