@@ -19,11 +19,15 @@ every candidate criterion in one pass (`search.weight_grid(..., report=...)`):
   `--block` frames of single joints;
 - `discrepancy`: Morozov's principle (the fewest degrees of freedom whose residual is within the
   estimated noise level); `bracket` (the default of `skeljax search` without references): λ_accel
-  between gcv's and block_holdout's picks, λ2 by block_holdout there;
+  from gcv's and block_holdout's picks by the bracket's level rule, λ2 by block_holdout there;
 - from the same solves, without solving again: `VARIANTS` (per-joint noise, other τ), the
-  `AXIS_SPLITS` (λ_accel from one criterion, λ2 from another) and `BRACKETS` rows.
+  `AXIS_SPLITS` (λ_accel from one criterion, λ2 from another) and `BRACKETS` rows (`bracket`: the
+  default level rule; one row per `search.AbstractBracketLevel`, always recomputed from the parts).
 
-`--stride N` keeps every N-th segment (a shorter run; the result file says so in its command).
+`--stride N [--offset K]` keeps every N-th segment from the K-th (a shorter run; the result file
+says so in its command); `--which mocap_extra` takes the clips of `../shared/data/mocap_extra`
+instead (clips no benchmark was tuned on: a held-out set), `--head N` cuts every segment to its
+first N frames (one padded length, one compilation).
 
 **Reported** per severity and criterion: the pick, its ground-truth MPJPE, and its ratio to the
 ground-truth best of the grid and to the default configuration (the goal: within 2 % of the best,
@@ -36,10 +40,14 @@ criterion, as `skeljax search` picks one configuration for a dataset).
 level alpha, then the criterion's minimum; all from the same solves (`--repick`: again from the saved
 `<stem>_units.npz`, without solving).
 
+**Tune** (`--tune STEM --stem OUT`): `search.tune(criterion=Bracket())` on the clips and seeds
+of the grid run `STEM.json`, its tuned configuration's ground-truth MPJPE against that run's grid
+best, default and bracket pick (`OUT.json`/`.md`).
+
 Run: `python benchmarks/lambda_selection.py [--quick] [--stride 2] [--criteria block_holdout ...] [--alphas 0.05 0.2]
 [--severities mild ...] [--probes 2] [--block 10] [--stem NAME] [--out benchmarks/results]`; the
 JSON and Markdown are rewritten after every severity, the per-unit statistics go to
-`<stem>_units.npz` (for trying other pick rules offline).
+`<stem>_units.npz` (for trying other pick rules offline: `--repick [--repick-to NEW]`).
 """
 
 from __future__ import annotations

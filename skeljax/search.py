@@ -1698,10 +1698,11 @@ class TuneResult:
 
     **Fields:** `params` (name → tuned value, the best point seen), `value` (its criterion),
     `config` (the `RefineConfig` with those values), `history` (one dict per step: `params`,
-    `value`, `grad` d value / d log param, `converged`), `solves` (forward solves run; each also ran
-    one adjoint solve), `seconds`. With a `Bracket` criterion also `level_grid` (the bracket's
-    coarse grid over its weight, a `GridResult`) and `guard` (the start against the tuned point,
-    `over`'s `GridResult` whose pick rule chose between them); None otherwise.
+    `value`, `grad` d value / d log param, `converged`), `solves` (forward solves run; each
+    gradient step's also ran one adjoint solve; with a `Bracket` the grids' solves included),
+    `seconds`. With a `Bracket` criterion also `level_grid` (the bracket's coarse grid over its
+    weight, a `GridResult`) and `guard` (the start against the tuned point, `over`'s `GridResult`
+    whose pick rule chose between them); None otherwise.
     """
 
     params: dict[str, float]

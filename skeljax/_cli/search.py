@@ -426,9 +426,16 @@ def _options(crit) -> dict:
 
     import equinox as eqx
 
-    # a part that is itself a criterion (a Bracket's): its class and options
-    return {f.name: ({"criterion": v.name, **_options(v)} if isinstance(v, eqx.Module) else v)
-            for f in dataclasses.fields(crit) for v in [getattr(crit, f.name)]}
+    from ..search import AbstractCriterion
+
+    # a part that is itself a criterion (a Bracket's): its name and options; another module (a
+    # Bracket's level rule): its class and fields
+    def one(v):
+        if isinstance(v, AbstractCriterion):
+            return {"criterion": v.name, **_options(v)}
+        return {"rule": type(v).__name__, **_options(v)} if isinstance(v, eqx.Module) else v
+
+    return {f.name: one(getattr(crit, f.name)) for f in dataclasses.fields(crit)}
 
 
 def _label(name: str) -> str:
@@ -517,8 +524,9 @@ def register_parser(subparsers) -> None:
         "search", help="choose λ2/λ1 and λ_accel/λ1: a batched grid search, with or without ground truth",
         description="Refine every body of FILES at each point of a λ2/λ1 × λ_accel/λ1 grid (λ1 fixed) in one "
                     "batched computation and score it: against --reference ground truth (MPJPE) or, without "
-                    "one, by bracket: λ_accel/λ1 between the picks of gcv (the risk through the solve) and "
-                    "block_holdout (hidden blocks of 10 frames of single joints), λ2/λ1 by block_holdout there.",
+                    "one, by bracket: λ_accel/λ1 from the picks of block_holdout (hidden blocks of 10 frames of "
+                    "single joints) and gcv (the risk through the solve; it shortens a move of block_holdout's "
+                    "that it agrees with), λ2/λ1 by block_holdout there.",
     )
     p.add_argument("files", nargs="+", type=Path, metavar="FILES")
     p.add_argument("--reference", nargs="+", type=Path, metavar="FILES",
