@@ -506,9 +506,8 @@ def main(argv=None) -> int:
             print(format_table(r, sev))
         if args.repick_to:
             result["repicked_from"] = stem
-            command = f"{result.get('command', '')}; rows recomputed by `{command}`"
-        else:
-            command = result.get("command", command)  # the run's own
+        run_command = result.get("command", command).split("; rows recomputed by")[0]  # the run's own
+        command = f"{run_command}; rows recomputed by {command}"
         stem_out = args.repick_to or stem
     else:
         stem_out = stem
