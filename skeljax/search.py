@@ -588,7 +588,7 @@ def _mean_towards(low: int, high: int, default: int) -> int:
 
 
 class MidpointLevel(AbstractBracketLevel):
-    """The mean of the two indices, rounded towards the config's (the rule before 0.3.1)."""
+    """The mean of the two indices, rounded towards the config's (the rule of 0.3.0)."""
 
     def level(self, low, high, default):
         return _mean_towards(low, high, default)
