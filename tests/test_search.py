@@ -351,6 +351,7 @@ def test_search_with_the_bracket_criterion(tmp_path, pair):
     np.testing.assert_allclose(values[:, j], bh[:, j])
     assert data["best"]["index"][1] == j
     assert data["criterion_options"]["over"]["criterion"] == "block_holdout"
+    assert data["criterion_options"]["level"] == {"rule": type(search.DEFAULT_BRACKET_LEVEL).__name__}
     picked = skeljax.RefineConfig.load(tmp_path / "picked.toml")
     assert float(picked.lambda_accel) == pytest.approx(data["best"]["weights"]["lambda_accel"])
 
