@@ -19,11 +19,15 @@ every candidate criterion in one pass (`search.weight_grid(..., report=...)`):
   `--block` frames of single joints;
 - `discrepancy`: Morozov's principle (the fewest degrees of freedom whose residual is within the
   estimated noise level); `bracket` (the default of `skeljax search` without references): λ_accel
-  between gcv's and block_holdout's picks, λ2 by block_holdout there;
+  from gcv's and block_holdout's picks by the bracket's level rule, λ2 by block_holdout there;
 - from the same solves, without solving again: `VARIANTS` (per-joint noise, other τ), the
-  `AXIS_SPLITS` (λ_accel from one criterion, λ2 from another) and `BRACKETS` rows.
+  `AXIS_SPLITS` (λ_accel from one criterion, λ2 from another) and `BRACKETS` rows (`bracket`: the
+  default level rule; one row per `search.AbstractBracketLevel`, always recomputed from the parts).
 
-`--stride N` keeps every N-th segment (a shorter run; the result file says so in its command).
+`--stride N [--offset K]` keeps every N-th segment from the K-th (a shorter run; the result file
+says so in its command); `--which mocap_extra` takes the clips of `../shared/data/mocap_extra`
+instead (clips no benchmark was tuned on: a held-out set), `--head N` cuts every segment to its
+first N frames (one padded length, one compilation).
 
 **Reported** per severity and criterion: the pick, its ground-truth MPJPE, and its ratio to the
 ground-truth best of the grid and to the default configuration (the goal: within 2 % of the best,
@@ -36,10 +40,14 @@ criterion, as `skeljax search` picks one configuration for a dataset).
 level alpha, then the criterion's minimum; all from the same solves (`--repick`: again from the saved
 `<stem>_units.npz`, without solving).
 
+**Tune** (`--tune STEM --stem OUT`): `search.tune(criterion=Bracket())` on the clips and seeds
+of the grid run `STEM.json`, its tuned configuration's ground-truth MPJPE against that run's grid
+best, default and bracket pick (`OUT.json`/`.md`).
+
 Run: `python benchmarks/lambda_selection.py [--quick] [--stride 2] [--criteria block_holdout ...] [--alphas 0.05 0.2]
 [--severities mild ...] [--probes 2] [--block 10] [--stem NAME] [--out benchmarks/results]`; the
 JSON and Markdown are rewritten after every severity, the per-unit statistics go to
-`<stem>_units.npz` (for trying other pick rules offline).
+`<stem>_units.npz` (for trying other pick rules offline: `--repick [--repick-to NEW]`).
 """
 
 from __future__ import annotations
@@ -85,10 +93,20 @@ AXIS_SPLITS = {
     "split[λacc: sure[per joint], λ2: block_holdout]": ("sure[per joint]", "block_holdout"),
     "split[λacc: block_holdout, λ2: gcv]": ("block_holdout", "gcv"),
 }
-# A bracket of two criteria biased in opposite directions on λ_accel (the influence criteria
-# under-smooth correlated noise, hidden blocks reward interpolating across gaps): λ_accel at the
-# mean of their minima's grid indices (rounded towards the default's), then λ2 as in AXIS_SPLITS.
-BRACKETS = {"bracket[λacc: gcv | block_holdout, λ2: block_holdout]": (("gcv", "block_holdout"), "block_holdout")}
+# Brackets of two criteria biased in opposite directions on λ_accel (the influence criteria
+# under-smooth correlated noise, hidden blocks reward interpolating across gaps): λ_accel by
+# `search.bracket_level` of the two criteria's values, then λ2 as in AXIS_SPLITS. Label → (the
+# `search.Bracket` whose level rule it is, (under, over), λ2's criterion); `bracket`: the default. The
+# `bracket` rows are always recomputed from the parts' values here (not read from a stored
+# `bracket` grid), so that a `--repick` of a run solved before a rule change shows today's rule.
+BRACKETS = {
+    "bracket": (search.Bracket(), ("gcv", "block_holdout"), "block_holdout"),
+    "bracket[MidpointLevel: 0.3.0]": (search.Bracket(level=search.MidpointLevel()), ("gcv", "block_holdout"),
+                                      "block_holdout"),
+    "bracket[StraddleLevel]": (search.Bracket(level=search.StraddleLevel()), ("gcv", "block_holdout"),
+                               "block_holdout"),
+    "bracket[OverLevel]": (search.Bracket(level=search.OverLevel()), ("gcv", "block_holdout"), "block_holdout"),
+}
 # Significance levels of the `SignificancePick` rules reported beside every candidate's minimum.
 ALPHAS = (0.05, 0.2)
 
@@ -110,10 +128,22 @@ def candidates(names, probes: int, block: int) -> list:
     return [make[n]() for n in names]
 
 
+def load(data: Path, quick: bool, which: str = "mocap", stride: int = 1, head: int | None = None,
+         offset: int = 0) -> list:
+    """The benchmark's segments: every `stride`-th from `offset` of `accuracy.load_segments`, with
+    `head` each cut to its first `head` frames (shorter ones dropped: one padded length)."""
+    segments = accuracy.load_segments(data, quick, which)[offset::stride]
+    if head:
+        segments = [accuracy.Segment(f"{s.name}[:{head}]", s.clean.frames(slice(0, head)))
+                    for s in segments if s.clean.n_frames >= head]
+    return segments
+
+
 def run(data: Path, quick: bool, ratios, accel_ratios, probes: int, blocks, strategy: str,
-        names=CANDIDATES, alphas=ALPHAS, severities=None, log=print, partial=None, stride: int = 1) -> dict:
+        names=CANDIDATES, alphas=ALPHAS, severities=None, log=print, partial=None, stride: int = 1,
+        which: str = "mocap", head: int | None = None, offset: int = 0) -> dict:
     t0 = time.perf_counter()
-    segments = accuracy.load_segments(data, quick)[::stride]
+    segments = load(data, quick, which, stride, head, offset)
     config = RefineConfig()
     l1 = float(config.lambda1)
     axes = {"lambda2": [r * l1 for r in ratios], "lambda_accel": [a * l1 for a in accel_ratios]}
@@ -125,6 +155,9 @@ def run(data: Path, quick: bool, ratios, accel_ratios, probes: int, blocks, stra
     result = {
         "quick": quick,
         "stride": stride,
+        "which": which,
+        "head": head,
+        "offset": offset,
         "segments": [{"name": s.name, "frames": s.clean.n_frames} for s in segments],
         "ratios": list(ratios),
         "accel_ratios": list(accel_ratios),
@@ -169,7 +202,7 @@ def run(data: Path, quick: bool, ratios, accel_ratios, probes: int, blocks, stra
             if name in INFLUENCE:  # [*grid, clips, k]: the variants recompute their values from these
                 units[f"{severity}/{label}/stats"] = gg.all_statistics[name]
         add_variants(units, severity)
-        labels = list(grids) + [v for v in VARIANTS if f"{severity}/{v}/values" in units]
+        labels = [n for n in grids if n not in BRACKETS] + [v for v in VARIANTS if f"{severity}/{v}/values" in units]
         rows = table_rows(units, severity, labels, alphas, g.weights, l1, default)
         out[severity] = {
             "raw_mpjpe_mm": 1e3 * g.baseline["mpjpe"],
@@ -186,6 +219,75 @@ def run(data: Path, quick: bool, ratios, accel_ratios, probes: int, blocks, stra
             partial(result, units)
     result["wall_seconds"] = time.perf_counter() - t0
     return result, units
+
+
+def run_tune(data: Path, quick: bool, against: dict, probes: int, block: int, steps: int, severities=None,
+             stride: int = 1, which: str = "mocap", head: int | None = None, offset: int = 0, log=print) -> dict:
+    """`search.tune` with the bracket (its λ_accel level on the coarse grid, λ2 by gradient steps on
+    block holdout, the significance guard) on the clips of a grid run (`against`: its result
+    JSON, the same clips and seeds), against that run's grid pick of the bracket."""
+    t0 = time.perf_counter()
+    segments = load(data, quick, which, stride, head, offset)
+    config = RefineConfig()
+    l1 = float(config.lambda1)
+    crit = search.Bracket(under=search.GCV(probes_=probes), over=search.BlockHoldout(block=block))
+    out = {}
+    for s_idx, severity in enumerate(synth.SEVERITIES):
+        if (severities and severity not in severities) or severity not in against["results"]:
+            continue
+        ts = time.perf_counter()
+        clips = [synth.corrupt(seg.clean, severity, 1000 * s_idx + i).clip for i, seg in enumerate(segments)]
+        refs = [seg.clean for seg in segments]
+        t = search.tune(clips, None, init=(), steps=steps, params=("lambda2", "lambda_accel"), criterion=crit,
+                        config=config, bucket_sizes=accuracy.BUCKETS)
+        g = search.weight_grid(clips, {"lambda2": [t.params["lambda2"]], "lambda_accel": [t.params["lambda_accel"]]},
+                               "mpjpe", refs, config, strategy="threads", bucket_sizes=accuracy.BUCKETS)
+        r = against["results"][severity]
+        grid_pick = r["criteria"][f"bracket [clips, α={against['alphas'][0]:g}]"]
+        mm = 1e3 * float(g.values[0, 0])
+        out[severity] = {
+            "tune": {"lambda2_over_lambda1": t.params["lambda2"] / l1,
+                     "lambda_accel_over_lambda1": t.params["lambda_accel"] / l1},
+            "tuned_lambda2_before_guard_over_lambda1": min(t.history, key=lambda h: h["value"])["params"]["lambda2"] / l1,
+            "history": t.history,
+            "mpjpe_mm": mm,
+            "ratio_to_best": mm / r["best_mpjpe_mm"],
+            "ratio_to_default": mm / r["default_mpjpe_mm"],
+            "grid_pick": grid_pick["pick"],
+            "grid_pick_mpjpe_mm": grid_pick["mpjpe_mm"],
+            "solves": t.solves,
+            "seconds": time.perf_counter() - ts,
+        }
+        log(f"{severity}: tune {out[severity]['tune']} (λ2/λ1 before the guard "
+            f"{out[severity]['tuned_lambda2_before_guard_over_lambda1']:.3g}), {mm:.3f} mm = "
+            f"{out[severity]['ratio_to_best']:.4f} × best, {out[severity]['ratio_to_default']:.4f} × default; "
+            f"grid pick {grid_pick['pick']} {grid_pick['mpjpe_mm']:.3f} mm ({out[severity]['seconds']:.0f} s)")
+    return {"against": against.get("command"), "steps": steps, "probes": probes, "block": block,
+            "results": out, "wall_seconds": time.perf_counter() - t0, "versions": accuracy.versions()}
+
+
+def write_tune_markdown(result: dict, path: Path, command: str) -> None:
+    v = result["versions"]
+    lines = ["# `search.tune` with the bracket against the grid's bracket pick", "",
+             f"Command: `{command}`  ",
+             (f"Wall time: {result['wall_seconds']:.0f} s on {v['cpu_count']} shared CPU cores; jax {v['jax']}, "
+             f"optimistix {v['optimistix']}, float64."), "",
+             (f"Clips, seeds and ratios of the grid run `{result['against']}`. `tune(criterion=Bracket())`: "
+             f"λ_accel by the bracket on the coarse grid 0.25…4 × the start, λ2 by {result['steps']} Adam steps on "
+             "block holdout at that level, the tuned λ2 kept only where block holdout's significance pick finds "
+             "it better than the start. MPJPE of the tuned configuration against ground truth, / the grid's "
+             "ground-truth best and / the default configuration."), "",
+             ("| severity | tune λ2/λ1 | tune λacc/λ1 | λ2/λ1 before the guard | MPJPE mm | / GT best | / default "
+             "| grid pick λ2/λ1, λacc/λ1 | grid pick MPJPE mm | s |"),
+             "|---|---:|---:|---:|---:|---:|---:|---|---:|---:|"]
+    for sev, r in result["results"].items():
+        gp = r["grid_pick"]
+        lines.append(f"| {sev} | {r['tune']['lambda2_over_lambda1']:.3g} | {r['tune']['lambda_accel_over_lambda1']:.3g} | "
+                     f"{r['tuned_lambda2_before_guard_over_lambda1']:.3g} | {r['mpjpe_mm']:.3f} | "
+                     f"{r['ratio_to_best']:.4f} | {r['ratio_to_default']:.4f} | "
+                     f"{gp['lambda2_over_lambda1']:.3g}, {gp['lambda_accel_over_lambda1']:.3g} | "
+                     f"{r['grid_pick_mpjpe_mm']:.3f} | {r['seconds']:.0f} |")
+    path.write_text("\n".join(lines) + "\n")
 
 
 def add_variants(units: dict, severity: str) -> None:
@@ -213,12 +315,10 @@ def slice_rows(units: dict, severity: str, weights: dict, l1: float, default: fl
     for label, (accel_from, lam2_from) in AXIS_SPLITS.items():
         if f"{severity}/{accel_from}/values" in units:
             choices[label] = (int(_argmin(units[f"{severity}/{accel_from}/values"])[1]), lam2_from)
-    for label, (sources, lam2_from) in BRACKETS.items():
+    for label, (bracket, sources, lam2_from) in BRACKETS.items():
         if all(f"{severity}/{c}/values" in units for c in sources):
-            js = [int(_argmin(units[f"{severity}/{c}/values"])[1]) for c in sources]
-            mean = float(np.mean(js))
-            j = int(np.floor(mean) if mean > j_default else np.ceil(mean))  # rounded towards the default
-            choices[label] = (j, lam2_from)
+            under, over = (units[f"{severity}/{c}/values"] for c in sources)
+            choices[label] = (search.bracket_level(under, over, 1, j_default, bracket.level), lam2_from)
     rows = {}
     for label, (j, lam2_from) in choices.items():
         if f"{severity}/{lam2_from}/values" not in units:
@@ -283,7 +383,7 @@ def repick(result: dict, units: dict, alphas, windows=(False, True)) -> dict:
     for sev, r in result["results"].items():
         labels = [k.split("/")[1] for k in units if k.startswith(f"{sev}/") and k.endswith("/values")]
         add_variants(units, sev)
-        labels = [k for k in labels if k != "mpjpe"]
+        labels = [k for k in labels if k != "mpjpe" and k not in BRACKETS]  # brackets: from their parts
         labels += [v for v in VARIANTS if f"{sev}/{v}/values" in units and v not in labels]
         r["criteria"] = table_rows(units, sev, labels, alphas, weights, l1, r["default_mpjpe_mm"] / 1e3, windows)
     result["alphas"] = list(alphas)
@@ -320,7 +420,7 @@ def write_markdown(result: dict, path: Path, command: str) -> None:
         (f"Wall time: {result['wall_seconds']:.0f} s on {v['cpu_count']} shared CPU cores; jax {v['jax']}, "
          f"optimistix {v['optimistix']}, float64."),
         "",
-        (f"{len(result['segments'])} segments of `benchmarks/accuracy.py` "
+        (f"{len(result['segments'])} segments of `benchmarks/accuracy.py` (from `{result.get('which', 'mocap')}/`) "
         f"({sum(s['frames'] for s in result['segments'])} frames), each severity with the accuracy benchmark's "
         f"test seeds. Grid: λ2/λ1 ∈ {result['ratios']} × λ_accel/λ1 ∈ {result['accel_ratios']} at "
         f"λ1 = {result['lambda1']:g}, plus the default point (λ2/λ1 = 5, λ_accel/λ1 = 1). One pick per severity "
@@ -353,7 +453,18 @@ def main(argv=None) -> int:
                    help="with --repick: only the rules with clips as units (a units file without windows)")
     p.add_argument("--repick", action="store_true",
                    help="recompute the rows of <stem>.json from <stem>_units.npz (no solves)")
+    p.add_argument("--repick-to", default=None, metavar="STEM",
+                   help="with --repick: write the recomputed rows to STEM.json/.md (the run's own files untouched)")
+    p.add_argument("--tune", metavar="STEM", default=None,
+                   help="run search.tune with the bracket on the clips of the grid run STEM.json and compare its "
+                        "pick with that run's (writes <stem>.json/.md; give --stem)")
+    p.add_argument("--tune-steps", type=int, default=4, help="with --tune: Adam steps on λ2")
     p.add_argument("--stride", type=int, default=1, help="every N-th segment only (a shorter run)")
+    p.add_argument("--which", default="mocap", choices=("mocap", "mocap_extra"),
+                   help="the data folder of the clips (mocap_extra: clips no benchmark tuned on, a held-out set)")
+    p.add_argument("--offset", type=int, default=0, help="with --stride: start at this segment")
+    p.add_argument("--head", type=int, default=None,
+                   help="cut every segment to its first N frames (shorter ones dropped)")
     p.add_argument("--severities", nargs="+", choices=synth.SEVERITIES, default=None)
     p.add_argument("--probes", type=int, default=1)
     p.add_argument("--block", type=int, nargs="+", default=[10],
@@ -365,15 +476,27 @@ def main(argv=None) -> int:
     stem = args.stem or ("lambda_selection_quick" if args.quick else "lambda_selection")
     command = "python benchmarks/lambda_selection.py " + " ".join(argv if argv is not None else sys.argv[1:])
 
-    def write(result, units):
+    def write(result, units, to=stem):
         if args.no_write:
             return
         args.out.mkdir(parents=True, exist_ok=True)
         result.setdefault("command", command)
-        (args.out / f"{stem}.json").write_text(json.dumps(result, indent=1))
-        np.savez_compressed(args.out / f"{stem}_units.npz", **units)
-        write_markdown(result, args.out / f"{stem}.md", command)
+        (args.out / f"{to}.json").write_text(json.dumps(result, indent=1))
+        if to == stem:  # a --repick-to leaves the solves' statistics where they are
+            np.savez_compressed(args.out / f"{to}_units.npz", **units)
+        write_markdown(result, args.out / f"{to}.md", command)
 
+    if args.tune:
+        against = json.loads((args.out / f"{args.tune}.json").read_text())
+        result = run_tune(args.data, against.get("quick", args.quick), against, args.probes, args.block[0],
+                          args.tune_steps, args.severities, against.get("stride", 1), against.get("which", "mocap"),
+                          against.get("head"), against.get("offset", 0))
+        if not args.no_write:
+            args.out.mkdir(parents=True, exist_ok=True)
+            (args.out / f"{stem}.json").write_text(json.dumps(result, indent=1))
+            write_tune_markdown(result, args.out / f"{stem}.md", command)
+            print(f"wrote {args.out / (stem + '.md')}, .json ({result['wall_seconds']:.0f} s)")
+        return 0
     if args.repick:
         result = json.loads((args.out / f"{stem}.json").read_text())
         with np.load(args.out / f"{stem}_units.npz") as z:
@@ -381,14 +504,19 @@ def main(argv=None) -> int:
         result = repick(result, units, args.alphas, (False,) if args.clips_only else (False, True))
         for sev, r in result["results"].items():
             print(format_table(r, sev))
-        command = result.get("command", command)  # the run's own
+        if args.repick_to:
+            result["repicked_from"] = stem
+        run_command = result.get("command", command).split("; rows recomputed by")[0]  # the run's own
+        command = f"{run_command}; rows recomputed by {command}"
+        stem_out = args.repick_to or stem
     else:
+        stem_out = stem
         result, units = run(args.data, args.quick, args.ratios, args.accel_ratios, args.probes, args.block,
                             args.strategy, args.criteria, args.alphas, args.severities, partial=write,
-                            stride=args.stride)
-    write(result, units)
+                            stride=args.stride, which=args.which, head=args.head, offset=args.offset)
+    write(result, units, stem_out)
     if not args.no_write:
-        print(f"wrote {args.out / (stem + '.md')}, .json and _units.npz ({result['wall_seconds']:.0f} s)")
+        print(f"wrote {args.out / (stem_out + '.md')}, .json ({result['wall_seconds']:.0f} s)")
     return 0
 
 
