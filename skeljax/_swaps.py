@@ -212,11 +212,13 @@ class AbstractSwapRepair(eqx.Module):
 
 
 class OnlineSwaps(eqx.Module):
-    """A stream's Viterbi state: the forward `message` `[states]` at the newest frame and each
-    window frame's best predecessors `back` `[window, states]`."""
+    """A stream's Viterbi state: the forward `message` `[states]` at the newest frame and, for
+    each state there, the states of its best path over the window's frames, `paths` `[states,
+    window]` (newest frame last): the backtrack carried forward, so a frame costs one gather
+    instead of a pass over the window."""
 
     message: Float[Array, " states"]
-    back: Int[Array, "window states"]
+    paths: Int[Array, "states window"]
 
 
 class SwapCosts(eqx.Module):
@@ -391,19 +393,22 @@ class ViterbiSwaps(AbstractSwapRepair):
         n_states, n_groups = _tables(topology, self.max_depth).choice.shape
         if n_groups == 0:
             return None
-        return OnlineSwaps(jnp.zeros((n_states,), dtype), jnp.zeros((window, n_states), jnp.int32))
+        return OnlineSwaps(jnp.zeros((n_states,), dtype), jnp.zeros((n_states, window), jnp.int32))
 
     def online_step(self, carry, positions, valid, frame_mask, topology, bone_lengths):
-        # The fixed-lag Viterbi: the forward pass advances by the newest frame only, and the
-        # backtrack gives the window the exact best path of everything seen so far. Bones are
-        # judged against the stream's running lengths instead of a median over the short window.
+        # The fixed-lag Viterbi: the forward pass advances by the newest frame only, and each
+        # state's best path over the window (the backtrack, carried forward: the path into state
+        # s is its best predecessor's, shifted, then s) gives the window the exact best path of
+        # everything seen so far. Bones are judged against the stream's running lengths instead
+        # of a median over the short window.
         tab = _tables(topology, self.max_depth)
         c = self.costs(positions[-2:], valid[-2:], frame_mask[-2:], topology, bone_lengths)
         message, back = viterbi_push(carry.message, c.transition(1), c.emission[1])
-        back = jnp.concatenate([carry.back[1:], back[None]])
-        state = viterbi_backtrack(message, back)
+        n_states = message.shape[0]
+        paths = jnp.concatenate([carry.paths[back, 1:], jnp.arange(n_states, dtype=jnp.int32)[:, None]], axis=1)
+        state = paths[jnp.argmin(message)]
         result = SwapResult(jnp.asarray(tab.perm)[state], jnp.asarray(tab.swapped)[state] & frame_mask[:, None], state)
-        return OnlineSwaps(message, back), result
+        return OnlineSwaps(message, paths), result
 
     def __call__(
         self,
