@@ -24,6 +24,7 @@ from typing import ClassVar
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
 
@@ -163,22 +164,29 @@ def newton_springs(term: AbstractBoneLengthTerm, y: Unknowns, data: EnergyArgs) 
     return 2.0 * data.frame_mask[:, None, None, None] * (nn + tangential)
 
 
-def gauss_newton_model(
+def temporal_model(terms: tuple[AbstractTerm, ...], data: EnergyArgs, n_frames: int, dtype) -> Float[Array, "frames frames"]:
+    """The temporal part of `gauss_newton_model` (`temporal_stiffness`: `2·weight·s·Dᵀ diag(m₃) D`,
+    `[frames, frames]`, shared by every joint and coordinate); it does not depend on the joints."""
+    temporal = jnp.zeros((n_frames, n_frames), dtype)
+    for term in terms:
+        s = term.temporal_stiffness(data)
+        if s is not None:
+            temporal = temporal + 2.0 * term.weight * s * _second_difference_hessian(data, n_frames, dtype)
+    return temporal
+
+
+def local_model(
     terms: tuple[AbstractTerm, ...], y: Unknowns, data: EnergyArgs
-) -> tuple[Float[Array, "frames joints 3"], Float[Array, "frames bones 3 3"], Float[Array, "frames frames"]]:
-    """The Gauss–Newton Hessian of `energy(terms, ·, data)` in the joints at `y`, in parts: the
-    diagonal `[frames, joints, 3]` (terms' `curvature`, or the probed one), the bone springs
-    `[frames, bones, 3, 3]` (`bone_springs`) and the temporal matrix `[frames, frames]` shared by
-    every joint and coordinate (`temporal_stiffness`: `2·weight·s·Dᵀ diag(m₃) D`)."""
+) -> tuple[Float[Array, "frames joints 3"], Float[Array, "frames bones 3 3"]]:
+    """The joint-dependent parts of `gauss_newton_model`: the diagonal `[frames, joints, 3]`
+    (terms' `curvature`, or the probed one) and the bone springs `[frames, bones, 3, 3]`
+    (`bone_springs`); the terms with a `temporal_stiffness` are left to `temporal_model`."""
     joints = y[0]
     f, dtype = joints.shape[0], joints.dtype
     diag = jnp.zeros_like(joints)
     springs = jnp.zeros((f, len(data.children), 3, 3), dtype)
-    temporal = jnp.zeros((f, f), dtype)
     for term in terms:
-        s = term.temporal_stiffness(data)
-        if s is not None:
-            temporal = temporal + 2.0 * term.weight * s * _second_difference_hessian(data, f, dtype)
+        if term.temporal_stiffness(data) is not None:
             continue
         sp = newton_springs(term, y, data) if isinstance(term, AbstractBoneLengthTerm) else term.bone_springs(y, data)
         if sp is not None:
@@ -186,7 +194,18 @@ def gauss_newton_model(
             continue
         c = term.curvature(y, data)
         diag = diag + (probed_curvature(term, y, data) if c is None else term.weight * c)
-    return diag, springs, temporal
+    return diag, springs
+
+
+def gauss_newton_model(
+    terms: tuple[AbstractTerm, ...], y: Unknowns, data: EnergyArgs
+) -> tuple[Float[Array, "frames joints 3"], Float[Array, "frames bones 3 3"], Float[Array, "frames frames"]]:
+    """The Gauss–Newton Hessian of `energy(terms, ·, data)` in the joints at `y`, in parts: the
+    diagonal `[frames, joints, 3]` (terms' `curvature`, or the probed one), the bone springs
+    `[frames, bones, 3, 3]` (`bone_springs`) and the temporal matrix `[frames, frames]` shared by
+    every joint and coordinate (`temporal_stiffness`: `2·weight·s·Dᵀ diag(m₃) D`)."""
+    diag, springs = local_model(terms, y, data)
+    return diag, springs, temporal_model(terms, data, y[0].shape[0], y[0].dtype)
 
 
 class WindowGaussNewton(AbstractWindowSolver):
@@ -252,6 +271,10 @@ class WindowGaussNewtonCG(AbstractWindowSolver):
     joint and coordinate by `(c + K)⁻¹` (`K` the temporal matrix, shared by all joints, by its
     eigendecomposition; `c` the joint-coordinate's mean diagonal over the real frames).
 
+    The temporal matrix and its eigendecomposition do not depend on the joints: they are formed
+    once per solve. Each trial point's energy and gradient are evaluated together, so that an
+    accepted step's gradient is the next step's.
+
     **Fields:** `damping`, `atol` as `WindowGaussNewton`; `cg_steps` (static).
     """
 
@@ -264,6 +287,7 @@ class WindowGaussNewtonCG(AbstractWindowSolver):
         owner = length_term(terms)
         x0 = y0[0]
         dtype = x0.dtype
+        tiny = jnp.finfo(dtype).tiny
         real = data.frame_mask[:, None, None] > 0
         n_real = jnp.maximum(jnp.sum(data.frame_mask), 1.0)
 
@@ -271,26 +295,31 @@ class WindowGaussNewtonCG(AbstractWindowSolver):
             return energy(terms, (x, _lengths(owner, x, data, y0[1])), data)
 
         value_and_grad = jax.value_and_grad(value)
-        ci, pi = jnp.asarray(data.children), jnp.asarray(data.parents)
+        # The bones' incidence [bones, joints] (+1 at the child, −1 at the parent): the springs'
+        # gathers and scatters as matrix products, which XLA:CPU runs faster than indexing.
+        incidence = np.zeros((len(data.children), x0.shape[1]))
+        incidence[np.arange(len(data.children)), np.asarray(data.children)] += 1.0
+        incidence[np.arange(len(data.children)), np.asarray(data.parents)] -= 1.0
+        incidence, ends = jnp.asarray(incidence, dtype), jnp.asarray(incidence**2, dtype)
+        temporal = temporal_model(terms, data, x0.shape[0], dtype)
+        temporal_diag = jnp.diagonal(temporal)[:, None, None]
+        mu_k, vecs = jnp.linalg.eigh(temporal)
+        mu_k = jnp.maximum(mu_k, 0.0)[:, None, None]
 
         def step(carry, _):
-            x, mu, _moved = carry
-            e, g = value_and_grad(x)
-            diag, springs, temporal = gauss_newton_model(terms, (x, _lengths(owner, x, data, y0[1])), data)
-            spring_diag = jnp.diagonal(springs, axis1=-2, axis2=-1)
-            spring_diag = jnp.zeros_like(x).at[:, ci].add(spring_diag).at[:, pi].add(spring_diag)
-            scale = diag + jnp.diagonal(temporal)[:, None, None] + spring_diag
-            floor = 1e-6 * jnp.maximum(jnp.max(scale), jnp.finfo(dtype).tiny)
+            x, e, g, mu, _moved = carry
+            diag, springs = local_model(terms, (x, _lengths(owner, x, data, y0[1])), data)
+            spring_diag = jnp.einsum("bj,fba->fja", ends, jnp.diagonal(springs, axis1=-2, axis2=-1))
+            scale = diag + temporal_diag + spring_diag
+            floor = 1e-6 * jnp.maximum(jnp.max(scale), tiny)
             d = diag + jnp.where(real, mu * scale + floor, 1.0)
 
             def matvec(v):
-                out = d * v + jnp.einsum("fg,gjc->fjc", temporal, v)
-                sd = jnp.einsum("fbij,fbj->fbi", springs, v[:, ci] - v[:, pi])
-                return out.at[:, ci].add(sd).at[:, pi].add(-sd)
+                sd = jnp.einsum("fbij,fbj->fbi", springs, jnp.einsum("bj,fjc->fbc", incidence, v))
+                return d * v + jnp.einsum("fg,gjc->fjc", temporal, v) + jnp.einsum("bj,fbc->fjc", incidence, sd)
 
-            mu_k, vecs = jnp.linalg.eigh(temporal)
             c = jnp.sum(jnp.where(real, d + spring_diag, 0.0), axis=0) / n_real  # [joints, 3]
-            inv_eig = 1.0 / (c[None] + jnp.maximum(mu_k, 0.0)[:, None, None])  # [modes, joints, 3]
+            inv_eig = 1.0 / (c[None] + mu_k)  # [modes, joints, 3]
 
             def precond(r):
                 return jnp.einsum("fm,mjc->fjc", vecs, inv_eig * jnp.einsum("fm,fjc->mjc", vecs, r))
@@ -303,21 +332,23 @@ class WindowGaussNewtonCG(AbstractWindowSolver):
             rz = jnp.sum(r * z)
             for _ in range(self.cg_steps):
                 ap = matvec(p)
-                alpha = rz / jnp.maximum(jnp.sum(p * ap), jnp.finfo(dtype).tiny)
+                alpha = rz / jnp.maximum(jnp.sum(p * ap), tiny)
                 delta = delta + alpha * p
                 r = r - alpha * ap
                 z = precond(r)
                 rz_new = jnp.sum(r * z)
-                p = z + (rz_new / jnp.maximum(rz, jnp.finfo(dtype).tiny)) * p
+                p = z + (rz_new / jnp.maximum(rz, tiny)) * p
                 rz = rz_new
             delta = jnp.where(real, delta, 0.0)
-            e_new = value(x + delta)
+            e_new, g_new = value_and_grad(x + delta)
             ok = jnp.isfinite(e_new) & (e_new < e)
             x = jnp.where(ok, x + delta, x)
+            e = jnp.where(ok, e_new, e)
+            g = jnp.where(ok, g_new, g)
             mu = jnp.where(ok, mu / 3.0, mu * 4.0)
-            moved = jnp.max(jnp.abs(delta))  # the proposed step: small once converged
-            return (x, mu, moved), None
+            return (x, e, g, mu, jnp.max(jnp.abs(delta))), None  # the proposed step: small once converged
 
-        init = (x0, jnp.asarray(self.damping, dtype), jnp.asarray(jnp.inf, dtype))
-        (x, _, moved), _ = jax.lax.scan(step, init, None, length=max_steps)
+        e0, g0 = value_and_grad(x0)
+        init = (x0, e0, g0, jnp.asarray(self.damping, dtype), jnp.asarray(jnp.inf, dtype))
+        (x, _, _, _, moved), _ = jax.lax.scan(step, init, None, length=max_steps)
         return WindowSolution(joints=x, steps=jnp.asarray(max_steps, jnp.int32), converged=moved <= self.atol)
