@@ -317,16 +317,42 @@ def stream_step(
 
 
 @functools.lru_cache(maxsize=32)
-def _program(static, topology: Topology, options: StreamOptions):
+def _program(static, topology: Topology, options: StreamOptions, state_def=None, dynamic_def=None):
     """The jitted per-frame step for one (static configuration part, topology, options): a
     `jax.jit` over the state, the frame and the configuration's array leaves only. Made once per
     key and shared by every `Stream` with it, so a call hashes no static argument (the
-    configuration's static part took ≈ 0.2 ms to hash on every frame)."""
+    configuration's static part took ≈ 0.2 ms to hash on every frame).
+
+    With the treedefs of the state and of the configuration's array part (`state_def`,
+    `dynamic_def`), the program takes and returns their leaves (lists of arrays) and returns the
+    `StepOutput` as a tuple: flattening and rebuilding the equinox modules on every call took
+    ≈ 0.5 ms of Python per frame (`Stream` keeps the leaves)."""
 
     def step(state, positions, valid, states, fps, dynamic):
         return stream_step(state, positions, valid, states, fps, eqx.combine(dynamic, static), topology, options)
 
-    return jax.jit(step)
+    if state_def is None:
+        return jax.jit(step, compiler_options=_compiler_options())
+
+    def flat_step(state_leaves, positions, valid, states, fps, dynamic_leaves):
+        state = jax.tree_util.tree_unflatten(state_def, state_leaves)
+        dynamic = jax.tree_util.tree_unflatten(dynamic_def, dynamic_leaves)
+        new, out = step(state, positions, valid, states, fps, dynamic)
+        return jax.tree_util.tree_leaves(new), (out.positions, out.reliable, out.steps, out.converged)
+
+    return jax.jit(flat_step, compiler_options=_compiler_options())
+
+
+def _compiled_step(state, positions, valid, states, fps, dynamic, static, topology, options):
+    """`stream_step` through the shared jitted program (`_program`)."""
+    return _program(static, topology, options)(state, positions, valid, states, fps, dynamic)
+
+
+def _compiler_options() -> dict | None:
+    """XLA options for the per-frame program: on a CPU, XLA's older kernels instead of its
+    "fusion emitters" (`xla_cpu_use_fusion_emitters=False`, as the program store compiles), which
+    ran the step ≈ 15 % faster here (benchmarks/results/stream_latency.md)."""
+    return {"xla_cpu_use_fusion_emitters": False} if jax.default_backend() == "cpu" else None
 
 
 def _compiled_step(state, positions, valid, states, fps, dynamic, static, topology, options):
@@ -396,8 +422,9 @@ class Stream:
         self._dtype = np.dtype(dtype or jnp.result_type(float))
         self._dynamic, self._static = eqx.partition(self.config, eqx.is_array)
         self._fps = np.asarray(self.fps, self._dtype)
-        self._step = _program(self._static, self.topology, self.options)
+        self._dynamic_leaves, dynamic_def = jax.tree_util.tree_flatten(self._dynamic)
         self.reset(keep_lengths=False)
+        self._step = _program(self._static, self.topology, self.options, self._state_def, dynamic_def)
 
     # -- state -------------------------------------------------------------------------
     def reset(self, keep_lengths: bool = True) -> None:
@@ -410,9 +437,19 @@ class Stream:
                 state, length_num=old.length_num, length_den=old.length_den, reference=old.reference, seen=old.seen
             )
         self._state = state
+        self._result = None
         self._times: list[tuple[int, float, bool]] = []  # (index, timestamp, received) per window frame
         self._last: tuple[int, float] | None = None if not keep_lengths else getattr(self, "_last", None)
         self._pending = 0  # frames in the window not yet emitted
+
+    @property
+    def _state(self) -> StreamState:
+        """The `StreamState` (the stream keeps its leaves, `_state_leaves`)."""
+        return jax.tree_util.tree_unflatten(self._state_def, self._state_leaves)
+
+    @_state.setter
+    def _state(self, state: StreamState) -> None:
+        self._state_leaves, self._state_def = jax.tree_util.tree_flatten(state)
 
     @property
     def reference_lengths(self) -> np.ndarray:
@@ -463,7 +500,7 @@ class Stream:
         return out
 
     def _advance(self, pos, valid, states, index, t, received) -> list[StreamFrame]:
-        self._state, result = self._step(self._state, pos, valid, states, self._fps, self._dynamic)
+        self._state_leaves, result = self._step(self._state_leaves, pos, valid, states, self._fps, self._dynamic_leaves)
         w = self.options.frames
         self._times = (self._times + [(index, t, received)])[-w:]
         self._pending = min(self._pending + 1, w)
@@ -472,9 +509,7 @@ class Stream:
         if self._pending <= d:
             return []
         self._pending -= 1
-        positions, reliable, steps, converged = jax.device_get(
-            (result.positions, result.reliable, result.steps, result.converged)
-        )
+        positions, reliable, steps, converged = jax.device_get(result)
         return [self._frame(w - 1 - d, d, positions, reliable, steps, converged)]
 
     def _frame(self, row, lag, positions, reliable, steps, converged) -> StreamFrame:
@@ -490,8 +525,9 @@ class Stream:
         if self._pending == 0:
             return []
         w = self.options.frames
+        state = self._state
         solution, reliable, steps, converged = jax.device_get(
-            (self._state.solution, self._state.reliable, self._result.steps, self._result.converged)
+            (state.solution, state.reliable, self._result[2], self._result[3])
         )
         frames = [self._frame(w - k, k - 1, solution[w - k], reliable[w - k], steps, converged)
                   for k in range(self._pending, 0, -1)]
