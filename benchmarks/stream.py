@@ -18,6 +18,10 @@ prediction term as offline: every frame as emitted, the last
 (MPJPE) over all joint-frames and over the grossly corrupted ones, limb bone-length CV, as there;
 ratios to raw and to offline.
 
+**Against a baseline tree** (`--baseline DIR`): the delay-3 latency case of this tree and of the
+source tree `DIR` (e.g. `git archive <commit> skeljax | tar -x -C DIR`) in alternating
+subprocesses, `--rounds` times (`compare_trees`).
+
 Run: `python benchmarks/stream.py [--quick] [--delays 0 1 3 10] [--repeats 3] [--out benchmarks/results]`
 (`--quick`: three 120-frame segments, one severity, one repeat).
 """
@@ -180,6 +184,54 @@ def latency_ablation(repeats: int, data: Path) -> list[dict]:
     return out
 
 
+def compare_trees(baseline: Path, rounds: int, repeats: int, data: Path) -> list[dict]:
+    """The default stream of this tree beside that of another source tree (`baseline`: a
+    directory holding a `skeljax` package, e.g. `git archive <commit> skeljax | tar -x -C DIR`):
+    the latency case at delay 3 (float32) in a subprocess of each, alternating, `rounds` times
+    (the machine's load hits both alike); per round wall and CPU p50/p99/max of `Stream.push`."""
+    rows = []
+    for k in range(rounds):
+        for label, tree in (("baseline", baseline), ("this tree", HERE.parent)):
+            env = dict(os.environ, PYTHONPATH=str(tree))
+            cmd = [sys.executable, __file__, "--case", "3", "--dtype", "float32", "--repeats", str(repeats), "--data", str(data)]
+            res = subprocess.run(cmd, capture_output=True, text=True, check=True, env=env)
+            row = json.loads(res.stdout.strip().splitlines()[-1])
+            rows.append({"round": k, "case": label, "tree": str(tree), **row})
+            print(format_compare(rows[-1:]), end="", flush=True)
+    return rows
+
+
+def format_compare(rows: list[dict], markdown: bool = False) -> str:
+    heads = ("round", "tree", "p50 ms", "p99 ms", "max ms", "CPU p50 ms", "CPU p99 ms", "CPU max ms", "frames", "load")
+    vals = [(str(r["round"]), r["case"], r["latency_ms"]["p50"], r["latency_ms"]["p99"], r["latency_ms"]["max"],
+             r["cpu_ms"]["p50"], r["cpu_ms"]["p99"], r["cpu_ms"]["max"], r["frames"], r["load_avg_1min"]) for r in rows]
+    if markdown:
+        out = ["| " + " | ".join(heads) + " |", "|---|---|" + "---:|" * (len(heads) - 2)]
+        out += ["| " + " | ".join([v[0], v[1]] + [f"{x:.2f}" for x in v[2:8]] + [str(v[8]), f"{v[9]:.1f}"]) + " |" for v in vals]
+    else:
+        out = ["".join(f"{h:>12}" for h in heads)] if len(rows) != 1 else []
+        out += ["".join([f"{v[0]:>12}", f"{v[1]:>12}"] + [f"{x:12.2f}" for x in v[2:8]] + [f"{v[8]:>12}", f"{v[9]:12.1f}"]) for v in vals]
+    return "\n".join(out) + "\n"
+
+
+def summarise_compare(rows: list[dict]) -> str:
+    """Median over rounds of each tree's p50/p99 (wall and CPU), and this tree's over the baseline's."""
+    import numpy as np
+
+    out = []
+    stats = {}
+    for label in ("baseline", "this tree"):
+        rs = [r for r in rows if r["case"] == label]
+        stats[label] = {f"{kind} {q}": float(np.median([r[key][q] for r in rs]))
+                        for kind, key in (("wall", "latency_ms"), ("CPU", "cpu_ms")) for q in ("p50", "p99", "max")}
+    heads = list(stats["baseline"])
+    out = ["| median over rounds | " + " | ".join(h + " ms" for h in heads) + " |", "|---|" + "---:|" * len(heads)]
+    for label, st in stats.items():
+        out.append(f"| {label} | " + " | ".join(f"{st[h]:.2f}" for h in heads) + " |")
+    out.append("| this tree / baseline | " + " | ".join(f"{stats['this tree'][h] / stats['baseline'][h]:.2f}" for h in heads) + " |")
+    return "\n".join(out) + "\n"
+
+
 def list_severities() -> list[str]:
     from skeljax import synth
 
@@ -308,7 +360,29 @@ def main(argv=None) -> int:
                         "(writes stream_solvers[_quick].md/.json)")
     p.add_argument("--solver-cases", dest="solver_cases", type=int, nargs="*", default=None,
                    help="with --solvers: the indices of solver_variants() to run (default all)")
+    p.add_argument("--baseline", type=Path, default=None,
+                   help="only the latency at delay 3 beside another source tree's (a directory with a skeljax "
+                        "package), alternating subprocesses (writes stream_latency[_quick].md/.json)")
+    p.add_argument("--rounds", type=int, default=3, help="with --baseline: alternations")
     args = p.parse_args(argv)
+    if args.baseline is not None:
+        t0 = time.perf_counter()
+        command = "python benchmarks/stream.py " + " ".join(argv if argv is not None else sys.argv[1:])
+        stem = args.stem or ("stream_latency_quick" if args.quick else "stream_latency")
+        rows = compare_trees(args.baseline, 1 if args.quick else args.rounds, 1 if args.quick else args.repeats, args.data)
+        summary = summarise_compare(rows)
+        print(summary)
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / f"{stem}.json").write_text(json.dumps({"rows": rows, "command": command,
+                                                           "wall_seconds": time.perf_counter() - t0}, indent=1))
+        md = ["# Online refinement: latency beside a baseline tree", "", f"Command: `{command}`  ",
+              (f"Wall time {time.perf_counter() - t0:.0f} s on {os.cpu_count()} CPU cores (shared). See `compare_trees` "
+               "in `benchmarks/stream.py`: delay 3, float32, 25 joints (NTU recording), after the first window; the two "
+               "trees run in alternating subprocesses, so the ratios hold under load better than the absolute times."),
+              "", summary, "## Per round", "", format_compare(rows, markdown=True)]
+        (args.out / f"{stem}.md").write_text("\n".join(md) + "\n")
+        print(f"wrote {args.out / (stem + '.md')}", flush=True)
+        return 0
     if args.solvers:
         t0 = time.perf_counter()
         command = "python benchmarks/stream.py " + " ".join(argv if argv is not None else sys.argv[1:])
