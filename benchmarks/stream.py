@@ -71,7 +71,7 @@ def latency_case(delay: int, dtype: str, repeats: int, data: Path, steps: int | 
     warm = stream.options.frames
     lat, cp = 1e3 * np.asarray(wall[warm:]), 1e3 * np.asarray(cpu[warm:])
     return {
-        "delay": delay, "dtype": dtype, "window": stream.options.frames, "max_steps": stream.options.max_steps,
+        "delay": delay, "dtype": dtype, "window": stream.options.frames, "max_steps": stream.options.steps,
         "joints": clip.n_joints, "frames": len(wall), "first_push_s": wall[0], "load_avg_1min": load,
         "latency_ms": {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)), "max": float(lat.max())},
         "cpu_ms": {"p50": float(np.percentile(cp, 50)), "p99": float(np.percentile(cp, 99)), "max": float(cp.max())},
