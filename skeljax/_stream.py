@@ -77,6 +77,12 @@ class StreamOptions(eqx.Module):
     - `hold_lengths`: the bone-length term (`SymmetricBoneLengthTerm`, `PerBoneLengthTerm`) pulls
       towards the online reference lengths, as a `KnownBoneLengthTerm` of the same weight, instead
       of re-estimating the lengths from each short window (which lets them drift window to window).
+    - `length_bins`: 0 (the default): the running reference lengths are the eq. 3 weighted mean
+      of every frame, each weighted against the estimate when it arrived; `> 0`: eq. 1–5 over
+      every frame so far, as offline over a clip, from a running histogram of the observed bone
+      lengths with this many log-spaced bins per length group (5 mm–1.5 m): eq. 1's weighted
+      mean, then eq. 3 re-weighting every bin against it on every frame
+      (`length_histogram_update`, `histogram_reference_lengths`).
     - `prediction_scale`: the weight of the configuration's `PredictionTerm` in the window solve,
       relative to its offline weight (0: the term is left out). In a window the frames after the
       emitted one have forward predictions only, extrapolations from a few noisy frames; leaning
@@ -94,6 +100,7 @@ class StreamOptions(eqx.Module):
     hold_lengths: bool = eqx.field(default=True, static=True)
     prediction_scale: float = eqx.field(default=0.0, static=True)
     solver: AbstractWindowSolver = eqx.field(default_factory=WindowGaussNewtonCG, static=True)
+    length_bins: int = eqx.field(default=0, static=True)
 
     def __check_init__(self):
         if self.delay < 0:
@@ -140,15 +147,20 @@ class StreamState(eqx.Module):
     length_den: Float[Array, " groups"]
     reference: Float[Array, " groups"]
     seen: Int[Array, ""]
+    length_hist: Float[Array, "4 groups bins"] | None = None
     swaps: OnlineSwaps | None = None
 
 
-def initial_state(topology: Topology, window: int, dtype=None, swaps: AbstractSwapRepair | None = None) -> StreamState:
+def initial_state(
+    topology: Topology, window: int, dtype=None, swaps: AbstractSwapRepair | None = None, length_bins: int = 0
+) -> StreamState:
     """An empty window (nothing seen) of `window` frames; `swaps`: the configuration's swap
-    repair, whose online state (`AbstractSwapRepair.online_init`) the stream carries."""
+    repair, whose online state (`AbstractSwapRepair.online_init`) the stream carries;
+    `length_bins`: `StreamOptions.length_bins`."""
     dtype = dtype or jnp.result_type(float)
     j, g = topology.n_joints, topology.n_groups
     return StreamState(
+        length_hist=jnp.zeros((4, g, length_bins), dtype) if length_bins else None,
         swaps=None if swaps is None else swaps.online_init(topology, window, dtype),
         positions=jnp.zeros((window, j, 3), dtype), valid=jnp.zeros((window, j), bool),
         states=jnp.zeros((window, j), jnp.int8), frame_mask=jnp.zeros((window,), bool),
@@ -196,6 +208,64 @@ def running_length_update(
     add_num = jax.ops.segment_sum(w * jnp.where(seen, lengths, 0.0), group, num_segments=topology.n_groups)
     add_den = jax.ops.segment_sum(w, group, num_segments=topology.n_groups)
     return decay * num + add_num, decay * den + add_den
+
+
+LENGTH_RANGE = (0.005, 1.5)  # m: the histogram's outer bin edges (lengths beyond go to the end bins)
+
+
+def length_histogram_update(
+    hist: Float[Array, "4 groups bins"],
+    positions: Float[Array, "joints 3"],
+    valid: Bool[Array, " joints"],
+    tracked: Bool[Array, " joints"],
+    topology: Topology,
+    options,
+    decay: Float[Array, ""] | float,
+) -> Float[Array, "4 groups bins"]:
+    """One frame's bones added to the running length histogram (`StreamOptions.length_bins`).
+
+    Per length group and log-spaced length bin: the eq. 1 weight (`angle (eq. 2) · T (eq. 5)`,
+    T where `options.tracking_in_eq1`) and that weight times the length, then the eq. 3 base
+    weight (`T`, · angle where `options.angle_in_eq3`) and that times the length; all first decay
+    by `decay`. `options`: the configuration's `ReferenceLengthOptions`.
+    """
+    parents = jnp.asarray([p for p, _ in topology.bones], jnp.int32)
+    children = jnp.asarray([c for _, c in topology.bones], jnp.int32)
+    group = jnp.asarray(topology.bone_group, jnp.int32)
+    n_groups, n_bins = hist.shape[1:]
+    x, v, tr = positions[None], valid[None], tracked[None]
+    lengths = jnp.sqrt(jnp.sum(bone_vectors(x, parents, children) ** 2, axis=-1))[0]
+    seen = (v[:, parents] & v[:, children])[0]
+    lengths = jnp.where(seen, lengths, 0.0)
+    t_factor = bone_tracking_factor(tr, parents, children, options.half_tracked)[0]
+    w_angle = angle_weights(x, parents, children)[0]
+    w1 = jnp.where(seen, w_angle * (t_factor if options.tracking_in_eq1 else 1.0), 0.0)
+    w3 = jnp.where(seen, t_factor * (w_angle if options.angle_in_eq3 else 1.0), 0.0)
+    lo, hi = LENGTH_RANGE
+    pos = jnp.log(jnp.maximum(lengths, lo) / lo) / math.log(hi / lo) * n_bins
+    index = group * n_bins + jnp.clip(jnp.floor(pos).astype(jnp.int32), 0, n_bins - 1)
+    add = jnp.stack([w1, w1 * lengths, w3, w3 * lengths]).astype(hist.dtype)  # [4, bones]
+    add = jax.vmap(lambda a: jax.ops.segment_sum(a, index, num_segments=n_groups * n_bins))(add)
+    return decay * hist + add.reshape(hist.shape)
+
+
+def histogram_reference_lengths(hist: Float[Array, "4 groups bins"], options) -> Float[Array, " groups"]:
+    """Eq. 1–5 over the frames in the running histogram (m, `[groups]`): eq. 1's weighted mean
+    `l₁`, then eq. 3's mean with every bin re-weighted by the deviation ramp (eq. 4; literal
+    where `options.literal_eq4`) of its mean length against `l₁`; eq. 1's where eq. 3 has no
+    weight, 0 where the group was never observed."""
+    c1, s1, c3, s3 = hist
+    den1 = jnp.sum(c1, axis=-1)
+    l1 = jnp.where(den1 > 0, jnp.sum(s1, axis=-1) / jnp.where(den1 > 0, den1, 1.0), 0.0)
+    mean = s3 / jnp.where(c3 > 0, c3, 1.0)
+    dev = jnp.abs(mean - l1[:, None]) / jnp.where(l1 > 0, l1, 1.0)[:, None]
+    if options.literal_eq4:
+        ramp = jnp.where(dev > options.max_deviation, 0.0, 1.0 - dev / (1.0 / options.max_deviation))
+    else:
+        ramp = jnp.clip(1.0 - dev / options.max_deviation, 0.0, 1.0)
+    den3 = jnp.sum(ramp * c3, axis=-1)
+    l3 = jnp.sum(ramp * s3, axis=-1) / jnp.where(den3 > 0, den3, 1.0)
+    return jnp.where((den3 > 0) & (l1 > 0), l3, l1)
 
 
 class StepOutput(eqx.Module):
@@ -283,7 +353,9 @@ def stream_step(
 
     # Only the first N frames need the window estimate (a cond: later frames skip its cost).
     in_init = seen <= n_init
-    weigh_against = jax.lax.cond(in_init, estimate_in_window, lambda _: state.reference, None)
+    weigh_against = (
+        state.reference if options.length_bins else jax.lax.cond(in_init, estimate_in_window, lambda _: state.reference, None)
+    )
     # Every frame adds to the running sums (eq. 3 weights against the estimate at its arrival);
     # forgetting starts after the first N frames.
     decay = jnp.where(in_init, 1.0, 1.0 - 1.0 / options.length_memory).astype(dtype)
@@ -293,6 +365,10 @@ def stream_step(
     )
     running = jnp.where(den > 0, num / jnp.where(den > 0, den, 1.0), weigh_against)
     reference = jnp.where(seen < n_init, weigh_against, running)
+    hist = state.length_hist
+    if options.length_bins:  # eq. 1–5 over every frame so far, from the running histogram
+        hist = length_histogram_update(hist, x_new, valid, tracked_w[-1], topology, ref_opts, decay)
+        reference = histogram_reference_lengths(hist, ref_opts).astype(dtype)
 
     arrays = ClipArrays(
         positions=observed[0], valid=observed[1], states=observed[2], frame_mask=mask, fps=jnp.asarray(fps, dtype),
@@ -310,6 +386,7 @@ def stream_step(
     new_state = StreamState(
         positions=pos, valid=val, states=sts, frame_mask=mask, solution=joints, solved=mask,
         reliable=prepared.reliable, length_num=num, length_den=den, reference=reference, seen=seen, swaps=swap_carry,
+        length_hist=hist,
     )
     row = options.frames - 1 - options.delay
     out = StepOutput(positions=joints[row], reliable=prepared.reliable[row], steps=sol.steps, converged=sol.converged)
@@ -431,10 +508,11 @@ class Stream:
         """Empty the window (the next frame starts a new track); `keep_lengths` keeps the running
         reference lengths (the same person)."""
         old = getattr(self, "_state", None)
-        state = initial_state(self.topology, self.options.frames, self._dtype, self.config.swaps)
+        state = initial_state(self.topology, self.options.frames, self._dtype, self.config.swaps, self.options.length_bins)
         if keep_lengths and old is not None:
             state = dataclasses.replace(
-                state, length_num=old.length_num, length_den=old.length_den, reference=old.reference, seen=old.seen
+                state, length_num=old.length_num, length_den=old.length_den, reference=old.reference, seen=old.seen,
+                length_hist=old.length_hist,
             )
         self._state = state
         self._result = None

@@ -297,3 +297,38 @@ def test_joint_tree_factor_solves_its_system():
     x = np.asarray(factor(jax.numpy.asarray(v)))
     h = full.transpose(1, 0, 2, 4, 3, 5).reshape(f * j * 3, f * j * 3)
     np.testing.assert_allclose(h @ x.reshape(-1), v.reshape(-1), atol=1e-9)
+
+
+def test_length_histogram_gives_the_offline_eq1_to_5_over_the_frames_so_far(clips):
+    # StreamOptions.length_bins: eq. 1–5 over every frame so far from a running histogram of the
+    # observed lengths, as `reference_bone_lengths` over those frames (the offline estimate).
+    import jax.numpy as jnp
+
+    from skeljax._stream import histogram_reference_lengths, length_histogram_update
+    from skeljax._trust import joint_tracked, reference_bone_lengths
+
+    _, noisy = clips
+    topo, opts = noisy.topology, skeljax.RefineConfig().reference
+    x = jnp.asarray(np.nan_to_num(noisy.positions))
+    valid = jnp.asarray(np.isfinite(noisy.positions).all(-1))
+    tracked = joint_tracked(jnp.asarray(noisy.states), True) & valid
+    update = jax.jit(lambda h, p, v, t: length_histogram_update(h, p, v, t, topo, opts, 1.0))
+    hist = jnp.zeros((4, topo.n_groups, 400), x.dtype)
+    parents = jnp.asarray([p for p, _ in topo.bones])
+    children = jnp.asarray([c for _, c in topo.bones])
+    group = jnp.asarray(topo.bone_group)
+    for t in range(noisy.n_frames):
+        hist = update(hist, x[t], valid[t], tracked[t])
+        if t in (9, noisy.n_frames - 1):
+            offline = reference_bone_lengths(
+                x[: t + 1], valid[: t + 1], tracked[: t + 1], jnp.ones(t + 1, bool), parents, children, group,
+                topo.n_groups, half_tracked=opts.half_tracked, max_deviation=opts.max_deviation,
+            )
+            online = histogram_reference_lengths(hist, opts)
+            # Equal but for the ramp read at each bin's mean length (bins 1.4 % wide here).
+            np.testing.assert_allclose(online, offline, rtol=2e-3)
+    # The state carries the histogram when asked for, and the estimate is used.
+    stream = Stream(noisy.topology, options=StreamOptions(length_bins=160), fps=noisy.fps)
+    for t in range(noisy.n_frames):
+        stream.push(noisy.positions[t], noisy.states[t], noisy.times[t])
+    np.testing.assert_allclose(stream.reference_lengths, histogram_reference_lengths(stream._state.length_hist, opts))
