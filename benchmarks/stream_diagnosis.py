@@ -13,8 +13,9 @@ offline default (`refine`, whole segment), each a variant of the online default:
   minimum over the previous states drops a cost put in the initial message (the runs gave the
   default's numbers to the last digit);
 - `priorref`: `prior` and `ref` (so: `ref`);
-- `hist`: the online default with `StreamOptions(length_bins=160)` (eq. 1–5 over every frame so
-  far from a running length histogram, instead of the eq. 3 running mean).
+- `hist`: `StreamOptions(length_bins=160)` (eq. 1–5 over every frame so far from a running
+  length histogram; the default since 2026-12-16); `bins0`: `length_bins=0` (the eq. 3 running
+  mean, the default before; the `d3` rows of the runs before that change).
 
 Per variant the mean per-joint error (mm), its ratio to offline, and the same over the first 30
 frames of every segment and over the rest.
@@ -105,6 +106,8 @@ def main(argv: list[str]) -> None:
                 add("online d3 prior+offref", run_stream(noisy, base, options, reference=ref, prior=True))
             if "hist" in which:
                 add("online d3 length_bins=160", run_stream(noisy, base, skeljax.StreamOptions(length_bins=160)))
+            if "bins0" in which:
+                add("online d3 length_bins=0", run_stream(noisy, base, skeljax.StreamOptions(length_bins=0)))
             if "d10" in which:
                 add("online d10", run_stream(noisy, base, skeljax.StreamOptions(delay=10)))
         off = np.nanmean(np.concatenate([e.ravel() for e in rows["offline"]]))

@@ -9,11 +9,12 @@ frame, and emits the refined frame `t − delay`. Shapes are fixed (frames not y
 `frame_mask` 0), so one program is compiled per (configuration, topology, window) and reused for
 every frame and every body.
 
-Reference bone lengths (eq. 1–5) are estimated online: until `init_frames` (the paper's "first
-N frames") have arrived, eq. 1–5 over the frames in the window; from then on a running robust mean
-per length group of every frame so far, each weighted by eq. 3 (angle · tracking factor ·
-deviation ramp) against the estimate when it arrived, forgetting (after the first N) with a time
-constant of `length_memory` frames (bounded state for endless streams).
+Reference bone lengths (eq. 1–5) are estimated online: by default eq. 1–5 over every frame so
+far, from a running histogram of the observed lengths per length group (`StreamOptions.length_bins`),
+forgetting (after the first `init_frames`, the paper's "first N frames") with a time constant of
+`length_memory` frames (bounded state for endless streams); with `length_bins=0`, until N frames
+have arrived eq. 1–5 over the frames in the window, then a running robust mean of every frame,
+each weighted by eq. 3 against the estimate when it arrived.
 """
 
 from __future__ import annotations
@@ -77,12 +78,15 @@ class StreamOptions(eqx.Module):
     - `hold_lengths`: the bone-length term (`SymmetricBoneLengthTerm`, `PerBoneLengthTerm`) pulls
       towards the online reference lengths, as a `KnownBoneLengthTerm` of the same weight, instead
       of re-estimating the lengths from each short window (which lets them drift window to window).
-    - `length_bins`: 0 (the default): the running reference lengths are the eq. 3 weighted mean
-      of every frame, each weighted against the estimate when it arrived; `> 0`: eq. 1–5 over
-      every frame so far, as offline over a clip, from a running histogram of the observed bone
-      lengths with this many log-spaced bins per length group (5 mm–1.5 m): eq. 1's weighted
-      mean, then eq. 3 re-weighting every bin against it on every frame
-      (`length_histogram_update`, `histogram_reference_lengths`).
+    - `length_bins`: `> 0` (default 160): the reference lengths are eq. 1–5 over every frame so
+      far, as offline over a clip, from a running histogram of the observed bone lengths with this
+      many log-spaced bins per length group (5 mm–1.5 m): eq. 1's weighted mean, then eq. 3
+      re-weighting every bin against it on every frame (`length_histogram_update`,
+      `histogram_reference_lengths`), so a bad start is outvoted by later frames (online/offline
+      error 1.103 / 1.107× at moderate / severe against 1.113 / 1.126×;
+      benchmarks/results/stream_diagnosis.txt). 0: eq. 1–5 over the window during the first
+      `init_frames`, then the eq. 3 weighted running mean of every frame, each weighted against
+      the estimate when it arrived (before 2026-12-16).
     - `prediction_scale`: the weight of the configuration's `PredictionTerm` in the window solve,
       relative to its offline weight (0: the term is left out). In a window the frames after the
       emitted one have forward predictions only, extrapolations from a few noisy frames; leaning
@@ -100,7 +104,7 @@ class StreamOptions(eqx.Module):
     hold_lengths: bool = eqx.field(default=True, static=True)
     prediction_scale: float = eqx.field(default=0.0, static=True)
     solver: AbstractWindowSolver = eqx.field(default_factory=WindowGaussNewtonCG, static=True)
-    length_bins: int = eqx.field(default=0, static=True)
+    length_bins: int = eqx.field(default=160, static=True)
 
     def __check_init__(self):
         if self.delay < 0:

@@ -327,8 +327,7 @@ def test_length_histogram_gives_the_offline_eq1_to_5_over_the_frames_so_far(clip
             online = histogram_reference_lengths(hist, opts)
             # Equal but for the ramp read at each bin's mean length (bins 1.4 % wide here).
             np.testing.assert_allclose(online, offline, rtol=2e-3)
-    # The state carries the histogram when asked for, and the estimate is used.
-    stream = Stream(noisy.topology, options=StreamOptions(length_bins=160), fps=noisy.fps)
-    for t in range(noisy.n_frames):
-        stream.push(noisy.positions[t], noisy.states[t], noisy.times[t])
+    # The default stream carries the histogram, and its estimate is the stream's.
+    assert OPTIONS.length_bins > 0
+    stream, _ = run_stream(noisy)
     np.testing.assert_allclose(stream.reference_lengths, histogram_reference_lengths(stream._state.length_hist, opts))
