@@ -9,11 +9,12 @@ frame, and emits the refined frame `t − delay`. Shapes are fixed (frames not y
 `frame_mask` 0), so one program is compiled per (configuration, topology, window) and reused for
 every frame and every body.
 
-Reference bone lengths (eq. 1–5) are estimated online: until `init_frames` (the paper's "first
-N frames") have arrived, eq. 1–5 over the frames in the window; from then on a running robust mean
-per length group of every frame so far, each weighted by eq. 3 (angle · tracking factor ·
-deviation ramp) against the estimate when it arrived, forgetting (after the first N) with a time
-constant of `length_memory` frames (bounded state for endless streams).
+Reference bone lengths (eq. 1–5) are estimated online: by default eq. 1–5 over every frame so
+far, from a running histogram of the observed lengths per length group (`StreamOptions.length_bins`),
+forgetting (after the first `init_frames`, the paper's "first N frames") with a time constant of
+`length_memory` frames (bounded state for endless streams); with `length_bins=0`, until N frames
+have arrived eq. 1–5 over the frames in the window, then a running robust mean of every frame,
+each weighted by eq. 3 against the estimate when it arrived.
 """
 
 from __future__ import annotations
@@ -77,6 +78,15 @@ class StreamOptions(eqx.Module):
     - `hold_lengths`: the bone-length term (`SymmetricBoneLengthTerm`, `PerBoneLengthTerm`) pulls
       towards the online reference lengths, as a `KnownBoneLengthTerm` of the same weight, instead
       of re-estimating the lengths from each short window (which lets them drift window to window).
+    - `length_bins`: `> 0` (default 160): the reference lengths are eq. 1–5 over every frame so
+      far, as offline over a clip, from a running histogram of the observed bone lengths with this
+      many log-spaced bins per length group (5 mm–1.5 m): eq. 1's weighted mean, then eq. 3
+      re-weighting every bin against it on every frame (`length_histogram_update`,
+      `histogram_reference_lengths`), so a bad start is outvoted by later frames (online/offline
+      error 1.103 / 1.107× at moderate / severe against 1.113 / 1.126×;
+      benchmarks/results/stream_diagnosis.txt). 0: eq. 1–5 over the window during the first
+      `init_frames`, then the eq. 3 weighted running mean of every frame, each weighted against
+      the estimate when it arrived (before 2026-12-16).
     - `prediction_scale`: the weight of the configuration's `PredictionTerm` in the window solve,
       relative to its offline weight (0: the term is left out). In a window the frames after the
       emitted one have forward predictions only, extrapolations from a few noisy frames; leaning
@@ -94,6 +104,7 @@ class StreamOptions(eqx.Module):
     hold_lengths: bool = eqx.field(default=True, static=True)
     prediction_scale: float = eqx.field(default=0.0, static=True)
     solver: AbstractWindowSolver = eqx.field(default_factory=WindowGaussNewtonCG, static=True)
+    length_bins: int = eqx.field(default=160, static=True)
 
     def __check_init__(self):
         if self.delay < 0:
@@ -140,15 +151,20 @@ class StreamState(eqx.Module):
     length_den: Float[Array, " groups"]
     reference: Float[Array, " groups"]
     seen: Int[Array, ""]
+    length_hist: Float[Array, "4 groups bins"] | None = None
     swaps: OnlineSwaps | None = None
 
 
-def initial_state(topology: Topology, window: int, dtype=None, swaps: AbstractSwapRepair | None = None) -> StreamState:
+def initial_state(
+    topology: Topology, window: int, dtype=None, swaps: AbstractSwapRepair | None = None, length_bins: int = 0
+) -> StreamState:
     """An empty window (nothing seen) of `window` frames; `swaps`: the configuration's swap
-    repair, whose online state (`AbstractSwapRepair.online_init`) the stream carries."""
+    repair, whose online state (`AbstractSwapRepair.online_init`) the stream carries;
+    `length_bins`: `StreamOptions.length_bins`."""
     dtype = dtype or jnp.result_type(float)
     j, g = topology.n_joints, topology.n_groups
     return StreamState(
+        length_hist=jnp.zeros((4, g, length_bins), dtype) if length_bins else None,
         swaps=None if swaps is None else swaps.online_init(topology, window, dtype),
         positions=jnp.zeros((window, j, 3), dtype), valid=jnp.zeros((window, j), bool),
         states=jnp.zeros((window, j), jnp.int8), frame_mask=jnp.zeros((window,), bool),
@@ -196,6 +212,64 @@ def running_length_update(
     add_num = jax.ops.segment_sum(w * jnp.where(seen, lengths, 0.0), group, num_segments=topology.n_groups)
     add_den = jax.ops.segment_sum(w, group, num_segments=topology.n_groups)
     return decay * num + add_num, decay * den + add_den
+
+
+LENGTH_RANGE = (0.005, 1.5)  # m: the histogram's outer bin edges (lengths beyond go to the end bins)
+
+
+def length_histogram_update(
+    hist: Float[Array, "4 groups bins"],
+    positions: Float[Array, "joints 3"],
+    valid: Bool[Array, " joints"],
+    tracked: Bool[Array, " joints"],
+    topology: Topology,
+    options,
+    decay: Float[Array, ""] | float,
+) -> Float[Array, "4 groups bins"]:
+    """One frame's bones added to the running length histogram (`StreamOptions.length_bins`).
+
+    Per length group and log-spaced length bin: the eq. 1 weight (`angle (eq. 2) · T (eq. 5)`,
+    T where `options.tracking_in_eq1`) and that weight times the length, then the eq. 3 base
+    weight (`T`, · angle where `options.angle_in_eq3`) and that times the length; all first decay
+    by `decay`. `options`: the configuration's `ReferenceLengthOptions`.
+    """
+    parents = jnp.asarray([p for p, _ in topology.bones], jnp.int32)
+    children = jnp.asarray([c for _, c in topology.bones], jnp.int32)
+    group = jnp.asarray(topology.bone_group, jnp.int32)
+    n_groups, n_bins = hist.shape[1:]
+    x, v, tr = positions[None], valid[None], tracked[None]
+    lengths = jnp.sqrt(jnp.sum(bone_vectors(x, parents, children) ** 2, axis=-1))[0]
+    seen = (v[:, parents] & v[:, children])[0]
+    lengths = jnp.where(seen, lengths, 0.0)
+    t_factor = bone_tracking_factor(tr, parents, children, options.half_tracked)[0]
+    w_angle = angle_weights(x, parents, children)[0]
+    w1 = jnp.where(seen, w_angle * (t_factor if options.tracking_in_eq1 else 1.0), 0.0)
+    w3 = jnp.where(seen, t_factor * (w_angle if options.angle_in_eq3 else 1.0), 0.0)
+    lo, hi = LENGTH_RANGE
+    pos = jnp.log(jnp.maximum(lengths, lo) / lo) / math.log(hi / lo) * n_bins
+    index = group * n_bins + jnp.clip(jnp.floor(pos).astype(jnp.int32), 0, n_bins - 1)
+    add = jnp.stack([w1, w1 * lengths, w3, w3 * lengths]).astype(hist.dtype)  # [4, bones]
+    add = jax.vmap(lambda a: jax.ops.segment_sum(a, index, num_segments=n_groups * n_bins))(add)
+    return decay * hist + add.reshape(hist.shape)
+
+
+def histogram_reference_lengths(hist: Float[Array, "4 groups bins"], options) -> Float[Array, " groups"]:
+    """Eq. 1–5 over the frames in the running histogram (m, `[groups]`): eq. 1's weighted mean
+    `l₁`, then eq. 3's mean with every bin re-weighted by the deviation ramp (eq. 4; literal
+    where `options.literal_eq4`) of its mean length against `l₁`; eq. 1's where eq. 3 has no
+    weight, 0 where the group was never observed."""
+    c1, s1, c3, s3 = hist
+    den1 = jnp.sum(c1, axis=-1)
+    l1 = jnp.where(den1 > 0, jnp.sum(s1, axis=-1) / jnp.where(den1 > 0, den1, 1.0), 0.0)
+    mean = s3 / jnp.where(c3 > 0, c3, 1.0)
+    dev = jnp.abs(mean - l1[:, None]) / jnp.where(l1 > 0, l1, 1.0)[:, None]
+    if options.literal_eq4:
+        ramp = jnp.where(dev > options.max_deviation, 0.0, 1.0 - dev / (1.0 / options.max_deviation))
+    else:
+        ramp = jnp.clip(1.0 - dev / options.max_deviation, 0.0, 1.0)
+    den3 = jnp.sum(ramp * c3, axis=-1)
+    l3 = jnp.sum(ramp * s3, axis=-1) / jnp.where(den3 > 0, den3, 1.0)
+    return jnp.where((den3 > 0) & (l1 > 0), l3, l1)
 
 
 class StepOutput(eqx.Module):
@@ -283,7 +357,9 @@ def stream_step(
 
     # Only the first N frames need the window estimate (a cond: later frames skip its cost).
     in_init = seen <= n_init
-    weigh_against = jax.lax.cond(in_init, estimate_in_window, lambda _: state.reference, None)
+    weigh_against = (
+        state.reference if options.length_bins else jax.lax.cond(in_init, estimate_in_window, lambda _: state.reference, None)
+    )
     # Every frame adds to the running sums (eq. 3 weights against the estimate at its arrival);
     # forgetting starts after the first N frames.
     decay = jnp.where(in_init, 1.0, 1.0 - 1.0 / options.length_memory).astype(dtype)
@@ -293,6 +369,10 @@ def stream_step(
     )
     running = jnp.where(den > 0, num / jnp.where(den > 0, den, 1.0), weigh_against)
     reference = jnp.where(seen < n_init, weigh_against, running)
+    hist = state.length_hist
+    if options.length_bins:  # eq. 1–5 over every frame so far, from the running histogram
+        hist = length_histogram_update(hist, x_new, valid, tracked_w[-1], topology, ref_opts, decay)
+        reference = histogram_reference_lengths(hist, ref_opts).astype(dtype)
 
     arrays = ClipArrays(
         positions=observed[0], valid=observed[1], states=observed[2], frame_mask=mask, fps=jnp.asarray(fps, dtype),
@@ -310,6 +390,7 @@ def stream_step(
     new_state = StreamState(
         positions=pos, valid=val, states=sts, frame_mask=mask, solution=joints, solved=mask,
         reliable=prepared.reliable, length_num=num, length_den=den, reference=reference, seen=seen, swaps=swap_carry,
+        length_hist=hist,
     )
     row = options.frames - 1 - options.delay
     out = StepOutput(positions=joints[row], reliable=prepared.reliable[row], steps=sol.steps, converged=sol.converged)
@@ -317,16 +398,42 @@ def stream_step(
 
 
 @functools.lru_cache(maxsize=32)
-def _program(static, topology: Topology, options: StreamOptions):
+def _program(static, topology: Topology, options: StreamOptions, state_def=None, dynamic_def=None):
     """The jitted per-frame step for one (static configuration part, topology, options): a
     `jax.jit` over the state, the frame and the configuration's array leaves only. Made once per
     key and shared by every `Stream` with it, so a call hashes no static argument (the
-    configuration's static part took ≈ 0.2 ms to hash on every frame)."""
+    configuration's static part took ≈ 0.2 ms to hash on every frame).
+
+    With the treedefs of the state and of the configuration's array part (`state_def`,
+    `dynamic_def`), the program takes and returns their leaves (lists of arrays) and returns the
+    `StepOutput` as a tuple: flattening and rebuilding the equinox modules on every call took
+    ≈ 0.5 ms of Python per frame (`Stream` keeps the leaves)."""
 
     def step(state, positions, valid, states, fps, dynamic):
         return stream_step(state, positions, valid, states, fps, eqx.combine(dynamic, static), topology, options)
 
-    return jax.jit(step)
+    if state_def is None:
+        return jax.jit(step, compiler_options=_compiler_options())
+
+    def flat_step(state_leaves, positions, valid, states, fps, dynamic_leaves):
+        state = jax.tree_util.tree_unflatten(state_def, state_leaves)
+        dynamic = jax.tree_util.tree_unflatten(dynamic_def, dynamic_leaves)
+        new, out = step(state, positions, valid, states, fps, dynamic)
+        return jax.tree_util.tree_leaves(new), (out.positions, out.reliable, out.steps, out.converged)
+
+    return jax.jit(flat_step, compiler_options=_compiler_options())
+
+
+def _compiled_step(state, positions, valid, states, fps, dynamic, static, topology, options):
+    """`stream_step` through the shared jitted program (`_program`)."""
+    return _program(static, topology, options)(state, positions, valid, states, fps, dynamic)
+
+
+def _compiler_options() -> dict | None:
+    """XLA options for the per-frame program: on a CPU, XLA's older kernels instead of its
+    "fusion emitters" (`xla_cpu_use_fusion_emitters=False`, as the program store compiles), which
+    ran the step ≈ 15 % faster here (benchmarks/results/stream_latency.md)."""
+    return {"xla_cpu_use_fusion_emitters": False} if jax.default_backend() == "cpu" else None
 
 
 def _compiled_step(state, positions, valid, states, fps, dynamic, static, topology, options):
@@ -396,23 +503,35 @@ class Stream:
         self._dtype = np.dtype(dtype or jnp.result_type(float))
         self._dynamic, self._static = eqx.partition(self.config, eqx.is_array)
         self._fps = np.asarray(self.fps, self._dtype)
-        self._step = _program(self._static, self.topology, self.options)
+        self._dynamic_leaves, dynamic_def = jax.tree_util.tree_flatten(self._dynamic)
         self.reset(keep_lengths=False)
+        self._step = _program(self._static, self.topology, self.options, self._state_def, dynamic_def)
 
     # -- state -------------------------------------------------------------------------
     def reset(self, keep_lengths: bool = True) -> None:
         """Empty the window (the next frame starts a new track); `keep_lengths` keeps the running
         reference lengths (the same person)."""
         old = getattr(self, "_state", None)
-        state = initial_state(self.topology, self.options.frames, self._dtype, self.config.swaps)
+        state = initial_state(self.topology, self.options.frames, self._dtype, self.config.swaps, self.options.length_bins)
         if keep_lengths and old is not None:
             state = dataclasses.replace(
-                state, length_num=old.length_num, length_den=old.length_den, reference=old.reference, seen=old.seen
+                state, length_num=old.length_num, length_den=old.length_den, reference=old.reference, seen=old.seen,
+                length_hist=old.length_hist,
             )
         self._state = state
+        self._result = None
         self._times: list[tuple[int, float, bool]] = []  # (index, timestamp, received) per window frame
         self._last: tuple[int, float] | None = None if not keep_lengths else getattr(self, "_last", None)
         self._pending = 0  # frames in the window not yet emitted
+
+    @property
+    def _state(self) -> StreamState:
+        """The `StreamState` (the stream keeps its leaves, `_state_leaves`)."""
+        return jax.tree_util.tree_unflatten(self._state_def, self._state_leaves)
+
+    @_state.setter
+    def _state(self, state: StreamState) -> None:
+        self._state_leaves, self._state_def = jax.tree_util.tree_flatten(state)
 
     @property
     def reference_lengths(self) -> np.ndarray:
@@ -463,7 +582,7 @@ class Stream:
         return out
 
     def _advance(self, pos, valid, states, index, t, received) -> list[StreamFrame]:
-        self._state, result = self._step(self._state, pos, valid, states, self._fps, self._dynamic)
+        self._state_leaves, result = self._step(self._state_leaves, pos, valid, states, self._fps, self._dynamic_leaves)
         w = self.options.frames
         self._times = (self._times + [(index, t, received)])[-w:]
         self._pending = min(self._pending + 1, w)
@@ -472,9 +591,7 @@ class Stream:
         if self._pending <= d:
             return []
         self._pending -= 1
-        positions, reliable, steps, converged = jax.device_get(
-            (result.positions, result.reliable, result.steps, result.converged)
-        )
+        positions, reliable, steps, converged = jax.device_get(result)
         return [self._frame(w - 1 - d, d, positions, reliable, steps, converged)]
 
     def _frame(self, row, lag, positions, reliable, steps, converged) -> StreamFrame:
@@ -490,8 +607,9 @@ class Stream:
         if self._pending == 0:
             return []
         w = self.options.frames
+        state = self._state
         solution, reliable, steps, converged = jax.device_get(
-            (self._state.solution, self._state.reliable, self._result.steps, self._result.converged)
+            (state.solution, state.reliable, self._result[2], self._result[3])
         )
         frames = [self._frame(w - k, k - 1, solution[w - k], reliable[w - k], steps, converged)
                   for k in range(self._pending, 0, -1)]
