@@ -4,126 +4,111 @@ Implements Li, Si, Weinmann, Klein, "Constraint-Based Optimized Human Skeleton E
 Single-Depth Camera", Sensors 2019. See README.md for the equations mapped to functions.
 """
 
-from ._anatomy import (
-    BodyLayout as BodyLayout,
-    JointLimitTerm as JointLimitTerm,
-    PosePrior as PosePrior,
-    PosePriorTerm as PosePriorTerm,
-    TorsoTerm as TorsoTerm,
-    body_frame as body_frame,
-    body_layout as body_layout,
-    fit_pose_prior as fit_pose_prior,
-    pose_features as pose_features,
-)
-from ._batch import BatchFailure as BatchFailure, refine_batch as refine_batch
-from ._clip import INFERRED as INFERRED, NOT_TRACKED as NOT_TRACKED, TRACKED as TRACKED, Clip as Clip
-from ._errors import (
-    ClusterError as ClusterError,
-    FormatError as FormatError,
-    InputError as InputError,
-    SkeljaxError as SkeljaxError,
-)
-from ._io import FORMATS as FORMATS, detect_format as detect_format, read as read, write as write
-from ._io.bvh import read_bvh as read_bvh
-from ._io.mcap import read_mcap as read_mcap, write_mcap as write_mcap
-from ._metrics import (
-    acceleration_error as acceleration_error,
-    bone_length_cv as bone_length_cv,
-    bone_lengths as bone_lengths,
-    clip_summary as clip_summary,
-    joint_error_percentile as joint_error_percentile,
-    joint_errors as joint_errors,
-    limb_bone_cv as limb_bone_cv,
-    lr_asymmetry as lr_asymmetry,
-    mean_joint_error as mean_joint_error,
-)
-from ._config import (
-    SOLVERS as SOLVERS,
-    RefineConfig as RefineConfig,
-    ReferenceLengthOptions as ReferenceLengthOptions,
-    TrustOptions as TrustOptions,
-    default_terms as default_terms,
-    paper_terms as paper_terms,
-)
-from ._energy import (
-    AbstractBoneLengthTerm as AbstractBoneLengthTerm,
-    AbstractRobust as AbstractRobust,
-    AbstractTerm as AbstractTerm,
-    AccelerationTerm as AccelerationTerm,
-    Cauchy as Cauchy,
-    DampingTerm as DampingTerm,
-    DepthAwareObservationTerm as DepthAwareObservationTerm,
-    EnergyArgs as EnergyArgs,
-    GemanMcClure as GemanMcClure,
-    Huber as Huber,
-    KnownBoneLengthTerm as KnownBoneLengthTerm,
-    ObservationTerm as ObservationTerm,
-    PerBoneLengthTerm as PerBoneLengthTerm,
-    PredictionTerm as PredictionTerm,
-    SymmetricBoneLengthTerm as SymmetricBoneLengthTerm,
-    VelocityTerm as VelocityTerm,
-    energy as energy,
-    energy_terms as energy_terms,
-)
-from ._refine import (
-    ClipArrays as ClipArrays,
-    Prepared as Prepared,
-    Refined as Refined,
-    pad_clips as pad_clips,
-    prepare as prepare,
-    refine as refine,
-    refine_arrays as refine_arrays,
-)
-from ._timegrid import (
-    TimeGrid as TimeGrid,
-    TimestampWarning as TimestampWarning,
-    grid_period as grid_period,
-    to_time_grid as to_time_grid,
-)
-from ._solve import (
-    AbstractStructuredSolver as AbstractStructuredSolver,
-    GaussNewtonCG as GaussNewtonCG,
-    ResidualProblem as ResidualProblem,
-    Solution as Solution,
-    TreePreconditioner as TreePreconditioner,
-    initial_unknowns as initial_unknowns,
-    solve as solve,
-)
-from ._repetition import (
-    AbstractFill as AbstractFill,
-    FillResult as FillResult,
-    RepetitionFill as RepetitionFill,
-)
-from ._swaps import (
-    AbstractSwapRepair as AbstractSwapRepair,
-    SwapResult as SwapResult,
-    ViterbiSwaps as ViterbiSwaps,
-    swap_counts as swap_counts,
-    swap_groups as swap_groups,
-)
-from ._weighting import (
-    AbstractWeighting as AbstractWeighting,
-    Evidence as Evidence,
-    PaperWeighting as PaperWeighting,
-    TrustedWeighting as TrustedWeighting,
-    Weights as Weights,
-)
-from ._trust import (
-    angle_weights as angle_weights,
-    bone_deviation_flags as bone_deviation_flags,
-    bone_tracking_factor as bone_tracking_factor,
-    combined_prediction as combined_prediction,
-    consecutive_count as consecutive_count,
-    prediction_weights as prediction_weights,
-    reference_bone_lengths as reference_bone_lengths,
-    second_order_predictions as second_order_predictions,
-)
-from ._topology import (
-    PRESETS as PRESETS,
-    Topology as Topology,
-    get_topology as get_topology,
-    load_topology as load_topology,
-)
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # what static tools see; at run time each name is imported on first use (below)
+    from ._anatomy import BodyLayout as BodyLayout
+    from ._anatomy import JointLimitTerm as JointLimitTerm
+    from ._anatomy import PosePrior as PosePrior
+    from ._anatomy import PosePriorTerm as PosePriorTerm
+    from ._anatomy import TorsoTerm as TorsoTerm
+    from ._anatomy import body_frame as body_frame
+    from ._anatomy import body_layout as body_layout
+    from ._anatomy import fit_pose_prior as fit_pose_prior
+    from ._anatomy import pose_features as pose_features
+    from ._batch import BatchFailure as BatchFailure
+    from ._batch import refine_batch as refine_batch
+    from ._clip import INFERRED as INFERRED
+    from ._clip import NOT_TRACKED as NOT_TRACKED
+    from ._clip import TRACKED as TRACKED
+    from ._clip import Clip as Clip
+    from ._config import SOLVERS as SOLVERS
+    from ._config import ReferenceLengthOptions as ReferenceLengthOptions
+    from ._config import RefineConfig as RefineConfig
+    from ._config import TrustOptions as TrustOptions
+    from ._config import default_terms as default_terms
+    from ._config import paper_terms as paper_terms
+    from ._energy import AbstractBoneLengthTerm as AbstractBoneLengthTerm
+    from ._energy import AbstractRobust as AbstractRobust
+    from ._energy import AbstractTerm as AbstractTerm
+    from ._energy import AccelerationTerm as AccelerationTerm
+    from ._energy import Cauchy as Cauchy
+    from ._energy import DampingTerm as DampingTerm
+    from ._energy import DepthAwareObservationTerm as DepthAwareObservationTerm
+    from ._energy import EnergyArgs as EnergyArgs
+    from ._energy import GemanMcClure as GemanMcClure
+    from ._energy import Huber as Huber
+    from ._energy import KnownBoneLengthTerm as KnownBoneLengthTerm
+    from ._energy import ObservationTerm as ObservationTerm
+    from ._energy import PerBoneLengthTerm as PerBoneLengthTerm
+    from ._energy import PredictionTerm as PredictionTerm
+    from ._energy import SymmetricBoneLengthTerm as SymmetricBoneLengthTerm
+    from ._energy import VelocityTerm as VelocityTerm
+    from ._energy import energy as energy
+    from ._energy import energy_terms as energy_terms
+    from ._errors import ClusterError as ClusterError
+    from ._errors import FormatError as FormatError
+    from ._errors import InputError as InputError
+    from ._errors import SkeljaxError as SkeljaxError
+    from ._io import FORMATS as FORMATS
+    from ._io import detect_format as detect_format
+    from ._io import read as read
+    from ._io import write as write
+    from ._io.bvh import read_bvh as read_bvh
+    from ._io.mcap import read_mcap as read_mcap
+    from ._io.mcap import write_mcap as write_mcap
+    from ._metrics import acceleration_error as acceleration_error
+    from ._metrics import bone_length_cv as bone_length_cv
+    from ._metrics import bone_lengths as bone_lengths
+    from ._metrics import clip_summary as clip_summary
+    from ._metrics import joint_error_percentile as joint_error_percentile
+    from ._metrics import joint_errors as joint_errors
+    from ._metrics import limb_bone_cv as limb_bone_cv
+    from ._metrics import lr_asymmetry as lr_asymmetry
+    from ._metrics import mean_joint_error as mean_joint_error
+    from ._refine import ClipArrays as ClipArrays
+    from ._refine import Prepared as Prepared
+    from ._refine import Refined as Refined
+    from ._refine import pad_clips as pad_clips
+    from ._refine import prepare as prepare
+    from ._refine import refine as refine
+    from ._refine import refine_arrays as refine_arrays
+    from ._repetition import AbstractFill as AbstractFill
+    from ._repetition import FillResult as FillResult
+    from ._repetition import RepetitionFill as RepetitionFill
+    from ._solve import AbstractStructuredSolver as AbstractStructuredSolver
+    from ._solve import GaussNewtonCG as GaussNewtonCG
+    from ._solve import ResidualProblem as ResidualProblem
+    from ._solve import Solution as Solution
+    from ._solve import TreePreconditioner as TreePreconditioner
+    from ._solve import initial_unknowns as initial_unknowns
+    from ._solve import solve as solve
+    from ._swaps import AbstractSwapRepair as AbstractSwapRepair
+    from ._swaps import SwapResult as SwapResult
+    from ._swaps import ViterbiSwaps as ViterbiSwaps
+    from ._swaps import swap_counts as swap_counts
+    from ._swaps import swap_groups as swap_groups
+    from ._timegrid import TimeGrid as TimeGrid
+    from ._timegrid import TimestampWarning as TimestampWarning
+    from ._timegrid import grid_period as grid_period
+    from ._timegrid import to_time_grid as to_time_grid
+    from ._topology import PRESETS as PRESETS
+    from ._topology import Topology as Topology
+    from ._topology import get_topology as get_topology
+    from ._topology import load_topology as load_topology
+    from ._trust import angle_weights as angle_weights
+    from ._trust import bone_deviation_flags as bone_deviation_flags
+    from ._trust import bone_tracking_factor as bone_tracking_factor
+    from ._trust import combined_prediction as combined_prediction
+    from ._trust import consecutive_count as consecutive_count
+    from ._trust import prediction_weights as prediction_weights
+    from ._trust import reference_bone_lengths as reference_bone_lengths
+    from ._trust import second_order_predictions as second_order_predictions
+    from ._weighting import AbstractWeighting as AbstractWeighting
+    from ._weighting import Evidence as Evidence
+    from ._weighting import PaperWeighting as PaperWeighting
+    from ._weighting import TrustedWeighting as TrustedWeighting
+    from ._weighting import Weights as Weights
 
 __version__ = "0.3.0"
 
@@ -140,6 +125,51 @@ _LAZY = {
     "WindowGaussNewtonCG": ("skeljax._window", "WindowGaussNewtonCG"),
     "WindowLBFGS": ("skeljax._window", "WindowLBFGS"),
 }
+# The public names by the private module that defines them, imported on first use as well:
+# `import skeljax` (and `python -m skeljax`) costs neither JAX nor equinox nor optimistix until
+# something needs them, so a warm `skeljax refine` can run without them (`skeljax._cli._lean`).
+# tests/test_imports.py checks that this table and the `TYPE_CHECKING` block name the same things.
+_EXPORTS: dict[str, tuple[str, ...]] = {
+    "skeljax._anatomy": (
+        "BodyLayout", "JointLimitTerm", "PosePrior", "PosePriorTerm", "TorsoTerm", "body_frame", "body_layout",
+        "fit_pose_prior", "pose_features"
+    ),
+    "skeljax._batch": ("BatchFailure", "refine_batch"),
+    "skeljax._clip": ("INFERRED", "NOT_TRACKED", "TRACKED", "Clip"),
+    "skeljax._errors": ("ClusterError", "FormatError", "InputError", "SkeljaxError"),
+    "skeljax._io": ("FORMATS", "detect_format", "read", "write"),
+    "skeljax._io.bvh": ("read_bvh",),
+    "skeljax._io.mcap": ("read_mcap", "write_mcap"),
+    "skeljax._metrics": (
+        "acceleration_error", "bone_length_cv", "bone_lengths", "clip_summary", "joint_error_percentile",
+        "joint_errors", "limb_bone_cv", "lr_asymmetry", "mean_joint_error"
+    ),
+    "skeljax._config": (
+        "SOLVERS", "RefineConfig", "ReferenceLengthOptions", "TrustOptions", "default_terms", "paper_terms"
+    ),
+    "skeljax._energy": (
+        "AbstractBoneLengthTerm", "AbstractRobust", "AbstractTerm", "AccelerationTerm", "Cauchy", "DampingTerm",
+        "DepthAwareObservationTerm", "EnergyArgs", "GemanMcClure", "Huber", "KnownBoneLengthTerm",
+        "ObservationTerm", "PerBoneLengthTerm", "PredictionTerm", "SymmetricBoneLengthTerm", "VelocityTerm",
+        "energy", "energy_terms"
+    ),
+    "skeljax._refine": ("ClipArrays", "Prepared", "Refined", "pad_clips", "prepare", "refine", "refine_arrays"),
+    "skeljax._timegrid": ("TimeGrid", "TimestampWarning", "grid_period", "to_time_grid"),
+    "skeljax._solve": (
+        "AbstractStructuredSolver", "GaussNewtonCG", "ResidualProblem", "Solution", "TreePreconditioner",
+        "initial_unknowns", "solve"
+    ),
+    "skeljax._repetition": ("AbstractFill", "FillResult", "RepetitionFill"),
+    "skeljax._swaps": ("AbstractSwapRepair", "SwapResult", "ViterbiSwaps", "swap_counts", "swap_groups"),
+    "skeljax._weighting": ("AbstractWeighting", "Evidence", "PaperWeighting", "TrustedWeighting", "Weights"),
+    "skeljax._trust": (
+        "angle_weights", "bone_deviation_flags", "bone_tracking_factor", "combined_prediction", "consecutive_count",
+        "prediction_weights", "reference_bone_lengths", "second_order_predictions"
+    ),
+    "skeljax._topology": ("PRESETS", "Topology", "get_topology", "load_topology"),
+}
+_LAZY.update({name: (module, name) for module, names in _EXPORTS.items() for name in names})
+__all__ = [name for names in _EXPORTS.values() for name in names]  # what `from skeljax import *` took before
 
 
 def __getattr__(name: str):

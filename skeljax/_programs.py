@@ -44,12 +44,13 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import equinox as eqx
 import jax
 import numpy as np
 
-FORMAT = "skeljax-program-2"  # 2: entries of format 1 may hold re-serialised (broken) executables
-_MAGIC = b"SKELJAX-PROGRAM 2\n"
+# 2: entries of format 1 may hold re-serialised (broken) executables; 3: the output template is
+# pickled apart, so that an executable loads without importing the classes of its outputs.
+FORMAT = "skeljax-program-3"
+_MAGIC = b"SKELJAX-PROGRAM 3\n"
 # Where a configuration's classes and functions may come from (their versions are in the key).
 _KNOWN_PACKAGES = ("skeljax", "optimistix", "equinox", "lineax", "jax", "jaxlib", "numpy", "builtins")
 _OFF = {"", "0", "off", "none", "false", "no"}
@@ -152,16 +153,26 @@ def program_key(name: str, *args) -> str | None:
     return hashlib.sha256(text).hexdigest()
 
 
+def is_array(x) -> bool:
+    """`equinox.is_array` (a JAX or NumPy array or NumPy scalar), without importing equinox."""
+    return isinstance(x, (jax.Array, np.ndarray, np.generic))
+
+
 def _template(tree):
     """`tree` with every array replaced by zeros of its shape and dtype (a picklable skeleton)."""
-    return jax.tree.map(lambda x: np.zeros(x.shape, x.dtype) if eqx.is_array(x) else x, tree)
+    return jax.tree.map(lambda x: np.zeros(x.shape, x.dtype) if is_array(x) else x, tree)
 
 
 def _fill(template, leaves: list):
     """`template` with its array leaves replaced, in order, by `leaves`."""
     flat, treedef = jax.tree.flatten(template)
     it = iter(leaves)
-    return jax.tree.unflatten(treedef, [next(it) if eqx.is_array(x) else x for x in flat])
+    return jax.tree.unflatten(treedef, [next(it) if is_array(x) else x for x in flat])
+
+
+def array_leaves(tree) -> list:
+    """The array leaves of `tree`, in order: the arguments a program of it is called with."""
+    return [x for x in jax.tree.leaves(tree) if is_array(x)]
 
 
 class Program:
@@ -176,7 +187,7 @@ class Program:
         self.recompile = recompile
 
     def __call__(self, *args):
-        leaves = jax.tree.leaves(eqx.filter(args, eqx.is_array))
+        leaves = array_leaves(args)
         if self.recompile is None:
             return _fill(self.template, self.compiled(*leaves))
         try:
@@ -257,14 +268,16 @@ def compile_program(fn: Callable, *args, fresh: bool = False) -> tuple[Program, 
     and no freshly compiled executable could be had (see the module's docstring: an executable
     served by JAX's persistent cache must not be serialised). With `fresh`, a cache hit is
     compiled once more, that cache bypassed; the `Program` keeps the first executable."""
-    dynamic, static = eqx.partition(args, eqx.is_array)
+    import equinox as eqx
+
+    dynamic, static = eqx.partition(args, is_array)
     leaves, treedef = jax.tree.flatten(dynamic)
     templates = []
 
     def flat(*xs):
         out = fn(*eqx.combine(jax.tree.unflatten(treedef, xs), static))
         templates.append(_template(out))
-        return jax.tree.leaves(eqx.filter(out, eqx.is_array))
+        return array_leaves(out)
 
     lowered = jax.jit(flat).lower(*leaves)
     options = compiler_options()
@@ -351,7 +364,17 @@ class ProgramStore:
         self.stats.compile_seconds += time.perf_counter() - start
         return compiled
 
-    def _load(self, key: str) -> Program | None:
+    def template(self, key: str) -> Any:
+        """The output template (arrays as zeros) of the program of `key` loaded or compiled in
+        this process, or `None`."""
+        program = self._memory.get(key)
+        return None if program is None else program.template
+
+    def load_executable(self, key: str) -> tuple[Any, bytes] | None:
+        """The executable of `key` from its file, and its output template still pickled (loading
+        it imports the classes of the outputs), or `None` where there is no file or it does not
+        verify or load (counted as `rejected`). The executable's first call is the caller's to
+        check (see `Program`)."""
         path = self.path(key)
         start = time.perf_counter()
         try:
@@ -362,7 +385,7 @@ class ProgramStore:
             head, digest, payload = blob[: len(_MAGIC)], blob[len(_MAGIC) : len(_MAGIC) + 64], blob[len(_MAGIC) + 65 :]
             if head != _MAGIC or hashlib.sha256(payload).hexdigest().encode() != digest:
                 raise ValueError("checksum mismatch")
-            entry = pickle.loads(payload)
+            entry = pickle.loads(payload)  # plain types and JAX tree definitions only
             if entry.get("key") != key:
                 raise ValueError("key mismatch")
             from jax.experimental import serialize_executable
@@ -375,7 +398,18 @@ class ProgramStore:
         self.stats.load_seconds += time.perf_counter() - start
         with contextlib.suppress(OSError):
             os.utime(path)  # recently used: pruned last
-        return Program(compiled, entry["template"])
+        return compiled, entry["template"]
+
+    def _load(self, key: str) -> Program | None:
+        loaded = self.load_executable(key)
+        if loaded is None:
+            return None
+        try:
+            template = pickle.loads(loaded[1])
+        except Exception:  # noqa: BLE001 (a class that moved or no longer exists: compile afresh)
+            self.stats.rejected += 1
+            return None
+        return Program(loaded[0], template)
 
     def _save(self, key: str, compiled, template) -> None:
         try:
@@ -384,7 +418,8 @@ class ProgramStore:
             executable, in_tree, out_tree = serialize_executable.serialize(compiled)
             buf = io.BytesIO()
             pickle.dump({"key": key, "executable": executable, "in_tree": in_tree, "out_tree": out_tree,
-                         "template": template}, buf, protocol=pickle.HIGHEST_PROTOCOL)
+                         "template": pickle.dumps(template, protocol=pickle.HIGHEST_PROTOCOL)},
+                        buf, protocol=pickle.HIGHEST_PROTOCOL)
             payload = buf.getvalue()
             self.directory.mkdir(parents=True, exist_ok=True)
             tmp = self.directory / f".{key}.{os.getpid()}.{threading.get_ident()}.tmp"

@@ -71,10 +71,10 @@ def add_config_args(p) -> None:
     p.add_argument("--max-steps", dest="max_steps", type=int, help="solver step cap (default 3000)")
 
 
-def config_from_args(args):
-    """The `RefineConfig` the flags describe: the `--config` file (or the preset), then the flags.
-    Raises `InputError` naming the file for anything invalid."""
-    from .._config import RefineConfig
+def config_request(args) -> dict:
+    """The plain table the flags describe: the `--config` file's (TOML or JSON), then `preset`
+    and the single-field flags over it (what `RefineConfig.from_dict` reads). Raises
+    `InputError` naming the file where it cannot be read or is not a table."""
     from .._errors import InputError
 
     data: dict = {}
@@ -91,8 +91,6 @@ def config_from_args(args):
 
                 data = tomllib.loads(text)
             else:
-                import json
-
                 data = json.loads(text)
         except ValueError as e:
             raise InputError(f"invalid config: {e}", path=path) from None
@@ -104,10 +102,20 @@ def config_from_args(args):
         value = getattr(args, name, None)
         if value is not None:
             data[name] = value
+    return data
+
+
+def config_from_args(args, request: dict | None = None):
+    """The `RefineConfig` the flags describe (`config_request`, or `request` when already read).
+    Raises `InputError` naming the file for anything invalid."""
+    from .._config import RefineConfig
+    from .._errors import InputError
+
+    data = config_request(args) if request is None else dict(request)
     try:
         return RefineConfig.from_dict(data)
     except (TypeError, ValueError) as e:
-        raise InputError(f"invalid refinement configuration: {e}", path=path) from None
+        raise InputError(f"invalid refinement configuration: {e}", path=getattr(args, "config", None)) from None
 
 
 def add_strategy_arg(p) -> None:

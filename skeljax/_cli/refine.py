@@ -5,7 +5,16 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from ._common import EXIT_FAILED, EXIT_OK, add_config_args, add_io_args, config_from_args, read_clips
+from ._common import (
+    EXIT_FAILED,
+    EXIT_OK,
+    add_config_args,
+    add_io_args,
+    config_from_args,
+    config_request,
+    read_clips,
+)
+
 
 def refine_summary_rows(raw, refined) -> list[tuple[str, str, str]]:
     """Before/after rows (bone-length CV, L/R asymmetry) for one body."""
@@ -24,55 +33,83 @@ def refine_summary_rows(raw, refined) -> list[tuple[str, str, str]]:
 
 
 def run(args) -> int:
-    from .. import write
-    from .._refine import refine
-
     import numpy as np
 
+    from .. import write
     from .._errors import InputError
     from .._io._registry import check_writable
+    from . import _lean
 
-    config = config_from_args(args)
+    request = config_request(args)
+    # A warm cache: the stored programs run without building the configuration or importing the
+    # solver stack (`_lean`; the same results). Checked first, as before: the configuration,
+    # then the output's format, then the input.
+    warm = _lean.load_config(request) if _lean.enabled() else None
+    config = None if warm is not None else config_from_args(args, request)
     fmt = check_writable(args.output, args.output_format)  # before any work: `-o out.parquet` fails now
     clips = read_clips(args.input, args.format, args.topology)
     for clip in clips:
         if not np.isfinite(np.asarray(clip.positions)).all(axis=-1).any():
             body = clip.body_id if clip.body_id is not None else 0
             raise InputError(f"body {body}: no finite joint position in any frame: nothing to refine", path=args.input)
-    results, failed = [], 0
-    for clip in clips:
-        body = clip.body_id if clip.body_id is not None else 0
-        try:
-            r = refine(clip, config)
-        except ValueError as e:  # e.g. an empty track, timestamps going back, dense BFGS on a long clip
-            reason = str(e).removeprefix(f"{clip.source}: ") if clip.source else str(e)
-            raise InputError(f"body {body}: cannot refine: {reason}", path=args.input) from None
-        results.append(r)
-        status = "converged" if r.converged else "NOT converged (result kept; try --max-steps)"
-        failed += not r.converged
-        print(f"body {body}: {clip.n_frames} frames, {r.steps} steps, {r.seconds:.2f} s, {status}; "
-              f"energy {r.energy_initial:.4g} → {r.energy_final:.4g}; "
-              f"unreliable joint-frames {1 - r.reliable.mean():.1%}")
-        print("  terms: " + ", ".join(f"{k} {v:.4g}" for k, v in r.term_values.items()))
-        if config.swaps is not None:
-            counts = r.swap_counts
-            print("  left/right swaps repaired (frames): "
-                  + (", ".join(f"{g} {n}" for g, n in counts.items()) if any(counts.values()) else "none"))
-        for name, before, after in refine_summary_rows(clip, r):
-            print(f"  {name:<22} {before:>8} → {after:>8}")
+    results = None if warm is None else _lean.refine_clips(*warm, clips)
+    if results is None:
+        config = config_from_args(args, request) if config is None else config
+        config_json, swaps = config.to_json(), config.swaps is not None
+        results = []
+        for clip in clips:
+            results.append(_refine_one(args, clip, config))
+            _report(clip, results[-1], swaps)
+        if _lean.enabled():
+            for clip in clips:
+                _lean.record(request, config, clip)
+    else:
+        config_json, swaps = warm[1].config_json, warm[1].swaps
+        for clip, r in zip(clips, results, strict=True):
+            _report(clip, r, swaps)
+    failed = sum(not r.converged for r in results)
     out = [r.clip for r in results]
     options = {"raw": clips} if fmt.name == "mcap" else {}
     if fmt.name == "npz":  # provenance (the NPZ contract only grows)
         from .. import __version__
 
         options["metadata"] = {
-            "config": config.to_json(), "skeljax_version": __version__,
+            "config": config_json, "skeljax_version": __version__,
             "solver": json.dumps([{"steps": r.steps, "converged": r.converged, "terms": r.term_values,
                                    "swaps": r.swap_counts} for r in results]),
         }
     write(args.output, out, format=fmt.name, **options)
     print(f"wrote {args.output}")
     return EXIT_FAILED if failed else EXIT_OK
+
+
+def _refine_one(args, clip, config):
+    """`refine(clip, config)` (the full path); a clip it cannot refine is an `InputError`."""
+    from .._errors import InputError
+    from .._refine import refine
+
+    try:
+        return refine(clip, config)
+    except ValueError as e:  # e.g. an empty track, timestamps going back, dense BFGS on a long clip
+        body = clip.body_id if clip.body_id is not None else 0
+        reason = str(e).removeprefix(f"{clip.source}: ") if clip.source else str(e)
+        raise InputError(f"body {body}: cannot refine: {reason}", path=args.input) from None
+
+
+def _report(clip, r, swaps: bool) -> None:
+    """The lines printed for one refined body."""
+    body = clip.body_id if clip.body_id is not None else 0
+    status = "converged" if r.converged else "NOT converged (result kept; try --max-steps)"
+    print(f"body {body}: {clip.n_frames} frames, {r.steps} steps, {r.seconds:.2f} s, {status}; "
+          f"energy {r.energy_initial:.4g} → {r.energy_final:.4g}; "
+          f"unreliable joint-frames {1 - r.reliable.mean():.1%}")
+    print("  terms: " + ", ".join(f"{k} {v:.4g}" for k, v in r.term_values.items()))
+    if swaps:
+        counts = r.swap_counts
+        print("  left/right swaps repaired (frames): "
+              + (", ".join(f"{g} {n}" for g, n in counts.items()) if any(counts.values()) else "none"))
+    for name, before, after in refine_summary_rows(clip, r):
+        print(f"  {name:<22} {before:>8} → {after:>8}")
 
 
 def register_parser(sub) -> None:
