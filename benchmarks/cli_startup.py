@@ -23,7 +23,9 @@ alone (its 0.7 release registers its NumPy ufunc loops in ~2–3 s on this machi
 `python -X importtime -c "import skeljax._cli"` summed by top-level package (self times).
 
 Run: `python benchmarks/cli_startup.py [--file F] [--repeats 3] [--quick] [--out benchmarks/results]`;
-`--warm-only` times only the two warm modes (`cli_startup_warm.md`), `--batch-only` only `skeljax batch`.
+`--warm-only [--baseline DIR]` times the first run and the warm runs with and without the lean warm
+path (`skeljax/_cli/_lean.py`), and another checkout's side by side (`cli_startup_warm.md`);
+`--batch-only` only `skeljax batch`.
 Default file: the first NTU recording in `../shared/data/kinect_v2/ntu` (or a built-in synthetic
 clip written to a temporary NPZ when the shared data is absent).
 """
@@ -199,40 +201,96 @@ def _batch_only(args) -> int:
     return 0
 
 
+LEAN_PROFILE = r"""
+import sys, time
+t0 = time.perf_counter()
+import jax
+t1 = time.perf_counter()
+import skeljax, skeljax._cli
+from skeljax._cli import _lean
+t2 = time.perf_counter()
+from skeljax._cache import enable_compilation_cache
+from skeljax._programs import program_store
+enable_compilation_cache()
+warm = _lean.load_config({})
+t3 = time.perf_counter()
+clips = skeljax.read(sys.argv[1])
+t4 = time.perf_counter()
+results = _lean.refine_clips(*warm, clips)
+t5 = time.perf_counter()
+skeljax.write(sys.argv[2], [r.clip for r in results])
+t6 = time.perf_counter()
+load = program_store().stats.load_seconds
+out = {"import jax": t1 - t0, "import skeljax + CLI": t2 - t1,
+       "configuration record (+ key: backend, source hash)": t3 - t2, "read": t4 - t3,
+       "program load": load, "run + unpack": t5 - t4 - load, "write": t6 - t5, "in-process total": t6 - t0,
+       "modules": sorted(m for m in ("equinox", "optimistix", "lineax") if m in sys.modules)}
+import json; print("PROFILE" + json.dumps(out))
+"""
+
+
 def _warm_only(args) -> int:
-    """Warm `skeljax refine` with the program store against JAX's cache alone, `--repeats` pairs."""
-    rows: dict[str, list[float]] = {"warm, JAX cache only": [], "warm cache (program store)": []}
+    """First run and warm runs of `skeljax refine` side by side: this checkout's warm path
+    (`skeljax._cli._lean`), the same with it off (`SKELJAX_CLI_LEAN=off`: program store only),
+    and, with `--baseline DIR`, another checkout's (each tree its own cache). Warm modes
+    alternate, `--repeats` rounds."""
+    trees = {"this checkout": ROOT}
+    if args.baseline is not None:
+        trees[f"baseline ({args.baseline_name or args.baseline.name})"] = args.baseline.resolve()
+    rows: dict[str, list[float]] = {}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         src = _input(args.file, tmp)
-        env = dict(os.environ, OPENBLAS_NUM_THREADS="1", SKELJAX_CACHE_DIR=str(tmp / "cache"))
-        env.pop("SKELJAX_PROGRAM_CACHE", None)  # the default: on
-        env.pop("PYTHONDONTWRITEBYTECODE", None)  # as an installed package: bytecode
-        jax_only = dict(env, SKELJAX_PROGRAM_CACHE="off")
         refine = ["refine", str(src), "-o", str(tmp / "out.npz")]
-        _run(refine, env)  # compiles (and fills both caches)
-        _run(refine, jax_only)  # JAX's entry of the plain jitted program
+        modes = []
+        for i, (name, tree) in enumerate(trees.items()):
+            env = dict(os.environ, OPENBLAS_NUM_THREADS="1", SKELJAX_CACHE_DIR=str(tmp / f"cache{i}"),
+                       PYTHONPATH=str(tree))
+            env.pop("SKELJAX_PROGRAM_CACHE", None)  # the default: on
+            env.pop("SKELJAX_CLI_LEAN", None)
+            env.pop("PYTHONDONTWRITEBYTECODE", None)  # as an installed package: bytecode
+            rows[f"{name}: first run (empty cache)"] = [_run(refine, env)]
+            modes.append((f"{name}: warm cache", env))
+            if i == 0:
+                modes.append((f"{name}: warm cache, lean path off", dict(env, SKELJAX_CLI_LEAN="off")))
+        for name, _ in modes:
+            rows[name] = []
         for _ in range(args.repeats):
-            rows["warm, JAX cache only"].append(_run(refine, jax_only))
-            rows["warm cache (program store)"].append(_run(refine, env))
+            for name, env in modes:
+                rows[name].append(_run(refine, env))
+        profile = None
+        if args.profile:
+            proc = subprocess.run([sys.executable, "-c", LEAN_PROFILE, str(src), str(tmp / "p.npz")], env=modes[0][1],
+                                  capture_output=True, text=True, check=False)
+            line = next((x for x in proc.stdout.splitlines() if x.startswith("PROFILE")), None)
+            profile = None if line is None else json.loads(line[len("PROFILE"):])
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    base = statistics.median(rows["warm, JAX cache only"])
-    lines = ["| run | wall s (median) | min | max | runs | vs JAX cache only |", "|---|---:|---:|---:|---:|---:|"]
+    base = statistics.median(rows[modes[1][0]]) if len(modes) > 1 else None
+    lines = ["| run | wall s (median) | min | max | runs | vs lean path off |", "|---|---:|---:|---:|---:|---:|"]
     for name, times in rows.items():
         med = statistics.median(times)
-        lines.append(f"| {name} | {med:.2f} | {min(times):.2f} | {max(times):.2f} | {len(times)} | {med / base:.2f}× |")
-    text = "\n".join(lines) + f"\n\nLoad average at the end: {load:.1f}."
+        ratio = f"{med / base:.2f}×" if base else "–"
+        lines.append(f"| {name} | {med:.2f} | {min(times):.2f} | {max(times):.2f} | {len(times)} | {ratio} |")
+    text = "\n".join(lines)
+    if profile:
+        text += ("\n\n| stage (one warm run, lean path, in-process) | s |\n|---|---:|\n"
+                 + "\n".join(f"| {k} | {v:.2f} |" for k, v in profile.items() if k != "modules")
+                 + f"\n\nModules of the solver stack imported on the lean path: {profile['modules'] or 'none'}.")
+    text += f"\n\nLoad average at the end: {load:.1f}."
     print(text)
     if not args.no_write:
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / "cli_startup_warm.json").write_text(json.dumps(
-            {"file": src.name, "seconds": rows, "load_average": load, "platform": platform.platform(),
-             "cpus": os.cpu_count()}, indent=1))
+            {"file": src.name, "trees": {k: str(v) for k, v in trees.items()}, "seconds": rows, "profile": profile,
+             "load_average": load, "platform": platform.platform(), "cpus": os.cpu_count()}, indent=1))
         (args.out / "cli_startup_warm.md").write_text(
-            "# `skeljax refine`: later runs, with and without the program store\n\n"
-            f"Generated by `python benchmarks/cli_startup.py --warm-only --repeats {args.repeats}`: wall time of a "
-            f"fresh process refining `{src.name}` (float32) on a warm cache, the two modes alternating, on "
-            f"{os.cpu_count()} CPU cores ({platform.platform()}).\n\n{text}\n")
+            "# `skeljax refine`: first run and later runs, with and without the lean warm path\n\n"
+            f"Generated by `python benchmarks/cli_startup.py --warm-only --repeats {args.repeats}"
+            f"{' --baseline …' if args.baseline else ''}`: wall time of a fresh process (`python -m skeljax refine`) "
+            f"refining `{src.name}` (float32), launch to exit, on {os.cpu_count()} CPU cores "
+            f"({platform.platform()}); one session, the warm modes alternating. `lean path off`: "
+            "`SKELJAX_CLI_LEAN=off` (the program store alone, as before the lean path).\n\n"
+            f"{text}\n")
     return 0
 
 
@@ -248,8 +306,11 @@ def main(argv=None) -> int:
     p.add_argument("--batch-only", action="store_true",
                    help="only the `skeljax batch` runs (of --batch, default the shared folders): cli_startup_batch.md")
     p.add_argument("--warm-only", action="store_true",
-                   help="only the two warm rows (after one cold run each), --repeats alternating pairs: "
-                        "cli_startup_warm.md")
+                   help="first run and warm runs of this checkout with and without its lean warm path "
+                        "(and of --baseline), --repeats alternating rounds: cli_startup_warm.md")
+    p.add_argument("--baseline", type=Path, default=None,
+                   help="with --warm-only: a checkout of another revision, timed side by side (its own cache)")
+    p.add_argument("--baseline-name", default=None, help="how the tables name --baseline (default: its folder)")
     p.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results")
     p.add_argument("--no-write", action="store_true")
     args = p.parse_args(argv)

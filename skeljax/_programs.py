@@ -12,7 +12,9 @@ class from outside those packages, whose code may change under the same name) is
 configurations go through `jax.jit` and the compilation cache as before.
 
 Files are `<cache_dir>/programs/<key>.bin`: a magic line, a SHA-256 of the payload, then the
-payload (a pickle); they are written to a temporary name and renamed (safe with concurrent
+payload (a pickle of the executable, its JAX tree definitions and, pickled apart, its output
+template: `load_executable` loads a program without importing the classes of its outputs, as the
+CLI's warm path does, `skeljax._cli._lean`); they are written to a temporary name and renamed (safe with concurrent
 processes). A file that does not verify or does not load is ignored (and replaced after the
 program compiles): a corrupt entry costs a compilation, never an error. The files are executable
 code: the directory is the user's own, like JAX's cache (never load one from elsewhere).
