@@ -61,11 +61,20 @@ def _input(path: Path | None, tmp: Path) -> Path:
     return out
 
 
+_CPU: list[float] = []  # CPU seconds (user + system) of each `_run`, in order
+
+
 def _run(args: list[str], env: dict) -> float:
+    """Wall seconds of `python -m skeljax ARGS` (its CPU seconds appended to `_CPU`)."""
+    import resource
+
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
     proc = subprocess.run([sys.executable, "-m", "skeljax", *args], env=env, capture_output=True, text=True,
                           check=False)
     seconds = time.perf_counter() - start
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    _CPU.append(after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime)
     if proc.returncode not in (0, 1):
         raise SystemExit(f"skeljax {' '.join(args)} failed:\n{proc.stderr}")
     return seconds
@@ -238,6 +247,7 @@ def _warm_only(args) -> int:
     if args.baseline is not None:
         trees[f"baseline ({args.baseline_name or args.baseline.name})"] = args.baseline.resolve()
     rows: dict[str, list[float]] = {}
+    cpu: dict[str, list[float]] = {}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         src = _input(args.file, tmp)
@@ -250,14 +260,16 @@ def _warm_only(args) -> int:
             env.pop("SKELJAX_CLI_LEAN", None)
             env.pop("PYTHONDONTWRITEBYTECODE", None)  # as an installed package: bytecode
             rows[f"{name}: first run (empty cache)"] = [_run(refine, env)]
+            cpu[f"{name}: first run (empty cache)"] = [_CPU[-1]]
             modes.append((f"{name}: warm cache", env))
             if i == 0:
                 modes.append((f"{name}: warm cache, lean path off", dict(env, SKELJAX_CLI_LEAN="off")))
         for name, _ in modes:
-            rows[name] = []
+            rows[name], cpu[name] = [], []
         for _ in range(args.repeats):
             for name, env in modes:
                 rows[name].append(_run(refine, env))
+                cpu[name].append(_CPU[-1])
         profile = None
         if args.profile:
             proc = subprocess.run([sys.executable, "-c", LEAN_PROFILE, str(src), str(tmp / "p.npz")], env=modes[0][1],
@@ -266,11 +278,15 @@ def _warm_only(args) -> int:
             profile = None if line is None else json.loads(line[len("PROFILE"):])
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     base = statistics.median(rows[modes[1][0]]) if len(modes) > 1 else None
-    lines = ["| run | wall s (median) | min | max | runs | vs lean path off |", "|---|---:|---:|---:|---:|---:|"]
+    cpu_base = statistics.median(cpu[modes[1][0]]) if len(modes) > 1 else None
+    lines = ["| run | wall s (median) | min | max | runs | vs lean path off | CPU s (median) | CPU vs lean path off |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|"]
     for name, times in rows.items():
-        med = statistics.median(times)
+        med, c = statistics.median(times), statistics.median(cpu[name])
         ratio = f"{med / base:.2f}×" if base else "–"
-        lines.append(f"| {name} | {med:.2f} | {min(times):.2f} | {max(times):.2f} | {len(times)} | {ratio} |")
+        cpu_ratio = f"{c / cpu_base:.2f}×" if cpu_base else "–"
+        lines.append(f"| {name} | {med:.2f} | {min(times):.2f} | {max(times):.2f} | {len(times)} | {ratio} | "
+                     f"{c:.2f} | {cpu_ratio} |")
     text = "\n".join(lines)
     if profile:
         text += ("\n\n| stage (one warm run, lean path, in-process) | s |\n|---|---:|\n"
@@ -281,7 +297,8 @@ def _warm_only(args) -> int:
     if not args.no_write:
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / "cli_startup_warm.json").write_text(json.dumps(
-            {"file": src.name, "trees": {k: str(v) for k, v in trees.items()}, "seconds": rows, "profile": profile,
+            {"file": src.name, "trees": {k: str(v) for k, v in trees.items()}, "seconds": rows, "cpu_seconds": cpu,
+             "profile": profile,
              "load_average": load, "platform": platform.platform(), "cpus": os.cpu_count()}, indent=1))
         (args.out / "cli_startup_warm.md").write_text(
             "# `skeljax refine`: first run and later runs, with and without the lean warm path\n\n"
@@ -289,7 +306,9 @@ def _warm_only(args) -> int:
             f"{' --baseline …' if args.baseline else ''}`: wall time of a fresh process (`python -m skeljax refine`) "
             f"refining `{src.name}` (float32), launch to exit, on {os.cpu_count()} CPU cores "
             f"({platform.platform()}); one session, the warm modes alternating. `lean path off`: "
-            "`SKELJAX_CLI_LEAN=off` (the program store alone, as before the lean path).\n\n"
+            "`SKELJAX_CLI_LEAN=off` (the program store alone, as before the lean path). CPU s: user + system "
+            "time of the process (steadier than wall time on a loaded machine; XLA compiles on several threads, "
+            "so a first run's CPU exceeds its wall time on a quiet one).\n\n"
             f"{text}\n")
     return 0
 
