@@ -372,8 +372,10 @@ def _transplant(
     # frame after it, and the frame itself; [3, frames, chains].
     at = jnp.stack([jnp.clip(s - 1, 0, n - 1), jnp.clip(e, 0, n - 1), t])
     src = jnp.clip(at + offset[None], 0, n - 1)
-    ra, rs = rot[at[:, :, cj]], rot[src[:, :, cj]]  # [3, frames, chain joints, 3, 3]
-    turn = jnp.sum(ra[..., :, None, :] * rs[..., None, :, :], axis=-1)  # R(at) R(src)ᵀ
+    # R(at) R(src)ᵀ once per chain (not per chain joint: the products were most of the
+    # transplant's run time on short clips), then read by each chain joint.
+    ra, rs = rot[at], rot[src]  # [3, frames, chains, 3, 3]
+    turn = jnp.sum(ra[..., :, None, :] * rs[..., None, :, :], axis=-1)[:, :, cj]  # [3, frames, chain joints, 3, 3]
     v = bone[src[:, :, cj], joints[None, None, :]]  # [3, frames, chain joints, 3]
     vector = jnp.sum(turn * v[..., None, :], axis=-1)
     # Mismatches at the two ends (where the bone is seen there), [2, frames, chain joints, 3].
