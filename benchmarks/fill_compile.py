@@ -7,7 +7,8 @@ For each clip length, both fills (`RepetitionFill()`, the gated default) are jit
 synthetic failures clip (`synth.demo_motion`, `synth.corrupt(..., "failures")`; the reliable
 mask is the oracle one: tracked, not misplaced, not an outlier) and measured: trace + lower
 seconds, compile seconds (wall and process CPU), kernels (`fusion` instructions of the optimised
-HLO), XLA temporaries (`Compiled.memory_analysis`, MB), run time (median of 5, ms), and whether
+HLO), XLA temporaries (`Compiled.memory_analysis`, MB), run time (median of 15 calls, the two versions
+alternating, ms), and whether
 both give the same result (filled joint-frames, offsets, positions to 1e-6 m). With `--refine`,
 the first `skeljax.refine` call (trace, compile, solve) of a 100-frame NTU file with the fill off,
 the baseline fill and the current fill, in that order, and a second call of each (warm). JAX's
@@ -78,16 +79,22 @@ def measure_fill(fill, n: int) -> tuple[dict, object]:
     compiled = lowered.compile()
     t2, c1 = time.perf_counter(), time.process_time()
     out = jax.block_until_ready(compiled(x, r, m))
-    runs = []
-    for _ in range(5):
-        t = time.perf_counter()
-        jax.block_until_ready(compiled(x, r, m))
-        runs.append(time.perf_counter() - t)
     row = {"frames": n, "lower_s": t1 - t0, "compile_s": t2 - t1, "compile_cpu_s": c1 - c0,
            "kernels": compiled.as_text().count("fusion("),
            "temp_mb": compiled.memory_analysis().temp_size_in_bytes / 1e6,
-           "run_ms": statistics.median(runs) * 1e3, "filled": int(np.asarray(out.filled).sum())}
-    return row, out
+           "filled": int(np.asarray(out.filled).sum())}
+    return row, out, lambda: jax.block_until_ready(compiled(x, r, m))
+
+
+def time_interleaved(calls: list, repeats: int = 15) -> list[float]:
+    """Median milliseconds of each call, the calls alternating (a shared machine's load hits all)."""
+    runs: list[list[float]] = [[] for _ in calls]
+    for _ in range(repeats):
+        for i, call in enumerate(calls):
+            t = time.perf_counter()
+            call()
+            runs[i].append(time.perf_counter() - t)
+    return [statistics.median(r) * 1e3 for r in runs]
 
 
 def same(a, b) -> bool:
@@ -111,6 +118,12 @@ def measure_refine(fills: dict) -> list[dict]:
     return rows
 
 
+def _same_text(row: dict) -> str:
+    if not row["same_as_baseline"]:
+        return "NO"
+    return "yes, bits" if row.get("bit_identical") else "yes"
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--baseline", default="7556bbc", help="git revision of the baseline fill")
@@ -127,14 +140,20 @@ def main(argv=None) -> int:
                          text=True).stdout.strip()
     rows = []
     for n in args.frames:
+        calls = []
         for name, fill in (("baseline", base.RepetitionFill()), ("current", skeljax.RepetitionFill())):
-            row, out = measure_fill(fill, n)
+            row, out, call = measure_fill(fill, n)
             row["version"] = name
             if name == "baseline":
                 ref = out
             else:
                 row["same_as_baseline"] = same(ref, out)
+                row["bit_identical"] = all(np.array_equal(np.asarray(getattr(ref, f)), np.asarray(getattr(out, f)))
+                                           for f in ("positions", "filled", "offset", "cost"))
             rows.append(row)
+            calls.append(call)
+        for row, ms in zip(rows[-2:], time_interleaved(calls), strict=True):
+            row["run_ms"] = ms
             print(row, flush=True)
     refine_rows = measure_refine({"off": None, "baseline": base.RepetitionFill(), "current": skeljax.RepetitionFill()}) \
         if args.refine else []
@@ -148,7 +167,9 @@ def main(argv=None) -> int:
          f": `RepetitionFill()` jitted alone on a synthetic `failures` clip, the fill of `{args.baseline}` "
          f"against this checkout (`{rev}`, uncommitted edits included), one process, side by side; jax "
          f"{jax.__version__}, {os.cpu_count()} CPU cores, load average {load:.1f} at the end. Compile CPU is "
-         "process time (XLA compiles on several threads)."),
+         "process time (XLA compiles on several threads); run ms: median of 15 calls, the two versions alternating. "
+         "Same result: filled joint-frames and offsets equal, positions within 1e-6 m; bits: positions, filled, "
+         "offsets and costs bit for bit."),
         "",
         ("| frames | version | trace + lower s | compile s | compile CPU s | kernels | XLA temp MB | run ms | "
          "filled | same result |"),
@@ -157,7 +178,7 @@ def main(argv=None) -> int:
     for r in rows:
         lines.append(f"| {r['frames']} | {r['version']} | {r['lower_s']:.2f} | {r['compile_s']:.2f} | "
                      f"{r['compile_cpu_s']:.2f} | {r['kernels']} | {r['temp_mb']:.1f} | {r['run_ms']:.1f} | "
-                     f"{r['filled']} | {'' if r['version'] == 'baseline' else ('yes' if r['same_as_baseline'] else 'NO')} |")
+                     f"{r['filled']} | {'' if r['version'] == 'baseline' else _same_text(r)} |")
     if refine_rows:
         lines += ["", f"`skeljax.refine` of `{NTU.name}` (100 frames, float32), caches off, same process:", "",
                   "| fill | first call s (trace, compile, solve) | second call s |", "|---|---:|---:|"]
