@@ -64,18 +64,20 @@ def _input(path: Path | None, tmp: Path) -> Path:
 _CPU: list[float] = []  # CPU seconds (user + system) of each `_run`, in order
 
 
-def _run(args: list[str], env: dict) -> float:
-    """Wall seconds of `python -m skeljax ARGS` (its CPU seconds appended to `_CPU`)."""
+def _run(args: list[str], env: dict, cwd: Path | None = None) -> float:
+    """Wall seconds of `python -m skeljax ARGS` run in `cwd` (its CPU seconds appended to `_CPU`).
+    `-m` puts the working directory first on `sys.path`: run another checkout from its own folder."""
     import resource
 
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
     proc = subprocess.run([sys.executable, "-m", "skeljax", *args], env=env, capture_output=True, text=True,
-                          check=False)
+                          check=False, cwd=cwd)
     seconds = time.perf_counter() - start
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     _CPU.append(after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime)
-    if proc.returncode not in (0, 1):
+    # 1 is a result kept without convergence; anything else (or a traceback) is a failed run.
+    if proc.returncode not in (0, 1) or (proc.returncode == 1 and "NOT converged" not in proc.stdout):
         raise SystemExit(f"skeljax {' '.join(args)} failed:\n{proc.stderr}")
     return seconds
 
@@ -259,21 +261,21 @@ def _warm_only(args) -> int:
             env.pop("SKELJAX_PROGRAM_CACHE", None)  # the default: on
             env.pop("SKELJAX_CLI_LEAN", None)
             env.pop("PYTHONDONTWRITEBYTECODE", None)  # as an installed package: bytecode
-            rows[f"{name}: first run (empty cache)"] = [_run(refine, env)]
+            rows[f"{name}: first run (empty cache)"] = [_run(refine, env, tree)]
             cpu[f"{name}: first run (empty cache)"] = [_CPU[-1]]
-            modes.append((f"{name}: warm cache", env))
+            modes.append((f"{name}: warm cache", env, tree))
             if i == 0:
-                modes.append((f"{name}: warm cache, lean path off", dict(env, SKELJAX_CLI_LEAN="off")))
-        for name, _ in modes:
+                modes.append((f"{name}: warm cache, lean path off", dict(env, SKELJAX_CLI_LEAN="off"), tree))
+        for name, _, _ in modes:
             rows[name], cpu[name] = [], []
         for _ in range(args.repeats):
-            for name, env in modes:
-                rows[name].append(_run(refine, env))
+            for name, env, tree in modes:
+                rows[name].append(_run(refine, env, tree))
                 cpu[name].append(_CPU[-1])
         profile = None
         if args.profile:
             proc = subprocess.run([sys.executable, "-c", LEAN_PROFILE, str(src), str(tmp / "p.npz")], env=modes[0][1],
-                                  capture_output=True, text=True, check=False)
+                                  capture_output=True, text=True, check=False, cwd=modes[0][2])
             line = next((x for x in proc.stdout.splitlines() if x.startswith("PROFILE")), None)
             profile = None if line is None else json.loads(line[len("PROFILE"):])
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
