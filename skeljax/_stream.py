@@ -113,6 +113,8 @@ class StreamOptions(eqx.Module):
             raise ValueError(f"window must be ≥ delay + 4 = {self.delay + 4} frames, got {self.window}")
         if not self.prediction_scale >= 0:
             raise ValueError(f"prediction_scale must be ≥ 0, got {self.prediction_scale}")
+        if self.length_bins < 0:
+            raise ValueError(f"length_bins must be ≥ 0 (0: no histogram), got {self.length_bins}")
         if not isinstance(self.solver, AbstractWindowSolver):
             raise TypeError(f"solver must be an AbstractWindowSolver, got {type(self.solver).__name__}")
         if self.init_frames < 1 or self.steps < 1 or self.max_gap < 0 or not self.length_memory >= 1:

@@ -207,6 +207,8 @@ def test_cli_stream_rejects_bad_options(clips, tmp_path, capsys):
     skeljax.write(src, noisy)
     assert main(["stream", str(src), "-o", str(tmp_path / "o.npz"), "--delay", "3", "--window", "4"]) == 2
     assert "window" in capsys.readouterr().err
+    assert main(["stream", str(src), "-o", str(tmp_path / "o.npz"), "--length-bins", "-1"]) == 2
+    assert "length_bins" in capsys.readouterr().err
 
 
 

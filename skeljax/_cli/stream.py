@@ -51,7 +51,7 @@ def run(args) -> int:
         raise InputError("bodies with different topologies cannot share one stream", path=args.input)
     try:
         options = StreamOptions(delay=args.delay, window=args.window, max_steps=args.steps, max_gap=args.max_gap,
-                                prediction_scale=args.prediction_scale)
+                                prediction_scale=args.prediction_scale, length_bins=args.length_bins)
     except ValueError as e:
         raise InputError(f"invalid stream options: {e}", path=args.input) from None
     server = None
@@ -136,6 +136,9 @@ def register_parser(sub) -> None:
     p.add_argument("--prediction-scale", dest="prediction_scale", type=float, default=0.0,
                    help="weight of the prediction term in the window solve, relative to the configuration's "
                         "(default 0: left out, which measured best online; 1: as offline)")
+    p.add_argument("--length-bins", dest="length_bins", type=int, default=160,
+                   help="bins per bone group of the running length histogram the reference lengths come from "
+                        "(default 160; 0: the earlier running mean, settled after the first frames)")
     p.add_argument("--forget-after", dest="forget_after", type=float, default=1.0,
                    help="seconds a body may be unseen before its stream is closed (default 1)")
     p.add_argument("--realtime", action="store_true", help="pace the replay by the timestamps (default: as fast as possible)")
