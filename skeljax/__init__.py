@@ -128,7 +128,7 @@ _LAZY = {
 # The public names by the private module that defines them, imported on first use as well:
 # `import skeljax` (and `python -m skeljax`) costs neither JAX nor equinox nor optimistix until
 # something needs them, so a warm `skeljax refine` can run without them (`skeljax._cli._lean`).
-# tests/test_imports.py checks that this table and the `TYPE_CHECKING` block name the same things.
+# tests/test_cli_lean.py checks that this table and the `TYPE_CHECKING` block name the same things.
 _EXPORTS: dict[str, tuple[str, ...]] = {
     "skeljax._anatomy": (
         "BodyLayout", "JointLimitTerm", "PosePrior", "PosePriorTerm", "TorsoTerm", "body_frame", "body_layout",
@@ -173,9 +173,14 @@ __all__ = [name for names in _EXPORTS.values() for name in names]  # what `from 
 
 
 def __getattr__(name: str):
+    import importlib.util
+
     if name not in _LAZY:
+        # A submodule reached as an attribute (`skeljax._metrics`), as when every module was
+        # imported eagerly.
+        if not name.startswith("__") and importlib.util.find_spec(f"skeljax.{name}") is not None:
+            return importlib.import_module(f"skeljax.{name}")
         raise AttributeError(f"module 'skeljax' has no attribute {name!r}")
-    import importlib
 
     module, attr = _LAZY[name]
     value = importlib.import_module(module)

@@ -45,6 +45,14 @@ def test_the_lazy_table_names_what_the_type_checking_block_imports():
         _ = skeljax.nonexistent
 
 
+def test_a_submodule_reached_as_an_attribute_is_imported_as_before_the_package_was_lazy():
+    code = ("import sys, skeljax; f = skeljax._metrics.limb_bone_cv; "
+            "print(f.__module__, 'skeljax._metrics' in sys.modules, hasattr(skeljax, '_no_such_module'))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
+    assert out.stdout.split() == ["skeljax._metrics", "True", "False"]
+
+
 def test_a_request_naming_a_file_or_holding_a_date_takes_the_full_path(tmp_path):
     prior = tmp_path / "prior.npz"
     prior.write_bytes(b"")
