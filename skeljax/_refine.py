@@ -201,6 +201,24 @@ def run_refine_arrays(arrays: ClipArrays, config: RefineConfig, topology: Topolo
     return store.get(key, refine_arrays, arrays, config, topology)(arrays, config, topology)
 
 
+def program_cached(clip: Clip, config: RefineConfig | None = None) -> bool | None:
+    """Whether `refine(clip, config)` will load its compiled program (`True`: from this process
+    or the program store) or compile it (`False`: not stored yet, the store is off, or the
+    configuration cannot be keyed); `None` where the clip cannot be refined (`refine` will
+    say why). Cheap: nothing is traced or compiled."""
+    config = RefineConfig() if config is None else config
+    if clip.n_frames < 1:
+        return None
+    try:
+        grid = to_time_grid(clip, warn=False) if config.time_grid else None
+    except ValueError:
+        return None
+    work = clip if grid is None or grid.regular else grid.clip
+    store = program_store()
+    key = None if store is None else program_key("refine_arrays", clip_arrays(work), config, clip.topology)
+    return key is not None and store.has(key)
+
+
 def clip_arrays(clip: Clip, dtype=None) -> ClipArrays:
     """`ClipArrays` of a clip, unpadded (NaN → invalid)."""
     return ClipArrays.from_clip(clip, dtype=dtype)

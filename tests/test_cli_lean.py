@@ -99,7 +99,10 @@ def test_a_warm_refine_runs_the_stored_program_bit_for_bit_and_any_miss_takes_th
     refine = ["refine", str(src), "--lambda2", "2.0", "-o"]
 
     assert cli_main([*refine, str(tmp_path / "full.npz")]) == 0  # compiles; writes the records
-    full = capsys.readouterr().out
+    full, err = capsys.readouterr()
+    # It says so at once, on stderr (stdout is the same whether compiled or loaded).
+    assert err.splitlines() == ["body 0: compiling the solver for 24 frames (once per machine and clip length; "
+                                "later runs load it)…"]
     records = store_on / "cli"
     assert len(list(records.glob("*.npz"))) == 1 and len(list(records.glob("*.json"))) == 1
 
@@ -127,7 +130,8 @@ def test_a_warm_refine_runs_the_stored_program_bit_for_bit_and_any_miss_takes_th
     with monkeypatch.context() as m:
         m.setattr(refine_command, "_refine_one", no_full_path)
         assert cli_main([*refine, str(tmp_path / "warm.npz")]) == 0
-    assert _lines(capsys.readouterr().out) == _lines(full)
+    out, err = capsys.readouterr()
+    assert _lines(out) == _lines(full) and err == ""
     _same_npz(tmp_path / "full.npz", tmp_path / "warm.npz")
 
     # Misses: a corrupt record, a missing program file, the path switched off: the full path, silently.
@@ -135,7 +139,8 @@ def test_a_warm_refine_runs_the_stored_program_bit_for_bit_and_any_miss_takes_th
     clip_record.write_text("{not json")
     assert _lean.refine_clips(rkey, record, [clip]) is None
     assert cli_main([*refine, str(tmp_path / "miss.npz")]) == 0
-    assert _lines(capsys.readouterr().out) == _lines(full)
+    out, err = capsys.readouterr()
+    assert _lines(out) == _lines(full) and "compiling" not in err  # the stored program is loaded
     _same_npz(tmp_path / "full.npz", tmp_path / "miss.npz")
     assert json.loads(clip_record.read_text()) == entry  # rewritten by that run
     program_file = program_store().path(entry["program"])

@@ -85,13 +85,20 @@ def run(args) -> int:
 
 def _refine_one(args, clip, config):
     """`refine(clip, config)` (the full path); a clip it cannot refine is an `InputError`."""
-    from .._errors import InputError
-    from .._refine import refine
+    import sys
 
+    from .._errors import InputError
+    from .._refine import program_cached, refine
+
+    body = clip.body_id if clip.body_id is not None else 0
+    if program_cached(clip, config) is False:
+        # The first run on a machine compiles for ~10 s: say so at once (stderr, so stdout stays
+        # the same whether the program was compiled or loaded).
+        print(f"body {body}: compiling the solver for {clip.n_frames} frames (once per machine and clip "
+              f"length; later runs load it)…", file=sys.stderr, flush=True)
     try:
         return refine(clip, config)
     except ValueError as e:  # e.g. an empty track, timestamps going back, dense BFGS on a long clip
-        body = clip.body_id if clip.body_id is not None else 0
         reason = str(e).removeprefix(f"{clip.source}: ") if clip.source else str(e)
         raise InputError(f"body {body}: cannot refine: {reason}", path=args.input) from None
 
