@@ -13,6 +13,10 @@ offline default (`refine`, whole segment), each a variant of the online default:
   minimum over the previous states drops a cost put in the initial message (the runs gave the
   default's numbers to the last digit);
 - `priorref`: `prior` and `ref` (so: `ref`);
+- `noswap`: the online default without the swap repair (`RefineConfig.swaps=None` in the stream);
+- `ret0`: the swap repair's online decision without the return charge
+  (`ViterbiSwaps(online_return_cost=0)`: the prefix's plain best path, the default before
+  2026-12-17);
 - `hist`: `StreamOptions(length_bins=160)` (eq. 1–5 over every frame so far from a running
   length histogram; the default since 2026-12-16); `bins0`: `length_bins=0` (the eq. 3 running
   mean, the default before; the `d3` rows of the runs before that change).
@@ -20,8 +24,11 @@ offline default (`refine`, whole segment), each a variant of the online default:
 Per variant the mean per-joint error (mm), its ratio to offline, and the same over the first 30
 frames of every segment and over the rest.
 
-Run: `python benchmarks/stream_diagnosis.py [N_SEGMENTS (0: the quick set; 9: all)] [SEVERITIES,...]
-[VARIANTS,...]`, e.g. `python benchmarks/stream_diagnosis.py 9 moderate,severe nofill,d3,ref,d10`.
+Per segment, too, the ratio online / offline of each variant (`per-seg`).
+
+Run: `python benchmarks/stream_diagnosis.py [N_SEGMENTS (0: the quick set; 9: nine, evenly spaced)]
+[SEVERITIES,...] [VARIANTS,...] [DATA (mocap: the benchmark clips; mocap_extra: held out)]`, e.g.
+`python benchmarks/stream_diagnosis.py 9 moderate,severe nofill,d3,ref,d10`.
 """
 
 from __future__ import annotations
@@ -73,10 +80,11 @@ def main(argv: list[str]) -> None:
     n_segments = int(argv[0]) if argv else 0
     severities = argv[1].split(",") if len(argv) > 1 else ["moderate", "severe"]
     which = argv[2].split(",") if len(argv) > 2 else ["nofill", "d3", "ref", "d10"]
-    segments = acc.load_segments(HERE.parents[1] / "shared" / "data", n_segments == 0)
+    data = argv[3] if len(argv) > 3 else "mocap"
+    segments = acc.load_segments(HERE.parents[1] / "shared" / "data", n_segments == 0, which=data)
     if n_segments > 0:
         segments = segments[:: max(1, len(segments) // n_segments)][:n_segments]
-    print(len(segments), "segments", sum(s.clean.n_frames for s in segments), "frames", flush=True)
+    print(len(segments), data, "segments", sum(s.clean.n_frames for s in segments), "frames", flush=True)
     base = skeljax.RefineConfig()
     nofill = dataclasses.replace(base, fill=None)
     options = skeljax.StreamOptions()
@@ -104,6 +112,11 @@ def main(argv: list[str]) -> None:
                 add("online d3 start prior", run_stream(noisy, base, options, prior=True))
             if "priorref" in which:
                 add("online d3 prior+offref", run_stream(noisy, base, options, reference=ref, prior=True))
+            if "noswap" in which:
+                add("online d3 no swap repair", run_stream(noisy, dataclasses.replace(base, swaps=None), options))
+            if "ret0" in which:
+                plain = dataclasses.replace(base, swaps=dataclasses.replace(base.swaps, online_return_cost=0.0))
+                add("online d3 return cost 0", run_stream(noisy, plain, options))
             if "hist" in which:
                 add("online d3 length_bins=160", run_stream(noisy, base, skeljax.StreamOptions(length_bins=160)))
             if "bins0" in which:
@@ -116,8 +129,9 @@ def main(argv: list[str]) -> None:
             m = np.nanmean(np.concatenate([e.ravel() for e in errors]))
             early = np.nanmean(np.concatenate([e[:30].ravel() for e in errors]))
             late = np.nanmean(np.concatenate([e[30:].ravel() for e in errors]))
-            print(f"{severity:9s} {label:24s} {1e3 * m:8.2f} mm /off {m / off:.3f} | first30 {1e3 * early:7.2f} "
-                  f"| after30 {1e3 * late:7.2f} /off {late / off_late:.3f}", flush=True)
+            per = " ".join(f"{np.nanmean(e) / np.nanmean(o):.2f}" for e, o in zip(errors, rows["offline"], strict=True))
+            print(f"{severity:9s} {label:26s} {1e3 * m:8.2f} mm /off {m / off:.3f} | first30 {1e3 * early:7.2f} "
+                  f"| after30 {1e3 * late:7.2f} /off {late / off_late:.3f} | per-seg {per}", flush=True)
 
 
 if __name__ == "__main__":

@@ -228,7 +228,11 @@ class ViterbiSwaps(AbstractSwapRepair):
     cost; `bone_scale` (0.1, of the median length) and `bone_floor` (m, 0.02) and `bone_cap` (9, in σ²) of the geometry cost;
     `chirality_weight` κ (1); `swap_cost` (per cut and frame, 0.5); `switch_cost` (per cut
     starting or ending, 10); `max_depth` (static, 3): cuts at the top three levels of a group
-    (shoulder, elbow, wrist; hip, knee, ankle).
+    (shoulder, elbow, wrist; hip, knee, ankle); `online_return_cost` (× `switch_cost` per cut, 1):
+    a stream (`online_step`) decides from a prefix, whose best path may end swapped without yet
+    having paid to switch back; its decision charges a path ending in a swap state that return,
+    so a swap is adopted once its advantage pays for both of its switches, as offline (0: the
+    prefix's plain best path; the carried Viterbi message is the same either way).
     """
 
     continuity_scale: Float[Array, ""] = eqx.field(default=0.05, converter=_scalar)
@@ -240,6 +244,7 @@ class ViterbiSwaps(AbstractSwapRepair):
     swap_cost: Float[Array, ""] = eqx.field(default=0.5, converter=_scalar)
     switch_cost: Float[Array, ""] = eqx.field(default=10.0, converter=_scalar)
     max_depth: int = eqx.field(default=3, static=True)
+    online_return_cost: Float[Array, ""] = eqx.field(default=1.0, converter=_scalar)
 
     def __check_init__(self):
         if self.max_depth < 1:
@@ -339,13 +344,16 @@ class ViterbiSwaps(AbstractSwapRepair):
         # state's best path over the window (the backtrack, carried forward: the path into state
         # s is its best predecessor's, shifted, then s) gives the window the exact best path of
         # everything seen so far. Bones are judged against the stream's running lengths instead
-        # of a median over the short window.
+        # of a median over the short window. The decision charges a path that ends swapped the
+        # switch back it has not paid yet (`online_return_cost`): with a 3-frame lookahead, noise
+        # that favours a mirror reading for a few frames otherwise swaps those frames.
         tab = _tables(topology, self.max_depth)
         c = self.costs(positions[-2:], valid[-2:], frame_mask[-2:], topology, bone_lengths)
         message, back = viterbi_push(carry.message, c.transition(1), c.emission[1])
         n_states = message.shape[0]
         paths = jnp.concatenate([carry.paths[back, 1:], jnp.arange(n_states, dtype=jnp.int32)[:, None]], axis=1)
-        state = paths[jnp.argmin(message)]
+        back_home = self.online_return_cost * self.switch_cost * jnp.asarray(tab.changed[:, 0], message.dtype)
+        state = paths[jnp.argmin(message + back_home)]
         result = SwapResult(jnp.asarray(tab.perm)[state], jnp.asarray(tab.swapped)[state] & frame_mask[:, None], state)
         return OnlineSwaps(message, paths), result
 

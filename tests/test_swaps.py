@@ -9,7 +9,7 @@ import pytest
 
 import skeljax
 from skeljax import synth
-from skeljax._swaps import ViterbiSwaps, swap_counts, swap_groups, viterbi
+from skeljax._swaps import ViterbiSwaps, _tables, swap_counts, swap_groups, viterbi
 
 PRESETS = sorted(skeljax.PRESETS)
 
@@ -192,14 +192,17 @@ def test_refine_repairs_a_flip_and_reports_it(tmp_path):
     assert colours.count(SWAPPED_COLOR) == int(truth[40].sum())
 
 
-def test_online_form_is_the_exact_viterbi_path_of_the_prefix():
+@pytest.mark.parametrize("return_cost", [0.0, 1.0, 2.5])
+def test_online_form_is_the_exact_viterbi_path_of_the_prefix(return_cost):
     # The stream's fixed-lag Viterbi (one forward step per frame, backtrack over the window) gives
-    # the window the offline Viterbi path of everything seen so far (same bone lengths).
+    # the window the offline Viterbi path of everything seen so far (same bone lengths), with the
+    # switch back home charged at its last frame (`online_return_cost`; 0: the plain prefix path).
     topo = skeljax.get_topology("kinect_v2")
     x = _motion(topo, n_frames=60)
     y, _ = _plant(x, topo, [("arms", 10, 16), ("body", 30, 45), ("legs", 50, 60)])
     y = y + np.random.default_rng(2).normal(0, 0.004, y.shape)
-    det, window = ViterbiSwaps(), 12
+    det, window = ViterbiSwaps(online_return_cost=return_cost), 12
+    home = return_cost * float(det.switch_cost) * _tables(topo, det.max_depth).changed[:, 0]
     parents = [p for p, _ in topo.bones]
     children = [c for _, c in topo.bones]
     lengths = jnp.asarray(np.linalg.norm(x[0, children] - x[0, parents], axis=-1))
@@ -207,12 +210,16 @@ def test_online_form_is_the_exact_viterbi_path_of_the_prefix():
     carry = det.online_init(topo, window, jnp.float64)
     step = eqx.filter_jit(det.online_step)
     # Offline on the prefix: the whole clip with the frames after it masked (they cost nothing).
-    prefix_path = eqx.filter_jit(lambda m: viterbi(det.costs(jnp.asarray(y), jnp.asarray(valid), m, topo, lengths)))
+    def prefix_costs(m, t):
+        c = det.costs(jnp.asarray(y), jnp.asarray(valid), m, topo, lengths)
+        return eqx.tree_at(lambda c: c.emission, c, c.emission.at[t].add(jnp.asarray(home)))
+
+    prefix_path = eqx.filter_jit(lambda m, t: viterbi(prefix_costs(m, t)))
     pos, val, mask = np.zeros((window, *y.shape[1:])), np.zeros((window, y.shape[1]), bool), np.zeros(window, bool)
     for t in range(len(y)):
         pos, val, mask = (np.concatenate([a[1:], b[None]]) for a, b in ((pos, y[t]), (val, valid[t]), (mask, np.asarray(True))))
         carry, online = step(carry, jnp.asarray(pos), jnp.asarray(val), jnp.asarray(mask), topo, lengths)
         if t in (5, 20, 37, 59):
-            offline = np.asarray(prefix_path(jnp.arange(len(y)) <= t))[: t + 1]
+            offline = np.asarray(prefix_path(jnp.arange(len(y)) <= t, t))[: t + 1]
             np.testing.assert_array_equal(np.asarray(online.state)[mask], offline[-mask.sum():])
     assert np.asarray(online.swapped)[-10:].any()  # the leg swap at the end is being repaired
