@@ -169,3 +169,22 @@ def test_a_misspelt_flag_shows_the_subcommand_usage_and_the_near_name(npz, tmp_p
     assert e.value.code == 2
     err = capsys.readouterr().err
     assert "usage: skeljax refine" in err and "did you mean --lambda2?" in err
+
+
+def test_warnings_print_as_one_line_during_a_command_only(npz, monkeypatch):
+    import warnings
+
+    from skeljax._cli import info as info_command
+
+    before, seen = warnings.formatwarning, []
+
+    def run(args):  # the formatter the command's warnings meet
+        seen.append(warnings.formatwarning(skeljax.TimestampWarning("a.csv: 3 timestamp(s) off the grid"),
+                                           skeljax.TimestampWarning, "/x/_refine.py", 7, "grid = to_time_grid(clip)"))
+        seen.append(warnings.formatwarning(DeprecationWarning("old"), DeprecationWarning, "/y.py", 1, "x"))
+        return 0
+
+    monkeypatch.setattr(info_command, "run", run)
+    assert main(["info", str(npz)]) == 0
+    assert seen == ["warning: a.csv: 3 timestamp(s) off the grid\n", "warning: DeprecationWarning: old\n"]
+    assert warnings.formatwarning is before

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import warnings
 
 from . import batch, convert, demo, info, refine, report, search, stream
 from ._common import EXIT_FAILED, EXIT_OK, EXIT_USAGE
@@ -77,6 +78,8 @@ def main(argv=None) -> int:
     if extras:
         _reject_unknown(args, extras)
     _setup_jax(args)
+    format_warning = warnings.formatwarning
+    warnings.formatwarning = _one_line_warning  # restored below: `main` may run inside a library's process
     try:
         return int(args.func(args) or 0)
     except SkeljaxError as e:
@@ -90,5 +93,15 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
         return 130
+    finally:
+        warnings.formatwarning = format_warning
+
+
+def _one_line_warning(message, category, filename, lineno, line=None) -> str:
+    """A warning as the CLI prints it: one line like its errors, without the library's source
+    line (skeljax's own warnings already name the file, frame and joint)."""
+    if category.__module__.split(".")[0] == "skeljax":
+        return f"warning: {message}\n"
+    return f"warning: {category.__name__}: {message}\n"
 
 
