@@ -102,8 +102,8 @@ def main(argv=None) -> int:
     head = ["clip", "frames", "f32 lbfgs↔gn max mm", "lbfgs f32 → opt max / mean mm", "gn f32 → opt max / mean mm",
             "lbfgs f64 → opt max mm", "energy: opt f64", "lbfgs f32", "gn f32", "steps lbfgs / gn f32"]
     lines = ["# Float32 solvers against the float64 optimum (`speed.py`'s batch clips)", "",
-             f"Command: `python benchmarks/solver_gap.py --top {args.top}`; {time.perf_counter() - start:.0f} s. "
-             "Optimum: float64 `gauss_newton`. See the script's docstring.", "",
+             (f"Command: `python benchmarks/solver_gap.py --top {args.top}`; {time.perf_counter() - start:.0f} s. "
+              "Optimum: float64 `gauss_newton`. See the script's docstring."), "",
              "| " + " | ".join(head) + " |", "|" + "---:|" * len(head)]
     for r in rows:
         cells = [r["clip"], r["frames"], f"{r['gap_f32_mm']:.2f}",
