@@ -46,6 +46,7 @@ from ._refine import (
     at_input_frames,
     pad_clips,
     refine_arrays,
+    refine_program_key,
     run_refine_arrays,
     unpack,
 )
@@ -450,13 +451,8 @@ def refine_batch(
 def _program_cached(bucket: tuple[Topology, int], clip: Clip, config: RefineConfig) -> bool | None:
     """Whether the program store holds the compiled program of `bucket` (`None`: the store is
     off or cannot key this configuration)."""
-    from ._programs import program_key, program_store
-
-    store = program_store()
-    if store is None:
-        return None
     topology, length = bucket
-    key = program_key("refine_arrays", ClipArrays.from_clip(clip, length), config, topology)
+    store, key = refine_program_key(ClipArrays.from_clip(clip, length), config, topology)
     return None if key is None else store.has(key)
 
 

@@ -194,11 +194,25 @@ def run_refine_arrays(arrays: ClipArrays, config: RefineConfig, topology: Topolo
     compilation cache). The same computation; the store compiles with `_programs.CPU_COMPILER_OPTIONS`
     (XLA:CPU's older fusion emitters, twice as fast to compile), so the two paths agree to the
     solver's rounding spread (float32: ≤ 0.73 mm on a 100-frame clip, README "Compiled once")."""
-    store = program_store()
-    key = None if store is None else program_key("refine_arrays", arrays, config, topology)
+    store, key = refine_program_key(arrays, config, topology)
     if key is None:
         return refine_arrays(arrays, config, topology)
     return store.get(key, refine_arrays, arrays, config, topology)(arrays, config, topology)
+
+
+def refine_program_key(arrays: ClipArrays, config: RefineConfig, topology: Topology):
+    """The process's program store and the key of `refine_arrays(arrays, config, topology)` in
+    it; the key is `None` where the store is off (then the store is too) or the configuration
+    cannot be keyed."""
+    store = program_store()
+    return store, None if store is None else program_key("refine_arrays", arrays, config, topology)
+
+
+def _grid_work(clip: Clip, config: RefineConfig, warn: bool = True) -> tuple[TimeGrid | None, Clip]:
+    """The clip's time grid (`None` where `config.time_grid` is off) and the clip `refine`
+    solves: the gridded one where the frames are irregular, else `clip` itself."""
+    grid = to_time_grid(clip, warn=warn) if config.time_grid else None
+    return grid, clip if grid is None or grid.regular else grid.clip
 
 
 def program_cached(clip: Clip, config: RefineConfig | None = None) -> bool | None:
@@ -210,12 +224,10 @@ def program_cached(clip: Clip, config: RefineConfig | None = None) -> bool | Non
     if clip.n_frames < 1:
         return None
     try:
-        grid = to_time_grid(clip, warn=False) if config.time_grid else None
+        _, work = _grid_work(clip, config, warn=False)
     except ValueError:
         return None
-    work = clip if grid is None or grid.regular else grid.clip
-    store = program_store()
-    key = None if store is None else program_key("refine_arrays", clip_arrays(work), config, clip.topology)
+    store, key = refine_program_key(clip_arrays(work), config, clip.topology)
     return key is not None and store.has(key)
 
 
@@ -243,8 +255,7 @@ def refine(clip: Clip, config: RefineConfig | None = None) -> Refined:
         raise ValueError("cannot refine an empty clip")
     enable_compilation_cache()
     start = time.perf_counter()
-    grid = to_time_grid(clip) if config.time_grid else None
-    work = clip if grid is None or grid.regular else grid.clip
+    grid, work = _grid_work(clip, config)
     out = jax.block_until_ready(run_refine_arrays(clip_arrays(work), config, clip.topology))
     refined = unpack(work, out, seconds=time.perf_counter() - start)
     return refined if work is clip else at_input_frames(refined, clip, grid)

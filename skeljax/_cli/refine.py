@@ -50,8 +50,7 @@ def run(args) -> int:
     clips = read_clips(args.input, args.format, args.topology)
     for clip in clips:
         if not np.isfinite(np.asarray(clip.positions)).all(axis=-1).any():
-            body = clip.body_id if clip.body_id is not None else 0
-            raise InputError(f"body {body}: no finite joint position in any frame: nothing to refine", path=args.input)
+            raise InputError(f"body {_body(clip)}: no finite joint position in any frame: nothing to refine", path=args.input)
     results = None if warm is None else _lean.refine_clips(*warm, clips)
     if results is None:
         config = config_from_args(args, request) if config is None else config
@@ -83,6 +82,11 @@ def run(args) -> int:
     return EXIT_FAILED if failed else EXIT_OK
 
 
+def _body(clip):
+    """The body number the messages name (0 for a file of one unnamed body)."""
+    return clip.body_id if clip.body_id is not None else 0
+
+
 def _refine_one(args, clip, config):
     """`refine(clip, config)` (the full path); a clip it cannot refine is an `InputError`."""
     import sys
@@ -90,7 +94,7 @@ def _refine_one(args, clip, config):
     from .._errors import InputError
     from .._refine import program_cached, refine
 
-    body = clip.body_id if clip.body_id is not None else 0
+    body = _body(clip)
     if program_cached(clip, config) is False:
         # The first run on a machine compiles for ~10 s: say so at once (stderr, so stdout stays
         # the same whether the program was compiled or loaded).
@@ -105,7 +109,7 @@ def _refine_one(args, clip, config):
 
 def _report(clip, r, swaps: bool) -> None:
     """The lines printed for one refined body."""
-    body = clip.body_id if clip.body_id is not None else 0
+    body = _body(clip)
     status = "converged" if r.converged else "NOT converged (result kept; try --max-steps)"
     print(f"body {body}: {clip.n_frames} frames, {r.steps} steps, {r.seconds:.2f} s, {status}; "
           f"energy {r.energy_initial:.4g} → {r.energy_final:.4g}; "
