@@ -386,6 +386,9 @@ def stream_step(
     solved = _shift(state.solved, jnp.zeros((), bool))
     joints0 = jnp.where(solved[:, None, None], prev, prepared.y0[0])
     terms = _window_terms(config.terms, reference, topology, options)
+    # In the window's dtype: terms made here (the held lengths) take the default float dtype,
+    # float64 where 64-bit is enabled, which would promote a float32 window.
+    terms = jax.tree.map(lambda a: a.astype(dtype) if eqx.is_inexact_array(a) else a, terms)
     y0 = initial_unknowns(terms, joints0, prepared.data)
     sol = options.solver.for_config(config)(terms, y0, prepared.data, options.steps)
     joints = jnp.where(mask[:, None, None], sol.joints, 0.0)
@@ -400,35 +403,39 @@ def stream_step(
 
 
 @functools.lru_cache(maxsize=32)
-def _program(static, topology: Topology, options: StreamOptions, state_def=None, dynamic_def=None):
-    """The jitted per-frame step for one (static configuration part, topology, options): a
-    `jax.jit` over the state, the frame and the configuration's array leaves only. Made once per
-    key and shared by every `Stream` with it, so a call hashes no static argument (the
-    configuration's static part took ≈ 0.2 ms to hash on every frame).
+def _program(static, topology: Topology, options: StreamOptions, state_def, dynamic_def):
+    """The jitted per-frame step for one (static configuration part, topology, options, treedefs
+    of the state and of the configuration's array part): a `jax.jit` over the leaves of the state
+    and of the configuration's arrays, and the frame. Made once per key and shared by every
+    `Stream` with it, so a call hashes no static argument (the configuration's static part took
+    ≈ 0.2 ms to hash on every frame) and flattens no module (rebuilding the equinox modules on
+    every call took ≈ 0.5 ms of Python per frame; `Stream` keeps the leaves).
 
-    With the treedefs of the state and of the configuration's array part (`state_def`,
-    `dynamic_def`), the program takes and returns their leaves (lists of arrays) and returns the
-    `StepOutput` as a tuple: flattening and rebuilding the equinox modules on every call took
-    ≈ 0.5 ms of Python per frame (`Stream` keeps the leaves)."""
+    Returns the new state's leaves and the `StepOutput` packed into one vector
+    (`_unpack_output`): fetching its four arrays took ≈ 0.4 ms a frame."""
 
     def step(state, positions, valid, states, fps, dynamic):
         return stream_step(state, positions, valid, states, fps, eqx.combine(dynamic, static), topology, options)
-
-    if state_def is None:
-        return jax.jit(step, compiler_options=_compiler_options())
 
     def flat_step(state_leaves, positions, valid, states, fps, dynamic_leaves):
         state = jax.tree_util.tree_unflatten(state_def, state_leaves)
         dynamic = jax.tree_util.tree_unflatten(dynamic_def, dynamic_leaves)
         new, out = step(state, positions, valid, states, fps, dynamic)
-        return jax.tree_util.tree_leaves(new), (out.positions, out.reliable, out.steps, out.converged)
+        dtype = out.positions.dtype
+        packed = jnp.concatenate([
+            out.positions.reshape(-1), out.reliable.astype(dtype), out.steps.astype(dtype)[None],
+            out.converged.astype(dtype)[None],
+        ])
+        return jax.tree_util.tree_leaves(new), packed
 
     return jax.jit(flat_step, compiler_options=_compiler_options())
 
 
-def _compiled_step(state, positions, valid, states, fps, dynamic, static, topology, options):
-    """`stream_step` through the shared jitted program (`_program`)."""
-    return _program(static, topology, options)(state, positions, valid, states, fps, dynamic)
+def _unpack_output(packed: np.ndarray, n_joints: int) -> tuple[np.ndarray, np.ndarray, int, bool]:
+    """`(positions [joints, 3], reliable [joints], steps, converged)` from the vector that the
+    flat program returns (`_program`)."""
+    j = n_joints
+    return packed[: 3 * j].reshape(j, 3), packed[3 * j : 4 * j] > 0.5, int(packed[4 * j]), bool(packed[4 * j + 1])
 
 
 def _compiler_options() -> dict | None:
@@ -436,11 +443,6 @@ def _compiler_options() -> dict | None:
     "fusion emitters" (`xla_cpu_use_fusion_emitters=False`, as the program store compiles), which
     ran the step ≈ 15 % faster here (benchmarks/results/stream_latency.md)."""
     return {"xla_cpu_use_fusion_emitters": False} if jax.default_backend() == "cpu" else None
-
-
-def _compiled_step(state, positions, valid, states, fps, dynamic, static, topology, options):
-    """`stream_step` through the shared jitted program (`_program`)."""
-    return _program(static, topology, options)(state, positions, valid, states, fps, dynamic)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -505,7 +507,12 @@ class Stream:
         self._dtype = np.dtype(dtype or jnp.result_type(float))
         self._dynamic, self._static = eqx.partition(self.config, eqx.is_array)
         self._fps = np.asarray(self.fps, self._dtype)
-        self._dynamic_leaves, dynamic_def = jax.tree_util.tree_flatten(self._dynamic)
+        leaves, dynamic_def = jax.tree_util.tree_flatten(self._dynamic)
+        # The configuration's floating arrays in the stream's dtype: with 64-bit enabled they
+        # are float64, and a float32 stream would otherwise promote its window to float64.
+        self._dynamic_leaves = [
+            jnp.asarray(a, self._dtype) if jnp.issubdtype(jnp.result_type(a), jnp.floating) else a for a in leaves
+        ]
         self.reset(keep_lengths=False)
         self._step = _program(self._static, self.topology, self.options, self._state_def, dynamic_def)
 
@@ -593,7 +600,7 @@ class Stream:
         if self._pending <= d:
             return []
         self._pending -= 1
-        positions, reliable, steps, converged = jax.device_get(result)
+        positions, reliable, steps, converged = _unpack_output(np.asarray(result), self.topology.n_joints)
         return [self._frame(w - 1 - d, d, positions, reliable, steps, converged)]
 
     def _frame(self, row, lag, positions, reliable, steps, converged) -> StreamFrame:
@@ -610,9 +617,8 @@ class Stream:
             return []
         w = self.options.frames
         state = self._state
-        solution, reliable, steps, converged = jax.device_get(
-            (state.solution, state.reliable, self._result[2], self._result[3])
-        )
+        solution, reliable = jax.device_get((state.solution, state.reliable))
+        _, _, steps, converged = _unpack_output(np.asarray(self._result), self.topology.n_joints)
         frames = [self._frame(w - k, k - 1, solution[w - k], reliable[w - k], steps, converged)
                   for k in range(self._pending, 0, -1)]
         self._pending = 0

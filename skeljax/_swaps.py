@@ -179,8 +179,11 @@ class SwapCosts(eqx.Module):
         """The `[previous, next]` transition costs into frame `t`."""
         out = self.switch * self.switch_mask[t]
         for c, sel in zip(self.continuity, self.selectors):
-            idx = np.asarray(sel)
-            out = out + c[t][idx[:, None], idx[None, :]]
+            # Spread to the product states by one-hot products, not by indexing: XLA fused an
+            # index into the Viterbi step's min and recomputed the group's cost for every one of
+            # the [states, states] entries (≈ 0.5 ms a frame in a stream).
+            onehot = jnp.asarray(np.eye(c.shape[-1])[np.asarray(sel)], c.dtype)  # [states, options]
+            out = out + onehot @ c[t] @ onehot.T
         return out
 
 
@@ -298,22 +301,30 @@ class ViterbiSwaps(AbstractSwapRepair):
         moved = np.nonzero((tab.perm[:, parents] != parents).any(0) | (tab.perm[:, children] != children).any(0))[0]
         emission = jnp.zeros((positions.shape[0], n_states), dtype)
         if moved.size:
-            pp, cc = tab.perm[:, parents[moved]], tab.perm[:, children[moved]]  # [states, bones]
-            length = jnp.sqrt(jnp.sum((x[:, pp] - x[:, cc]) ** 2, axis=-1) + 1e-12)
             mirror = np.arange(topology.n_joints)
             for a, b in topology.symmetric:
                 mirror[topology.index[a]], mirror[topology.index[b]] = topology.index[b], topology.index[a]
             pm, cm = parents[moved], children[moved]
+            # A bone reads each end from its own joint or its mirror: four readings per bone,
+            # spread to the product states by a static one-hot product (a gather per state
+            # costs far more on a CPU).
+            ends = np.stack([np.stack([pm, cm]), np.stack([pm, mirror[cm]]),
+                             np.stack([mirror[pm], cm]), np.stack([mirror[pm], mirror[cm]])])  # [4, 2, bones]
+            length = jnp.sqrt(jnp.sum((x[:, ends[:, 0]] - x[:, ends[:, 1]]) ** 2, axis=-1) + 1e-12)  # [frames, 4, bones]
+            reading = 2 * (tab.perm[:, pm] != pm) + (tab.perm[:, cm] != cm)  # [states, bones] index into the 4
+            spread = np.zeros((len(tab.perm), 4, moved.size))
+            spread[np.arange(len(tab.perm))[:, None], reading, np.arange(moved.size)[None, :]] = 1.0
             ok = (valid[:, pm] & valid[:, cm] & valid[:, mirror[pm]] & valid[:, mirror[cm]])[:, None, :]
             if bone_lengths is None:
-                observed = jnp.where(valid[:, parents[moved]] & valid[:, children[moved]], length[:, 0], jnp.nan)
+                observed = jnp.where(valid[:, pm] & valid[:, cm], length[:, 0], jnp.nan)
                 med = jnp.nanmedian(observed, axis=0)
                 med = jnp.where(jnp.isfinite(med), med, 0.0)
             else:
                 med = jnp.asarray(bone_lengths, dtype)[moved]
             scale = jnp.maximum(self.bone_scale * med, self.bone_floor)
             z2 = jnp.minimum(((length - med[None, None, :]) / scale[None, None, :]) ** 2, self.bone_cap)
-            emission = emission + jnp.sum(jnp.where(ok & (med > 0)[None, None, :], z2, 0.0), axis=-1)
+            z2 = jnp.where(ok & (med > 0)[None, None, :], z2, 0.0)
+            emission = emission + z2.reshape(z2.shape[0], -1) @ jnp.asarray(spread.reshape(len(spread), -1).T, dtype)
 
         # Chirality between the groups' top pairs.
         tops = [grp.pairs[0] for grp in groups]

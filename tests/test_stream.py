@@ -101,6 +101,22 @@ def test_no_recompilation_after_the_first_frame_and_bounded_state(clips):
     assert stream.frames_seen == noisy.n_frames + 2
 
 
+def test_a_float32_stream_runs_in_float32_with_64_bit_enabled(clips):
+    # The suite enables 64-bit: the configuration's arrays are float64, and a float32 stream
+    # (the CLI's dtype) once promoted its window to float64 and failed in the solver's loop.
+    clean, noisy = clips
+    n = 40
+    single = Stream(noisy.topology, options=OPTIONS, fps=noisy.fps, dtype="float32")
+    _, out32 = run_stream(noisy, n=n, stream=single)
+    _, out64 = run_stream(noisy, n=n)
+    assert single._state.positions.dtype == np.float32
+    a, b = np.stack([f.positions for f in out32]), np.stack([f.positions for f in out64])
+    assert a.shape == b.shape == (n - OPTIONS.delay, noisy.n_joints, 3)
+    assert np.all(np.isfinite(a))
+    # float32 rounding only: far below the refinement's own error (≈ 10 mm here).
+    assert np.linalg.norm(a - b, axis=-1).mean() < 5e-4
+
+
 def test_dropped_frames_are_filled_and_long_gaps_restart(clips):
     clean, noisy = clips
     keep = np.ones(noisy.n_frames, bool)

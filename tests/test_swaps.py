@@ -121,6 +121,49 @@ def test_missing_joints_do_not_make_a_swap_cheaper():
     assert not _detect(x, topo, valid).any()
 
 
+@pytest.mark.parametrize("name", PRESETS)
+def test_costs_are_each_state_read_through_its_permutation(name):
+    # The costs spread per-bone and per-group terms to the product states by one-hot products;
+    # here each state's bone and continuity costs are recomputed by reading the joints through
+    # its permutation, one state at a time.
+    topology = skeljax.get_topology(name)
+    rng = np.random.default_rng(1)
+    x = _motion(topology, 6) + 0.03 * rng.normal(size=(6, topology.n_joints, 3))
+    valid = rng.random(x.shape[:2]) > 0.15
+    lengths = np.linalg.norm(x[0, [c for _, c in topology.bones]] - x[0, [p for p, _ in topology.bones]], axis=-1)
+    det = ViterbiSwaps(chirality_weight=0.0, swap_cost=0.0)
+    costs = det.costs(jnp.asarray(x), jnp.asarray(valid), jnp.ones(6, bool), topology, jnp.asarray(lengths))
+    tab = _tables(topology, det.max_depth)
+    mirror = np.arange(topology.n_joints)
+    for a, b in topology.symmetric:
+        mirror[topology.index[a]], mirror[topology.index[b]] = topology.index[b], topology.index[a]
+    xv = np.where(valid[..., None], x, 0.0)
+    for s in rng.choice(len(tab.perm), size=min(6, len(tab.perm)), replace=False):
+        perm = tab.perm[s]
+        bone = np.zeros(6)
+        for k, (p, c) in enumerate(topology.bones):
+            if perm[p] == p and perm[c] == c and not (tab.perm[:, [p, c]] != [p, c]).any():
+                continue  # a bone no state moves carries no cost
+            length = np.linalg.norm(xv[:, perm[c]] - xv[:, perm[p]], axis=-1)
+            ok = valid[:, p] & valid[:, c] & valid[:, mirror[p]] & valid[:, mirror[c]]
+            z2 = np.minimum(((length - lengths[k]) / max(0.1 * lengths[k], 0.02)) ** 2, 9.0)
+            bone += np.where(ok, z2, 0.0)
+        np.testing.assert_allclose(np.asarray(costs.emission)[:, s], bone, rtol=1e-9, atol=1e-9)
+    # Continuity into frame t from state s' (previous) to s: the moved joints' squared steps.
+    t = 3
+    trans = np.asarray(costs.transition(t))
+    for s_prev, s in rng.integers(0, len(tab.perm), size=(6, 2)):
+        expected = det.switch_cost * float(tab.changed[s_prev, s])
+        for grp in swap_groups(topology):
+            for a, b in grp.pairs:
+                if not (valid[t, a] & valid[t, b] & valid[t - 1, a] & valid[t - 1, b]):
+                    continue
+                for j in (a, b):
+                    step = xv[t, tab.perm[s][j]] - xv[t - 1, tab.perm[s_prev][j]]
+                    expected += min(float(step @ step), 0.3**2) / 0.05**2
+        np.testing.assert_allclose(trans[s_prev, s], expected, rtol=1e-9)
+
+
 def test_swap_counts_and_whole_body_frames():
     topo = skeljax.get_topology("kinect_v2_21")
     _, truth = _plant(_motion(topo), topo, [("arms", 0, 5), ("legs", 10, 13), ("body", 20, 30)])
