@@ -412,7 +412,9 @@ def _program(static, topology: Topology, options: StreamOptions, state_def, dyna
     every call took ≈ 0.5 ms of Python per frame; `Stream` keeps the leaves).
 
     Returns the new state's leaves and the `StepOutput` packed into one vector
-    (`_unpack_output`): fetching its four arrays took ≈ 0.4 ms a frame."""
+    (`_unpack_output`): fetching its four arrays took ≈ 0.4 ms a frame. The state's buffers are
+    donated (the new state is written over the old; ≈ 10 % off a frame's latency here), so a
+    caller keeps only the leaves the call returns."""
 
     def step(state, positions, valid, states, fps, dynamic):
         return stream_step(state, positions, valid, states, fps, eqx.combine(dynamic, static), topology, options)
@@ -428,7 +430,7 @@ def _program(static, topology: Topology, options: StreamOptions, state_def, dyna
         ])
         return jax.tree_util.tree_leaves(new), packed
 
-    return jax.jit(flat_step, compiler_options=_compiler_options())
+    return jax.jit(flat_step, compiler_options=_compiler_options(), donate_argnums=0)
 
 
 def _unpack_output(packed: np.ndarray, n_joints: int) -> tuple[np.ndarray, np.ndarray, int, bool]:

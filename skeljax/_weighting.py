@@ -10,9 +10,11 @@ follow the prediction.
 from __future__ import annotations
 
 import abc
+import functools
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ._energy import _scalar
@@ -60,15 +62,35 @@ class Evidence(eqx.Module):
         filled, has_reliable = bridge_gaps(x, self.reliable, extrapolate)
         observed, has_valid = bridge_gaps(x, self.valid)
         filled = jnp.where(has_reliable[None, :, None], filled, observed)
-        bone_of = {c: b for b, (_, c) in enumerate(topo.bones)}
-        down = jnp.array([0.0, 1.0, 0.0], x.dtype)[None, :]
-        for j in topo.tree_order():
-            p = topo.parents[j]
-            if p < 0:
-                continue
-            below = filled[:, p] - down * self.reference_lengths[topo.bone_group[bone_of[j]]]
-            filled = filled.at[:, j].set(jnp.where(has_valid[j], filled[:, j], below))
-        return filled
+        # A joint never observed hangs below its nearest observed ancestor (or the root) by the
+        # reference lengths of the bones between: one gather for all joints (a walk down the
+        # tree was one scatter per joint).
+        chain, group = _ancestry(topo)
+        step = jnp.where(group >= 0, self.reference_lengths[np.maximum(group, 0)], 0.0)  # [joints, depth]
+        stop = has_valid[chain] | (chain == chain[:, -1:])
+        first = jnp.argmax(stop, axis=1)[:, None]
+        drop = jnp.take_along_axis(jnp.cumsum(step, axis=1) - step, first, axis=1)[:, 0]
+        source = jnp.take_along_axis(jnp.asarray(chain), first, axis=1)[:, 0]
+        down = jnp.array([0.0, 1.0, 0.0], x.dtype)[None, None, :]
+        return filled[:, source] - drop.astype(x.dtype)[None, :, None] * down
+
+
+@functools.cache
+def _ancestry(topology: Topology) -> tuple[np.ndarray, np.ndarray]:
+    """Every joint's path to the root: `chain` `[joints, depth + 1]` (the joint, its parent, …,
+    the root, the root repeated to the width) and `group` (the length group of the bone into
+    each joint of the chain; −1 at the root)."""
+    into = {c: topology.bone_group[b] for b, (_, c) in enumerate(topology.bones)}
+    paths = []
+    for j in range(topology.n_joints):
+        path = [j]
+        while topology.parents[path[-1]] >= 0:
+            path.append(topology.parents[path[-1]])
+        paths.append(path)
+    width = max(map(len, paths))
+    chain = np.array([p + [p[-1]] * (width - len(p)) for p in paths], dtype=np.int32)
+    group = np.vectorize(lambda j: into.get(int(j), -1))(chain).astype(np.int32)
+    return chain, group
 
 
 class Weights(eqx.Module):

@@ -248,3 +248,38 @@ def test_fill_gaps_interpolates_and_extrapolates_edges():
     # Continued along x(t) = t for at most 2 frames past the last kept frame, then held.
     np.testing.assert_allclose(np.asarray(line[:, 0, 0]), [0, 1, 2, 3, 4, 5, 6, 7, 8, 8])
     assert bool(has[0])
+
+
+@pytest.mark.parametrize("name", sorted(skeljax.PRESETS))
+def test_never_observed_joints_hang_below_their_nearest_observed_ancestor(name):
+    # Evidence.initial_fill against the walk down the tree it replaced: each joint never observed
+    # hangs at the reference length below its parent's fill, the parent's first.
+    from skeljax._weighting import Evidence
+
+    topo = skeljax.get_topology(name)
+    rng = np.random.default_rng(2)
+    f, j = 5, topo.n_joints
+    x = rng.normal(size=(f, j, 3))
+    valid = np.broadcast_to(rng.random(j) > 0.5, (f, j)).copy()
+    valid[:, topo.parents.index(-1)] = False  # the root unseen too: everything below it hangs from it
+    valid[2:, :] &= rng.random((f - 2, j)) > 0.3
+    ref = rng.uniform(0.1, 0.4, topo.n_groups)
+    z = jnp.zeros((f, j), bool)
+    ev = Evidence(
+        positions=jnp.asarray(np.where(valid[..., None], x, 0.0)), valid=jnp.asarray(valid), tracked=z, plausible=z,
+        reliable=jnp.asarray(valid), states=jnp.zeros((f, j), jnp.int8), frame_mask=jnp.ones(f, bool),
+        raw_prediction=jnp.zeros((f, j, 3)), raw_available=z, raw_adequate=z, reference_lengths=jnp.asarray(ref),
+        prediction_tolerance=jnp.asarray(0.1), topology=topo,
+    )
+    got = np.asarray(ev.initial_fill(extrapolate=False))
+    from skeljax._trust import bridge_gaps
+
+    expected, has_valid = (np.array(a) for a in bridge_gaps(ev.positions, ev.valid))
+    bone_of = {c: b for b, (_, c) in enumerate(topo.bones)}
+    for k in topo.tree_order():
+        p = topo.parents[k]
+        if p >= 0 and not has_valid[k]:
+            expected[:, k] = expected[:, p] - np.array([0.0, 1.0, 0.0]) * ref[topo.bone_group[bone_of[k]]]
+    assert not has_valid.all() and has_valid.any()
+    np.testing.assert_allclose(got, expected, atol=1e-12)
+
