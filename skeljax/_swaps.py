@@ -62,6 +62,7 @@ class _Tables:
     top_flipped: np.ndarray  # [states, groups] the group's top pair is exchanged
     changed: np.ndarray  # [states, states] number of cuts that differ
     n_cuts: np.ndarray  # [states] number of cuts a state takes
+    hamming: tuple[np.ndarray, ...]  # per group [options, options]: cuts that differ (sum: `changed`)
 
 
 @functools.cache
@@ -98,7 +99,11 @@ def _tables(topology: Topology, max_depth: int) -> _Tables:
     state_bits = np.concatenate([bits[g][choice[:, g]] for g in range(len(groups))] or [np.zeros((len(choice), 0))], axis=1)
     n_cuts = state_bits.sum(-1).astype(np.int32)
     changed = (state_bits[:, None, :] != state_bits[None, :, :]).sum(-1).astype(np.int32)
-    return _Tables(options, choice, perm, perm != np.arange(n), top, changed, n_cuts)
+    hamming = tuple((b[:, None, :] != b[None, :, :]).sum(-1).astype(np.int32) for b in bits)
+    # The product states in C order of the groups' options (the group-factored Viterbi step
+    # reshapes a [states] message to [options of group 1, options of group 2, …]).
+    assert np.array_equal(choice, np.indices([len(o) for o in options]).reshape(len(options), -1).T)
+    return _Tables(options, choice, perm, perm != np.arange(n), top, changed, n_cuts, hamming)
 
 
 class SwapResult(eqx.Module):
@@ -166,7 +171,8 @@ class SwapCosts(eqx.Module):
     **Fields:** `emission` `[frames, states]`; `continuity`: per group `[frames, options,
     options]` (into frame t from t − 1; frame 0 zero); `selectors`: per group, the option of
     each product state (static numpy `[states]`); `switch` `[states, states]` and `switch_mask`
-    `[frames]`: the cost of changing state, on the frames where it counts.
+    `[frames]`: the cost of changing state, on the frames where it counts; `group_switch`: per
+    group `[options, options]`, its part of `switch` (the cuts that differ within the group).
     """
 
     emission: Float[Array, "frames states"]
@@ -174,6 +180,36 @@ class SwapCosts(eqx.Module):
     selectors: tuple[tuple[int, ...], ...] = eqx.field(static=True)
     switch: Float[Array, "states states"]
     switch_mask: Float[Array, " frames"]
+    group_switch: tuple[Float[Array, "_ _"], ...]
+
+    def push(
+        self, message: Float[Array, " states"], t: Int[Array, ""] | int
+    ) -> tuple[Float[Array, " states"], Int[Array, " states"]]:
+        """`viterbi_push` into frame `t` with the transitions factored by group: the minimum over
+        the previous state is taken one group at a time (the last group's option first), which
+        is exact because the transition is a sum of per-group costs. Per frame that is `Σ_g
+        states·options_g` sums instead of `states²` (and no `[states, states]` matrix: on a CPU
+        forming it cost several times the rest). Ties go to the lowest previous state, as in
+        `viterbi_push`."""
+        sizes = tuple(c.shape[-1] for c in self.continuity)
+        n = len(sizes)
+        m = message.reshape(sizes)  # axes: previous options of every group
+        args = [None] * n
+        for g in reversed(range(n)):  # axes < g: previous options; axis g: the one eliminated; > g: next
+            step = self.continuity[g][t] + self.switch_mask[t] * self.group_switch[g]  # [previous, next]
+            cand = jnp.expand_dims(m, g + 1) + step.reshape((1,) * g + step.shape + (1,) * (n - g - 1))
+            m, args[g] = jnp.min(cand, axis=g), jnp.argmin(cand, axis=g).astype(jnp.int32)
+        # Each next state's best previous state: the first group's option, then the next group's
+        # given it, …
+        nxt = [jnp.asarray(a.reshape(-1)) for a in np.indices(sizes)]
+        prev = []
+        for g in range(n):
+            prev.append(args[g][tuple(prev) + tuple(nxt[g:])])
+        back = jnp.asarray(0, jnp.int32)
+        for g in range(n):
+            back = back * sizes[g] + prev[g]
+        new = m.reshape(-1) + self.emission[t]
+        return new - jnp.min(new), back
 
     def transition(self, t: Int[Array, ""] | int) -> Float[Array, "states states"]:
         """The `[previous, next]` transition costs into frame `t`."""
@@ -189,11 +225,11 @@ class SwapCosts(eqx.Module):
 
 def viterbi(costs: SwapCosts) -> Int[Array, " frames"]:
     """The state sequence minimising `Σ_t emission[t, s_t] + Σ_{t≥1} transition(t)[s_{t−1}, s_t]`
-    (exact dynamic programming; the `[states, states]` transitions are formed frame by frame)."""
+    (exact dynamic programming, one group-factored step per frame: `SwapCosts.push`)."""
     emission = costs.emission
 
     def forward(message, t):
-        return viterbi_push(message, costs.transition(t), emission[t])
+        return costs.push(message, t)
 
     last, back = jax.lax.scan(forward, emission[0], jnp.arange(1, emission.shape[0]))
     return viterbi_backtrack(last, jnp.concatenate([jnp.zeros_like(back[:1]), back]))
@@ -342,6 +378,7 @@ class ViterbiSwaps(AbstractSwapRepair):
             emission=emission, continuity=tuple(continuity), selectors=tuple(selectors),
             switch=self.switch_cost * jnp.asarray(tab.changed, dtype),
             switch_mask=jnp.concatenate([jnp.zeros_like(m[:1]), pair_m]),
+            group_switch=tuple(self.switch_cost * jnp.asarray(h, dtype) for h in tab.hamming),
         )
 
     def online_init(self, topology, window, dtype):
@@ -360,7 +397,7 @@ class ViterbiSwaps(AbstractSwapRepair):
         # that favours a mirror reading for a few frames otherwise swaps those frames.
         tab = _tables(topology, self.max_depth)
         c = self.costs(positions[-2:], valid[-2:], frame_mask[-2:], topology, bone_lengths)
-        message, back = viterbi_push(carry.message, c.transition(1), c.emission[1])
+        message, back = c.push(carry.message, 1)
         n_states = message.shape[0]
         paths = jnp.concatenate([carry.paths[back, 1:], jnp.arange(n_states, dtype=jnp.int32)[:, None]], axis=1)
         back_home = self.online_return_cost * self.switch_cost * jnp.asarray(tab.changed[:, 0], message.dtype)

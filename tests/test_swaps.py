@@ -9,7 +9,7 @@ import pytest
 
 import skeljax
 from skeljax import synth
-from skeljax._swaps import ViterbiSwaps, _tables, swap_counts, swap_groups, viterbi
+from skeljax._swaps import ViterbiSwaps, _tables, swap_counts, swap_groups, viterbi, viterbi_push
 
 PRESETS = sorted(skeljax.PRESETS)
 
@@ -162,6 +162,27 @@ def test_costs_are_each_state_read_through_its_permutation(name):
                     step = xv[t, tab.perm[s][j]] - xv[t - 1, tab.perm[s_prev][j]]
                     expected += min(float(step @ step), 0.3**2) / 0.05**2
         np.testing.assert_allclose(trans[s_prev, s], expected, rtol=1e-9)
+
+
+@pytest.mark.parametrize("name", PRESETS)
+def test_group_factored_step_is_the_step_over_the_whole_transition(name):
+    topology = skeljax.get_topology(name)
+    rng = np.random.default_rng(3)
+    x = _motion(topology, 8) + 0.05 * rng.normal(size=(8, topology.n_joints, 3))
+    costs = ViterbiSwaps().costs(jnp.asarray(x), jnp.ones(x.shape[:2], bool), jnp.ones(8, bool), topology)
+    n_states = costs.emission.shape[1]
+    for t in (1, 4, 7):
+        message = jnp.asarray(rng.uniform(0, 30, n_states))
+        new, back = costs.push(message, t)
+        new_ref, back_ref = viterbi_push(message, costs.transition(t), costs.emission[t])
+        np.testing.assert_allclose(new, new_ref, rtol=1e-12, atol=1e-9)
+        np.testing.assert_array_equal(back, back_ref)
+    # Exact ties go to the lowest previous state, as over the whole matrix.
+    flat = eqx.tree_at(lambda c: c.continuity, costs, tuple(jnp.zeros_like(c) for c in costs.continuity))
+    flat = eqx.tree_at(lambda c: c.switch_mask, flat, jnp.zeros_like(flat.switch_mask))
+    _, back = flat.push(jnp.zeros(n_states), 2)
+    np.testing.assert_array_equal(back, viterbi_push(jnp.zeros(n_states), flat.transition(2), flat.emission[2])[1])
+    assert int(jnp.max(back)) == 0
 
 
 def test_swap_counts_and_whole_body_frames():
