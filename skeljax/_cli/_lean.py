@@ -208,16 +208,15 @@ class ConfigRecord:
 def record(request: Mapping[str, Any], config, clip) -> None:
     """After the full path refined `clip` with `config` (built from `request`): write the records
     that let the next run take the warm path. Does nothing where that path cannot serve it."""
-    from .._programs import array_leaves, program_key, program_store
-    from .._refine import clip_arrays
+    from .._programs import array_leaves
+    from .._refine import clip_arrays, refine_program_key
 
-    store = program_store()
+    store, pkey = refine_program_key(clip_arrays(clip), config, clip.topology)
     rkey = None if store is None else request_key(request)
     if rkey is None or not _regular(clip, config.time_grid):
         return
     fields = clip_fields(clip)
     ckey = clip_key(rkey, clip, fields)
-    pkey = program_key("refine_arrays", clip_arrays(clip), config, clip.topology)
     template = None if pkey is None else store.template(pkey)
     if ckey is None or template is None:
         return
