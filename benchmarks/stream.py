@@ -91,6 +91,9 @@ def solver_variants(cases: list[int] | None = None) -> dict:
         "Gauss-Newton-CG 3 x 8": skeljax.StreamOptions(delay=3, solver=skeljax.WindowGaussNewtonCG(cg_steps=8), max_steps=3),
         "Gauss-Newton-CG 2 x 16": skeljax.StreamOptions(delay=3, solver=skeljax.WindowGaussNewtonCG(cg_steps=16), max_steps=2),
         "Gauss-Newton-CG 5 x 8": skeljax.StreamOptions(delay=3, solver=skeljax.WindowGaussNewtonCG(cg_steps=8), max_steps=5),
+        "Gauss-Newton-CG 3 x 4": skeljax.StreamOptions(delay=3, solver=skeljax.WindowGaussNewtonCG(cg_steps=4), max_steps=3),
+        "Gauss-Newton-CG 3 x 6": skeljax.StreamOptions(delay=3, solver=skeljax.WindowGaussNewtonCG(cg_steps=6), max_steps=3),
+        "Gauss-Newton-CG 2 x 6": skeljax.StreamOptions(delay=3, solver=skeljax.WindowGaussNewtonCG(cg_steps=6), max_steps=2),
     }
     return {k: v for i, (k, v) in enumerate(variants.items()) if cases is None or i in cases}
 
