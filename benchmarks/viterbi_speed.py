@@ -4,8 +4,8 @@
 Kinect v2: arms × legs, 8 options each). Every cost into a frame is a sum of per-group parts, so
 `SwapCosts.push` takes the minimum over the previous state one group at a time. This script times
 the whole repair (`ViterbiSwaps()(...)`, costs included) with that step and with the step over the
-whole `[states, states]` transition (`viterbi_push(message, costs.transition(t), …)`, the form before
-2026-12-17), jitted, in one process, the two alternating, on a noisy 25-joint motion of each
+whole `[states, states]` transition (`viterbi_push(message, costs.transition(t), …)`: version
+0.5.0's step), jitted, in one process, the two alternating, on a noisy 25-joint motion of each
 length; float32 (as the CLI), median of `--repeats` calls after a warm-up call. It also checks that
 the two give the same state path.
 

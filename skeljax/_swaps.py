@@ -212,14 +212,12 @@ class SwapCosts(eqx.Module):
         return new - jnp.min(new), back
 
     def transition(self, t: Int[Array, ""] | int) -> Float[Array, "states states"]:
-        """The `[previous, next]` transition costs into frame `t`."""
+        """The `[previous, next]` transition costs into frame `t` (the whole matrix, which `push`
+        never forms)."""
         out = self.switch * self.switch_mask[t]
         for c, sel in zip(self.continuity, self.selectors):
-            # Spread to the product states by one-hot products, not by indexing: XLA fused an
-            # index into the Viterbi step's min and recomputed the group's cost for every one of
-            # the [states, states] entries (≈ 0.5 ms a frame in a stream).
-            onehot = jnp.asarray(np.eye(c.shape[-1])[np.asarray(sel)], c.dtype)  # [states, options]
-            out = out + onehot @ c[t] @ onehot.T
+            idx = np.asarray(sel)
+            out = out + c[t][idx[:, None], idx[None, :]]
         return out
 
 
