@@ -40,7 +40,7 @@ def main(argv=None) -> int:
 
     import skeljax
     from skeljax import synth
-    from skeljax._swaps import ViterbiSwaps, _tables, viterbi, viterbi_push
+    from skeljax._swaps import ViterbiSwaps, _tables, viterbi, viterbi_backtrack, viterbi_push
 
     def whole_matrix(costs):
         """`viterbi` with the step over the whole transition matrix."""
@@ -50,8 +50,7 @@ def main(argv=None) -> int:
             return viterbi_push(message, costs.transition(t), emission[t])
 
         last, back = jax.lax.scan(forward, emission[0], jnp.arange(1, emission.shape[0]))
-        back = jnp.concatenate([jnp.zeros_like(back[:1]), back])
-        return jax.lax.scan(lambda s, b: (b[s], s), jnp.argmin(last).astype(jnp.int32), back, reverse=True)[1]
+        return viterbi_backtrack(last, jnp.concatenate([jnp.zeros_like(back[:1]), back]))
 
     det = ViterbiSwaps()
     rows = []

@@ -89,8 +89,7 @@ def _ancestry(topology: Topology) -> tuple[np.ndarray, np.ndarray]:
         paths.append(path)
     width = max(map(len, paths))
     chain = np.array([p + [p[-1]] * (width - len(p)) for p in paths], dtype=np.int32)
-    group = np.vectorize(lambda j: into.get(int(j), -1))(chain).astype(np.int32)
-    return chain, group
+    return chain, np.array([[into.get(int(j), -1) for j in row] for row in chain], dtype=np.int32)
 
 
 class Weights(eqx.Module):

@@ -211,9 +211,11 @@ def record(request: Mapping[str, Any], config, clip) -> None:
     from .._programs import array_leaves
     from .._refine import clip_arrays, refine_program_key
 
+    if not _regular(clip, config.time_grid):
+        return
     store, pkey = refine_program_key(clip_arrays(clip), config, clip.topology)
     rkey = None if store is None else request_key(request)
-    if rkey is None or not _regular(clip, config.time_grid):
+    if rkey is None:
         return
     fields = clip_fields(clip)
     ckey = clip_key(rkey, clip, fields)
