@@ -206,7 +206,9 @@ def test_cli_stream_replays_a_recording(clips, tmp_path, capsys):
     src, dst = tmp_path / "in.npz", tmp_path / "out.npz"
     skeljax.write(src, noisy)
     assert main(["stream", str(src), "-o", str(dst), "--delay", "3"]) == 0
-    lines = capsys.readouterr().out.strip().splitlines()
+    captured = capsys.readouterr()
+    assert captured.err.startswith("stream: preparing the per-frame program before the first frame")
+    lines = captured.out.strip().splitlines()
     assert lines[-1].startswith(f"latency per frame after a {OPTIONS.frames}-frame warm-up: p50 ")
     assert lines[-1].endswith(f"{noisy.n_frames} frames processed (1 bodies)")
     out, = skeljax.read(dst)

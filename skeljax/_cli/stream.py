@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -81,6 +82,11 @@ def run(args) -> int:
     print(f"stream: {len(clips)} bodies, {len(timeline)} frames at {fps:g} fps, delay {options.delay}, "
           f"window {options.frames} frames, {options.steps} solver steps per frame"
           + (" (paced by timestamps)" if args.realtime else ""), flush=True)
+    if timeline:
+        # The first push compiles (seconds) or loads the program: say so at once, on stderr so
+        # that stdout is the same either way (as `skeljax refine`'s compile line).
+        print("stream: preparing the per-frame program before the first frame (compiled on a machine's "
+              "first run, loaded from the cache after)…", file=sys.stderr, flush=True)
     for t, bodies in timeline:
         if args.realtime:
             wait = (t - t0) - (time.perf_counter() - wall0)
