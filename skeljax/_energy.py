@@ -20,16 +20,29 @@ from __future__ import annotations
 
 import abc
 import dataclasses
+import functools
 from typing import ClassVar
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from ._trust import safe_norm
+from ._trust import safe_norm, scale_last, sum_squares
 
 Unknowns = tuple[Float[Array, "frames joints 3"], Float[Array, " lengths"]]
+
+
+@functools.cache
+def bone_incidence(children: tuple[int, ...], parents: tuple[int, ...], n_joints: int) -> np.ndarray:
+    """`[bones, joints]`: +1 at each bone's child joint, −1 at its parent (float64; exact in any
+    float dtype, so a product with it is exactly `v_child − v_parent`)."""
+    incidence = np.zeros((len(children), n_joints))
+    incidence[np.arange(len(children)), np.asarray(children, int)] += 1.0
+    incidence[np.arange(len(children)), np.asarray(parents, int)] -= 1.0
+    incidence.flags.writeable = False
+    return incidence
 
 
 def _scalar(x) -> Array:
@@ -77,8 +90,11 @@ class EnergyArgs(eqx.Module):
         return max(self.group) + 1
 
     def bone_vectors(self, joints: Float[Array, "frames joints 3"]) -> Float[Array, "frames bones 3"]:
-        """`v_child − v_parent` for every bone."""
-        return joints[:, jnp.asarray(self.children)] - joints[:, jnp.asarray(self.parents)]
+        """`v_child − v_parent` for every bone, as a product with the bones' incidence matrix: on
+        XLA:CPU that and its transpose (the gradient) run 2–3× faster than indexing and the
+        scatter-add that indexing's gradient is (`benchmarks/energy_speed.py`)."""
+        incidence = bone_incidence(self.children, self.parents, joints.shape[-2])
+        return jnp.einsum("bj,...jc->...bc", jnp.asarray(incidence, joints.dtype), joints)
 
     def triple_mask(self) -> Float[Array, " triples"]:
         """1 where frames t−1, t, t+1 are all real (for second differences)."""
@@ -232,17 +248,17 @@ def _bone_curvature(joints, data) -> Float[Array, "frames joints 3"]:
     # Gauss–Newton diagonal of Σ (|d| − l)² at each bone end: n nᵀ per bone (n the bone direction),
     # floored at a third of its trace so that a bone along an axis still scales the others.
     d = data.bone_vectors(joints)
-    n2 = d * d / (jnp.sum(d * d, axis=-1, keepdims=True) + 1e-12)
+    n2 = d * d / (sum_squares(d, keepdims=True) + 1e-12)
     gn = 2.0 * data.frame_mask[:, None, None] * jnp.maximum(n2, 1.0 / 3.0)
-    children, parents = jnp.asarray(data.children), jnp.asarray(data.parents)
-    return jnp.zeros_like(joints).at[:, children].add(gn).at[:, parents].add(gn)
+    ends = np.abs(bone_incidence(data.children, data.parents, joints.shape[-2]))  # both ends of each bone
+    return jnp.einsum("bj,fbc->fjc", jnp.asarray(ends, joints.dtype), gn)
 
 
 def _bone_springs(joints, data) -> Float[Array, "frames bones 3 3"]:
     # Residual |v_child − v_parent| − l: its Gauss–Newton block couples the bone's joints along
     # the bone direction n, `2 n nᵀ` (of Σ r²).
     d = data.bone_vectors(joints)
-    n = d / jnp.sqrt(jnp.sum(d * d, axis=-1, keepdims=True) + 1e-12)
+    n = d / jnp.sqrt(sum_squares(d, keepdims=True) + 1e-12)
     return 2.0 * data.frame_mask[:, None, None, None] * n[..., :, None] * n[..., None, :]
 
 
@@ -344,6 +360,35 @@ class KnownBoneLengthTerm(AbstractBoneLengthTerm):
 # Temporal terms and damping (not in the paper)
 
 
+def _second_difference_transpose(r: Float[Array, "triples ..."]) -> Float[Array, "frames ..."]:
+    """`Dᵀ r` for the second differences `D` (`(Dx)_t = x_{t+2} − 2x_{t+1} + x_t`), by concatenation."""
+    z1, z2 = jnp.zeros_like(r[:1]), jnp.zeros_like(r[:2])
+    return jnp.concatenate([r, z2]) - 2.0 * jnp.concatenate([z1, r, z1]) + jnp.concatenate([z2, r])
+
+
+@jax.custom_jvp
+def masked_acceleration_energy(x: Float[Array, "frames joints 3"], m3: Float[Array, " triples"]) -> Float[Array, ""]:
+    """`Σ_t m3_t |x_{t+2} − 2x_{t+1} + x_t|²` (m², per frame²; `frames ≥ 3`).
+
+    Its derivative is given as `⟨2·Dᵀ(m3·Dx), ẋ⟩ + Σ ṁ3·|Dx|²`, with `Dᵀ` by concatenation: through
+    the slicing, XLA:CPU's gradient is three pads, which cost about three times as much
+    (`benchmarks/energy_speed.py`). A `custom_jvp`, so reverse mode, Hessian-vector products and
+    higher derivatives all follow from it."""
+    acc = x[2:] - 2.0 * x[1:-1] + x[:-2]
+    return jnp.sum(m3[:, None, None] * acc * acc)
+
+
+@masked_acceleration_energy.defjvp
+def _masked_acceleration_energy_jvp(primals, tangents):
+    x, m3 = primals
+    dx, dm3 = tangents
+    acc = x[2:] - 2.0 * x[1:-1] + x[:-2]
+    square = acc * acc
+    gradient = 2.0 * _second_difference_transpose(m3[:, None, None] * acc)
+    value = jnp.sum(m3[:, None, None] * square)
+    return value, jnp.sum(gradient * dx) + jnp.sum(dm3[:, None, None] * square)
+
+
 class AccelerationTerm(AbstractTerm):
     """`λ_accel (fps/30)⁴ Σ_t Σ_i |v̂(t+1) − 2v̂(t) + v̂(t−1)|²` over triples of real frames.
 
@@ -360,6 +405,13 @@ class AccelerationTerm(AbstractTerm):
         acc = x[2:] - 2.0 * x[1:-1] + x[:-2]
         scale = (data.fps / 30.0) ** 2
         return (scale * jnp.sqrt(data.triple_mask()))[:, None, None] * acc
+
+    def energy(self, y, data):
+        # `weight · Σ residuals²`, its gradient formed directly (`masked_acceleration_energy`).
+        x = y[0]
+        if x.shape[0] < 3:
+            return jnp.zeros((), x.dtype)
+        return self.weight * (data.fps / 30.0) ** 4 * masked_acceleration_energy(x, data.triple_mask())
 
     def curvature(self, y, data):
         m3 = data.triple_mask()
@@ -437,8 +489,7 @@ class AbstractRobust(AbstractTerm):
 
     def residuals(self, y, data):
         r = self.term.residuals(y, data)
-        s = jnp.sum(r * r, axis=-1, keepdims=True)
-        return r * jnp.sqrt(self.ratio(s))
+        return scale_last(r, jnp.sqrt(self.ratio(sum_squares(r, keepdims=True))))
 
     def curvature(self, y, data):
         inner = self.term.curvature(y, data)
@@ -447,7 +498,7 @@ class AbstractRobust(AbstractTerm):
         r = self.term.residuals(y, data)
         if r.shape[:2] != inner.shape[:2]:  # blocks are not joint-frames: no per-joint reweighting
             return inner
-        return inner * self.derivative(jnp.sum(r * r, axis=-1, keepdims=True))
+        return inner * self.derivative(sum_squares(r, keepdims=True))
 
     def with_weight(self, weight):
         return eqx.tree_at(lambda t: t.term, self, self.term.with_weight(weight))

@@ -507,13 +507,19 @@ class GaussNewtonCG(AbstractStructuredSolver):
         actual = sum(jnp.sum((a - b) * (a + b)) for a, b in zip(r0, r1))  # Σ r₀² − Σ r₁²
         predicted = -sum(jnp.sum(j * (2.0 * a + j)) for j, a in zip(jd, r0))
         ratio = actual / jnp.maximum(predicted, jnp.finfo(y.dtype).tiny)
-        ok = jnp.isfinite(actual) & (actual > 0) & (ratio > 1e-4)
         size = jnp.max(jnp.abs(delta))
+        tol = self.atol + self.rtol * jnp.max(jnp.abs(problem.y0[0] + y))
+        # Near the end (a step within 10× the tolerance) the energy change is at the level of
+        # float rounding: a step the model says descends is taken unless the energy rises by more
+        # than it was predicted to fall, so that float32 runs on towards the step-size stop instead
+        # of ending on the first unlucky rounding (on tests/test_solve.py's float32 clip: 0.081 mm
+        # from the optimum instead of 0.13 mm; GN converges linearly there, ≈ 0.8 per step).
+        floor = (size <= 10.0 * tol) & (predicted > 0) & (actual > -predicted)
+        ok = jnp.isfinite(actual) & (((actual > 0) & (ratio > 1e-4)) | floor)
         new_y = jnp.where(ok, y + delta, y)
-        shrink = jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * ratio - 1.0) ** 3)
+        shrink = jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * jnp.clip(ratio, 0.0, 1.0) - 1.0) ** 3)
         mu = jnp.where(ok, state.mu * shrink, state.mu * state.nu)
         nu = jnp.where(ok, 2.0, 2.0 * state.nu)
-        tol = self.atol + self.rtol * jnp.max(jnp.abs(problem.y0[0] + new_y))
         small = size <= tol
         # Converged: an accepted step below tolerance, or a rejected one so small that float
         # rounding, not the model, decides the energy change.

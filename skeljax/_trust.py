@@ -16,9 +16,31 @@ from jaxtyping import Array, Bool, Float, Int
 LENGTH_EPS = 1e-9
 
 
+def sum_squares(d: Float[Array, "... k"], keepdims: bool = False) -> Float[Array, "..."]:
+    """`Σ_k d_k²` over the last axis. A short axis (≤ 4: a 3-vector) is summed as explicit
+    additions: XLA:CPU (jaxlib 0.10.2) hands a reduction over a minor axis of 3 to a YNNPACK
+    fusion that took 2–3× as long as the whole elementwise remainder of a robust term's value and
+    gradient (`benchmarks/energy_speed.py`)."""
+    if d.shape[-1] > 4:
+        return jnp.sum(d * d, axis=-1, keepdims=keepdims)
+    total = d[..., 0] * d[..., 0]
+    for k in range(1, d.shape[-1]):
+        total = total + d[..., k] * d[..., k]
+    return total[..., None] if keepdims else total
+
+
+def scale_last(d: Float[Array, "... k"], f: Float[Array, "... 1"]) -> Float[Array, "... k"]:
+    """`d · f`, `f` broadcast along the last axis. For a short axis (≤ 4) the product is formed
+    per component, so that its gradient in `f` is additions rather than the reduction over a minor
+    axis of 3 that `sum_squares` explains."""
+    if d.shape[-1] > 4:
+        return d * f
+    return jnp.stack([d[..., k] * f[..., 0] for k in range(d.shape[-1])], axis=-1)
+
+
 def safe_norm(d: Float[Array, "... 3"], eps: float = LENGTH_EPS) -> Float[Array, "..."]:
     """`sqrt(d·d + eps²)`: the Euclidean norm with a finite gradient at `d = 0`."""
-    return jnp.sqrt(jnp.sum(d * d, axis=-1) + eps * eps)
+    return jnp.sqrt(sum_squares(d) + eps * eps)
 
 
 def bone_vectors(

@@ -269,3 +269,67 @@ def test_user_term_runs_through_refine_batch_grid_and_tune():
     np.testing.assert_allclose(g.weights["user_velocity"], [0.1, 1.0])
     t = search.tune([clip], [clean], init=(0.5,), steps=2, params=("user_velocity",), config=base)
     assert np.isfinite(t.value) and "user_velocity" in t.params
+
+
+def test_acceleration_energy_and_its_derivatives_equal_the_residual_form(prepared):
+    # `AccelerationTerm.energy` forms its gradient by hand (`masked_acceleration_energy`, a
+    # custom_jvp); it must stay `weight · Σ residuals²` to every order, also in the frame mask.
+    from skeljax._energy import AbstractTerm
+
+    term = skeljax.AccelerationTerm(0.7)
+    data = prepared.data
+    # A fractional mask entry: the residual form's sqrt(m) has no derivative at m = 0.
+    mask = data.frame_mask.at[4].set(0.5)
+    x = prepared.y0[0] + 0.01 * jnp.cos(jnp.arange(prepared.y0[0].size).reshape(prepared.y0[0].shape))
+    v = jnp.asarray(np.random.default_rng(1).normal(size=x.shape))
+
+    lengths = prepared.y0[1]
+
+    def fast(x, mask):
+        return term.energy((x, lengths), eqx.tree_at(lambda d: d.frame_mask, data, mask))
+
+    def plain(x, mask):
+        return AbstractTerm.energy(term, (x, lengths), eqx.tree_at(lambda d: d.frame_mask, data, mask))
+
+    np.testing.assert_allclose(float(fast(x, mask)), float(plain(x, mask)), rtol=1e-13)
+    for argnum in (0, 1):
+        np.testing.assert_allclose(np.asarray(jax.grad(fast, argnum)(x, mask)),
+                                   np.asarray(jax.grad(plain, argnum)(x, mask)), rtol=1e-10, atol=1e-14)
+    hvp = [jax.jvp(lambda x: jax.grad(f)(x, mask), (x,), (v,))[1] for f in (fast, plain)]
+    np.testing.assert_allclose(np.asarray(hvp[0]), np.asarray(hvp[1]), rtol=1e-10, atol=1e-12)
+    rev = [jax.grad(lambda x: jnp.vdot(jax.grad(f)(x, mask), v))(x) for f in (fast, plain)]
+    np.testing.assert_allclose(np.asarray(rev[0]), np.asarray(rev[1]), rtol=1e-10, atol=1e-12)
+    short = eqx.tree_at(lambda d: d.frame_mask, data, mask[:2])
+    assert float(term.energy((x[:2], lengths), short)) == 0.0  # fewer than 3 frames: no triple
+
+
+@pytest.mark.parametrize("name", ["kinect_v2", "azure_kinect", "nuitrack"])
+def test_bone_vectors_by_incidence_equal_indexing(name, prepared):
+    from skeljax._energy import bone_incidence
+    from skeljax._topology import get_topology
+
+    topology = get_topology(name)
+    parents = tuple(p for p, _ in topology.bones)
+    children = tuple(c for _, c in topology.bones)
+    x = jnp.asarray(np.random.default_rng(2).normal(size=(7, topology.n_joints, 3)), jnp.float32)
+    incidence = jnp.asarray(bone_incidence(children, parents, topology.n_joints), jnp.float32)
+    indexed = x[:, jnp.asarray(children)] - x[:, jnp.asarray(parents)]
+    np.testing.assert_array_equal(np.asarray(jnp.einsum("bj,fjc->fbc", incidence, x)), np.asarray(indexed))  # exact
+    data = prepared.data  # EnergyArgs.bone_vectors uses it, on its own topology
+    y = prepared.y0[0]
+    direct = y[:, jnp.asarray(data.children)] - y[:, jnp.asarray(data.parents)]
+    np.testing.assert_array_equal(np.asarray(data.bone_vectors(y)), np.asarray(direct))
+
+
+def test_short_axis_sums_and_scales_equal_the_plain_forms():
+    from skeljax._trust import scale_last, sum_squares
+
+    rng = np.random.default_rng(3)
+    for k in (1, 3, 6):
+        d = jnp.asarray(rng.normal(size=(5, 4, k)))
+        f = jnp.asarray(rng.normal(size=(5, 4, 1)))
+        np.testing.assert_allclose(np.asarray(sum_squares(d)), np.asarray(jnp.sum(d * d, axis=-1)), rtol=1e-14)
+        assert sum_squares(d, keepdims=True).shape == (5, 4, 1)
+        np.testing.assert_allclose(np.asarray(scale_last(d, f)), np.asarray(d * f), rtol=1e-14)
+        g = jax.grad(lambda f: jnp.sum(jnp.sin(scale_last(d, f))))(f)
+        np.testing.assert_allclose(np.asarray(g), np.asarray(jax.grad(lambda f: jnp.sum(jnp.sin(d * f)))(f)), rtol=1e-12)
