@@ -164,15 +164,47 @@ def newton_springs(term: AbstractBoneLengthTerm, y: Unknowns, data: EnergyArgs) 
     return 2.0 * data.frame_mask[:, None, None, None] * (nn + tangential)
 
 
-def temporal_model(terms: tuple[AbstractTerm, ...], data: EnergyArgs, n_frames: int, dtype) -> Float[Array, "frames frames"]:
-    """The temporal part of `gauss_newton_model` (`temporal_stiffness`: `2·weight·s·Dᵀ diag(m₃) D`,
-    `[frames, frames]`, shared by every joint and coordinate); it does not depend on the joints."""
-    temporal = jnp.zeros((n_frames, n_frames), dtype)
+def _temporal_coefficient(terms: tuple[AbstractTerm, ...], data: EnergyArgs, dtype) -> Float[Array, ""]:
+    """`Σ 2·weight·s` over the terms with a `temporal_stiffness` `s`."""
+    coefficient = jnp.zeros((), dtype)
     for term in terms:
         s = term.temporal_stiffness(data)
         if s is not None:
-            temporal = temporal + 2.0 * term.weight * s * _second_difference_hessian(data, n_frames, dtype)
-    return temporal
+            coefficient = coefficient + 2.0 * term.weight * s
+    return coefficient
+
+
+def temporal_model(terms: tuple[AbstractTerm, ...], data: EnergyArgs, n_frames: int, dtype) -> Float[Array, "frames frames"]:
+    """The temporal part of `gauss_newton_model` (`temporal_stiffness`: `2·weight·s·Dᵀ diag(m₃) D`,
+    `[frames, frames]`, shared by every joint and coordinate); it does not depend on the joints."""
+    return _temporal_coefficient(terms, data, dtype) * _second_difference_hessian(data, n_frames, dtype)
+
+
+def temporal_eigen(
+    terms: tuple[AbstractTerm, ...], data: EnergyArgs, n_frames: int, dtype
+) -> tuple[Float[Array, "frames frames"], Float[Array, " frames"], Float[Array, "frames frames"]]:
+    """`temporal_model` and its eigendecomposition (eigenvalues clipped at 0, eigenvectors as
+    columns). Every term shares `Dᵀ diag(m₃) D`, so the eigenvectors are that matrix's; once every
+    frame of the window is real it is a constant, decomposed when the program is traced, and
+    `eigh` runs only while the window fills or spans a gap (≈ 0.13 ms of a stream frame)."""
+    coefficient = _temporal_coefficient(terms, data, dtype)
+    if n_frames < 3:
+        zero = jnp.zeros((n_frames, n_frames), dtype)
+        return zero, jnp.zeros((n_frames,), dtype), jnp.eye(n_frames, dtype=dtype)
+    d = np.eye(n_frames)[2:] - 2.0 * np.eye(n_frames)[1:-1] + np.eye(n_frames)[:-2]
+    full_matrix = d.T @ d
+    full_values, full_vectors = np.linalg.eigh(full_matrix)
+
+    def full():
+        return (jnp.asarray(full_matrix, dtype), jnp.asarray(full_values, dtype), jnp.asarray(full_vectors, dtype))
+
+    def general():
+        matrix = _second_difference_hessian(data, n_frames, dtype)
+        values, vectors = jnp.linalg.eigh(matrix)
+        return matrix, values, vectors
+
+    matrix, values, vectors = jax.lax.cond(jnp.all(data.frame_mask > 0), full, general)
+    return coefficient * matrix, jnp.maximum(coefficient * values, 0.0), vectors
 
 
 def local_model(
@@ -272,8 +304,9 @@ class WindowGaussNewtonCG(AbstractWindowSolver):
     eigendecomposition; `c` the joint-coordinate's mean diagonal over the real frames).
 
     The temporal matrix and its eigendecomposition do not depend on the joints: they are formed
-    once per solve. Each trial point's energy and gradient are evaluated together, so that an
-    accepted step's gradient is the next step's.
+    once per solve (`temporal_eigen`: a constant once every frame is real). Each trial point's
+    energy and gradient are evaluated together, so that an accepted step's gradient is the next
+    step's.
 
     **Fields:** `damping`, `atol` as `WindowGaussNewton`; `cg_steps` (static).
     """
@@ -301,10 +334,9 @@ class WindowGaussNewtonCG(AbstractWindowSolver):
         incidence[np.arange(len(data.children)), np.asarray(data.children)] += 1.0
         incidence[np.arange(len(data.children)), np.asarray(data.parents)] -= 1.0
         incidence, ends = jnp.asarray(incidence, dtype), jnp.asarray(incidence**2, dtype)
-        temporal = temporal_model(terms, data, x0.shape[0], dtype)
+        temporal, mu_k, vecs = temporal_eigen(terms, data, x0.shape[0], dtype)
         temporal_diag = jnp.diagonal(temporal)[:, None, None]
-        mu_k, vecs = jnp.linalg.eigh(temporal)
-        mu_k = jnp.maximum(mu_k, 0.0)[:, None, None]
+        mu_k = mu_k[:, None, None]
 
         def step(carry, _):
             x, e, g, mu, _moved = carry

@@ -289,6 +289,27 @@ def test_gauss_newton_window_solvers_agree_with_a_converged_lbfgs(window_problem
     assert isinstance(WindowLBFGS().for_config(skeljax.RefineConfig()).solver, optx.LBFGS)
 
 
+def test_temporal_eigen_matches_the_decomposition_of_the_temporal_model(window_problem):
+    # `temporal_eigen` takes a traced-once constant when every frame is real and `eigh` otherwise;
+    # both must give the temporal matrix's own eigendecomposition (as a matrix function).
+    import equinox as eqx
+
+    from skeljax._window import temporal_eigen, temporal_model
+
+    terms, _, data = window_problem
+    f = data.frame_mask.shape[0]
+    for mask in (data.frame_mask, data.frame_mask.at[5].set(0.0), data.frame_mask.at[:4].set(0.0)):
+        d = eqx.tree_at(lambda a: a.frame_mask, data, mask)
+        matrix, values, vectors = jax.jit(temporal_eigen, static_argnums=(2, 3))(terms, d, f, np.float64)
+        reference = temporal_model(terms, d, f, np.float64)
+        np.testing.assert_allclose(matrix, reference, atol=1e-12)
+        ref_values, ref_vectors = np.linalg.eigh(np.asarray(reference))
+        for c in (1e-3, 1.0):  # the preconditioner's (c + K)⁻¹
+            ours = (np.asarray(vectors) / (c + np.asarray(values))[None, :]) @ np.asarray(vectors).T
+            theirs = (ref_vectors / (c + np.maximum(ref_values, 0.0))[None, :]) @ ref_vectors.T
+            np.testing.assert_allclose(ours, theirs, rtol=1e-9, atol=1e-9)
+
+
 def test_joint_tree_factor_solves_its_system():
     from skeljax._window import JointTreeFactor
 
