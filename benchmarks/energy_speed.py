@@ -44,9 +44,10 @@ def _earlier_terms():
     import jax.numpy as jnp
 
     from skeljax._energy import AbstractTerm, AccelerationTerm, Huber, SymmetricBoneLengthTerm
+    from skeljax._trust import LENGTH_EPS
 
-    def norm(d):
-        return jnp.sqrt(jnp.sum(d * d, axis=-1) + 1e-6 * 1e-6)
+    def norm(d):  # `safe_norm` as it was
+        return jnp.sqrt(jnp.sum(d * d, axis=-1) + LENGTH_EPS * LENGTH_EPS)
 
     class _IndexedBoneLengthTerm(SymmetricBoneLengthTerm):
         def residuals(self, y, data):

@@ -360,6 +360,11 @@ class KnownBoneLengthTerm(AbstractBoneLengthTerm):
 # Temporal terms and damping (not in the paper)
 
 
+def _second_difference(x: Float[Array, "frames ..."]) -> Float[Array, "triples ..."]:
+    """`(Dx)_t = x_{t+2} − 2x_{t+1} + x_t` (frames ≥ 3)."""
+    return x[2:] - 2.0 * x[1:-1] + x[:-2]
+
+
 def _second_difference_transpose(r: Float[Array, "triples ..."]) -> Float[Array, "frames ..."]:
     """`Dᵀ r` for the second differences `D` (`(Dx)_t = x_{t+2} − 2x_{t+1} + x_t`), by concatenation."""
     z1, z2 = jnp.zeros_like(r[:1]), jnp.zeros_like(r[:2])
@@ -374,7 +379,7 @@ def masked_acceleration_energy(x: Float[Array, "frames joints 3"], m3: Float[Arr
     the slicing, XLA:CPU's gradient is three pads, which cost about three times as much
     (`benchmarks/energy_speed.py`). A `custom_jvp`, so reverse mode, Hessian-vector products and
     higher derivatives all follow from it."""
-    acc = x[2:] - 2.0 * x[1:-1] + x[:-2]
+    acc = _second_difference(x)
     return jnp.sum(m3[:, None, None] * acc * acc)
 
 
@@ -382,7 +387,7 @@ def masked_acceleration_energy(x: Float[Array, "frames joints 3"], m3: Float[Arr
 def _masked_acceleration_energy_jvp(primals, tangents):
     x, m3 = primals
     dx, dm3 = tangents
-    acc = x[2:] - 2.0 * x[1:-1] + x[:-2]
+    acc = _second_difference(x)
     square = acc * acc
     gradient = 2.0 * _second_difference_transpose(m3[:, None, None] * acc)
     value = jnp.sum(m3[:, None, None] * square)
@@ -402,7 +407,7 @@ class AccelerationTerm(AbstractTerm):
         x = y[0]
         if x.shape[0] < 3:
             return jnp.zeros((0, x.shape[1], 3), x.dtype)
-        acc = x[2:] - 2.0 * x[1:-1] + x[:-2]
+        acc = _second_difference(x)
         scale = (data.fps / 30.0) ** 2
         return (scale * jnp.sqrt(data.triple_mask()))[:, None, None] * acc
 

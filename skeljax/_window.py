@@ -33,6 +33,7 @@ from ._energy import (
     AbstractTerm,
     EnergyArgs,
     Unknowns,
+    bone_incidence,
     energy,
     length_term,
 )
@@ -145,9 +146,14 @@ def _second_difference_hessian(data: EnergyArgs, n_frames: int, dtype) -> Float[
     coordinate of one joint."""
     if n_frames < 3:
         return jnp.zeros((n_frames, n_frames), dtype)
-    eye = jnp.eye(n_frames, dtype=dtype)
-    d = eye[2:] - 2.0 * eye[1:-1] + eye[:-2]  # [frames − 2, frames]
+    d = jnp.asarray(_second_difference_matrix(n_frames), dtype)
     return jnp.einsum("tf,t,tg->fg", d, data.triple_mask().astype(dtype), d)
+
+
+def _second_difference_matrix(n_frames: int) -> np.ndarray:
+    """`D` `[frames − 2, frames]`: `(Dx)_t = x_{t+2} − 2x_{t+1} + x_t`."""
+    eye = np.eye(n_frames)
+    return eye[2:] - 2.0 * eye[1:-1] + eye[:-2]
 
 
 def newton_springs(term: AbstractBoneLengthTerm, y: Unknowns, data: EnergyArgs) -> Float[Array, "frames bones 3 3"]:
@@ -191,7 +197,7 @@ def temporal_eigen(
     if n_frames < 3:
         zero = jnp.zeros((n_frames, n_frames), dtype)
         return zero, jnp.zeros((n_frames,), dtype), jnp.eye(n_frames, dtype=dtype)
-    d = np.eye(n_frames)[2:] - 2.0 * np.eye(n_frames)[1:-1] + np.eye(n_frames)[:-2]
+    d = _second_difference_matrix(n_frames)
     full_matrix = d.T @ d
     full_values, full_vectors = np.linalg.eigh(full_matrix)
 
@@ -330,9 +336,7 @@ class WindowGaussNewtonCG(AbstractWindowSolver):
         value_and_grad = jax.value_and_grad(value)
         # The bones' incidence [bones, joints] (+1 at the child, −1 at the parent): the springs'
         # gathers and scatters as matrix products, which XLA:CPU runs faster than indexing.
-        incidence = np.zeros((len(data.children), x0.shape[1]))
-        incidence[np.arange(len(data.children)), np.asarray(data.children)] += 1.0
-        incidence[np.arange(len(data.children)), np.asarray(data.parents)] -= 1.0
+        incidence = bone_incidence(data.children, data.parents, x0.shape[1])
         incidence, ends = jnp.asarray(incidence, dtype), jnp.asarray(incidence**2, dtype)
         temporal, mu_k, vecs = temporal_eigen(terms, data, x0.shape[0], dtype)
         temporal_diag = jnp.diagonal(temporal)[:, None, None]
