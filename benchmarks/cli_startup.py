@@ -150,19 +150,20 @@ def _import_breakdown(env: dict, top: int = 8) -> dict[str, float]:
     return out
 
 
-def _batch_runs(inputs: list[Path], env: dict, tmp: Path) -> list[dict]:
-    """`skeljax batch INPUTS` with an empty cache, then again (outputs overwritten): wall time,
-    the report's rates and the progress lines' first second."""
+def _batch_runs(inputs: list[Path], env: dict, tmp: Path, buckets: str | None = None) -> list[dict]:
+    """`skeljax batch INPUTS [--buckets B]` with an empty cache, then again (outputs overwritten):
+    wall time, the report's rates and the progress lines' first second."""
     runs = []
+    extra = [] if buckets is None else ["--buckets", buckets]
     for name in ("first run (empty cache)", "second run (warm cache)"):
         start = time.perf_counter()
         proc = subprocess.run([sys.executable, "-m", "skeljax", "batch", *map(str, inputs), "-o", str(tmp / "bout"),
-                               "--overwrite"], env=env, capture_output=True, text=True, check=False)
+                               "--overwrite", *extra], env=env, capture_output=True, text=True, check=False)
         wall = time.perf_counter() - start
         if proc.returncode not in (0, 1):
             raise SystemExit(f"skeljax batch failed:\n{proc.stderr}")
         rep = json.loads((tmp / "bout" / "batch_report.json").read_text())
-        runs.append({"run": name, "wall_s": wall, "frames": rep["frames"], "clips": rep["clips"],
+        runs.append({"run": name if buckets is None else f"`--buckets {buckets}`, {name}", "wall_s": wall, "frames": rep["frames"], "clips": rep["clips"],
                      "frames_per_s": rep["frames_per_second"], "compile_s": rep["compile_seconds"],
                      "frames_per_s_after_compile": rep["frames_per_second_after_compile"],
                      "first_lines": proc.stderr.splitlines()[:3]})
@@ -174,7 +175,9 @@ def _batch_table(batch: list[dict]) -> str:
           "frames/s after that |"), "|---|---:|---:|---:|---:|---:|---:|"]
     for r in batch:
         after = r["frames_per_s_after_compile"]
-        b.append(f"| {r['run']} | {r['wall_s']:.1f} | {r['clips']} | {r['frames']} | {r['frames_per_s']:.0f} | "
+        wall = r["wall_s"] if "walls" not in r else r["walls"]
+        wall = f"{wall:.1f}" if not isinstance(wall, list) else f"{statistics.median(wall):.1f} ({', '.join(f'{w:.1f}' for w in wall)})"
+        b.append(f"| {r['run']} | {wall} | {r['clips']} | {r['frames']} | {r['frames_per_s']:.0f} | "
                  f"{r['compile_s']:.1f} | {'–' if after is None else f'{after:.0f}'} |")
     b += ["", "First lines of the first run's log (stderr, not a terminal):", ""]
     b.extend(f"    {line}" for line in batch[0]["first_lines"])
@@ -185,17 +188,31 @@ def _batch_only(args) -> int:
     import importlib.metadata
 
     inputs = args.batch or [DEFAULT_DATA / "kinect_v2" / "ntu", DEFAULT_DATA / "kinect_v2" / "labanotation"]
+    modes = args.buckets or [None]
+    rows: dict[tuple, list[dict]] = {}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        env = dict(os.environ, OPENBLAS_NUM_THREADS="1", SKELJAX_CACHE_DIR=str(tmp / "cache"))
-        env.pop("SKELJAX_PROGRAM_CACHE", None)  # the default: on
-        # As an installed package has: bytecode (a session that sets PYTHONDONTWRITEBYTECODE recompiles
-        # skeljax's sources in every process, 0.5-1 s measured under load).
-        env.pop("PYTHONDONTWRITEBYTECODE", None)
-        batch = _batch_runs(inputs, env, tmp)
+        # Rounds alternate the modes; each (round, mode) starts from its own empty cache directory.
+        for r in range(args.rounds):
+            for mode in modes:
+                env = dict(os.environ, OPENBLAS_NUM_THREADS="1", SKELJAX_CACHE_DIR=str(tmp / f"cache{r}_{mode}"))
+                env.pop("SKELJAX_PROGRAM_CACHE", None)  # the default: on
+                # As an installed package has: bytecode (a session that sets PYTHONDONTWRITEBYTECODE recompiles
+                # skeljax's sources in every process, 0.5-1 s measured under load).
+                env.pop("PYTHONDONTWRITEBYTECODE", None)
+                for i, run in enumerate(_batch_runs(inputs, env, tmp, mode)):
+                    rows.setdefault((mode, i), []).append(run)
+    batch = []
+    for runs in rows.values():  # wall: the median over rounds (all listed); the rest from the first round
+        batch.append(dict(runs[0], walls=[x["wall_s"] for x in runs], wall_s=statistics.median(x["wall_s"] for x in runs)))
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     ml_dtypes = importlib.metadata.version("ml_dtypes")
     text = _batch_table(batch) + f"\n\nml_dtypes {ml_dtypes}. Load average at the end: {load:.1f}."
+    if len(modes) == 2 and None not in modes:
+        a, b = modes
+        ratios = [f"{name}: {statistics.median(x['wall_s'] for x in rows[(a, i)]) / statistics.median(x['wall_s'] for x in rows[(b, i)]):.2f}×"
+                  for i, name in enumerate(("first run", "second run"))]
+        text += f"\n\nWall time, `--buckets {a}` / `--buckets {b}` (medians): " + ", ".join(ratios) + "."
     print(text)
     if not args.no_write:
         args.out.mkdir(parents=True, exist_ok=True)
@@ -204,7 +221,8 @@ def _batch_only(args) -> int:
         (args.out / "cli_startup_batch.json").write_text(json.dumps(meta, indent=1))
         (args.out / "cli_startup_batch.md").write_text(
             "# `skeljax batch`: first run and a second run\n\n"
-            "Generated by `python benchmarks/cli_startup.py --batch-only`: `skeljax batch` of "
+            f"Generated by `python benchmarks/cli_startup.py --batch-only{' --buckets ' + ' '.join(modes) if args.buckets else ''}"
+            f"{f' --rounds {args.rounds}' if args.rounds != 1 else ''}`: `skeljax batch` of "
             f"{', '.join(Path(i).name for i in inputs)} (float32, default configuration) in a fresh process "
             f"with an empty cache directory, then again with the same directory (outputs overwritten), on "
             f"{os.cpu_count()} CPU cores ({platform.platform()}). One session, side by side.\n\n{text}\n")
@@ -324,6 +342,9 @@ def main(argv=None) -> int:
     p.add_argument("--batch", nargs="*", type=Path, default=None,
                    help="also time `skeljax batch` of these inputs (default with no value: the shared NTU and "
                         "Labanotation folders), first run and second run")
+    p.add_argument("--buckets", nargs="*", default=None, metavar="MODE",
+                   help="with --batch-only: one row pair per `skeljax batch --buckets MODE` (e.g. auto ladder)")
+    p.add_argument("--rounds", type=int, default=1, help="with --batch-only: rounds, alternating the --buckets modes")
     p.add_argument("--batch-only", action="store_true",
                    help="only the `skeljax batch` runs (of --batch, default the shared folders): cli_startup_batch.md")
     p.add_argument("--warm-only", action="store_true",

@@ -17,6 +17,7 @@ if TYPE_CHECKING:  # what static tools see; at run time each name is imported on
     from ._anatomy import fit_pose_prior as fit_pose_prior
     from ._anatomy import pose_features as pose_features
     from ._batch import BatchFailure as BatchFailure
+    from ._batch import BucketPlan as BucketPlan
     from ._batch import refine_batch as refine_batch
     from ._clip import INFERRED as INFERRED
     from ._clip import NOT_TRACKED as NOT_TRACKED
@@ -134,7 +135,7 @@ _EXPORTS: dict[str, tuple[str, ...]] = {
         "BodyLayout", "JointLimitTerm", "PosePrior", "PosePriorTerm", "TorsoTerm", "body_frame", "body_layout",
         "fit_pose_prior", "pose_features"
     ),
-    "skeljax._batch": ("BatchFailure", "refine_batch"),
+    "skeljax._batch": ("BatchFailure", "BucketPlan", "refine_batch"),
     "skeljax._clip": ("INFERRED", "NOT_TRACKED", "TRACKED", "Clip"),
     "skeljax._errors": ("ClusterError", "FormatError", "InputError", "SkeljaxError"),
     "skeljax._io": ("FORMATS", "detect_format", "read", "write"),

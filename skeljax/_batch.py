@@ -110,6 +110,78 @@ def bucket_length(n_frames: int, bucket_sizes: Sequence[int] | None = None) -> i
     return default_bucket(n_frames)
 
 
+def ladder(low: int, high: int) -> list[int]:
+    """The default buckets (`default_bucket`'s values) from the one holding `low` frames to the
+    one holding `high`, ascending."""
+    sizes = [default_bucket(low)]
+    while sizes[-1] < default_bucket(high):
+        sizes.append(default_bucket(sizes[-1] + 1))
+    return sizes
+
+
+@dataclasses.dataclass(frozen=True)
+class BucketPlan:
+    """How `refine_batch` chooses its padded lengths: the buckets (a subset of the default ones,
+    `ladder`) that minimise the estimated wall time of the call,
+
+        compile_seconds · (programs to compile) + load_seconds · (programs in the store)
+        + reuse · frame_seconds · Σ_clips (the clip's padded length),
+
+    solved exactly by dynamic programming over the ladder (`choose`). Each bucket costs a
+    program (≈ 6–10 s to trace and compile on a 2-core CPU, nothing once the program store
+    holds it) and padding costs solve time (the solve runs over every padded frame): a small
+    batch pads its clips to a few long buckets, a large one uses every default bucket (each clip
+    in the smallest default bucket that holds it, as `compile_seconds = 0` always does).
+
+    **Fields:** `compile_seconds` (8.0: trace and compile one program, measured 6.3–9.5 s on this
+    project's 2-core CPU); `load_seconds` (0.5: load one from the program store); `frame_seconds`
+    (4e-4: wall seconds per padded frame of a solve, threads on both cores; measured 0.45 ms on
+    the shared Kinect recordings); `reuse` (1.0: how many times over the chosen programs will
+    serve clips like these, e.g. the whole run's clips over this call's when a long job calls
+    `refine_batch` in chunks, as `skeljax batch` does: a program compiled now serves the later
+    chunks too, so their padding counts as well).
+    """
+
+    compile_seconds: float = 8.0
+    load_seconds: float = 0.5
+    frame_seconds: float = 4e-4
+    reuse: float = 1.0
+
+    def __post_init__(self):
+        for name in ("compile_seconds", "load_seconds", "frame_seconds"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"BucketPlan.{name} must be ≥ 0, got {getattr(self, name)}")
+        if not self.reuse >= 1:
+            raise ValueError(f"BucketPlan.reuse must be ≥ 1, got {self.reuse}")
+
+    def choose(self, lengths: Sequence[int], cached: Callable[[int], bool | None] | None = None) -> list[int]:
+        """The bucket of each of `lengths` (frames, ≥ 1), in order. `cached(size)` says whether
+        the program of a bucket `size` is in the store (`True`: `load_seconds` instead of
+        `compile_seconds`); default: none is."""
+        if not len(lengths):
+            return []
+        sizes = ladder(min(lengths), max(lengths))
+        slot = {s: i for i, s in enumerate(sizes)}
+        counts = np.zeros(len(sizes), np.int64)
+        for n in lengths:
+            counts[slot[default_bucket(n)]] += 1
+        fixed = [self.load_seconds if cached is not None and cached(s) else self.compile_seconds for s in sizes]
+        # best[k]: the least cost of buckets up to sizes[k], with sizes[k] one of them; the clips
+        # whose default bucket lies in (sizes[j], sizes[k]] go to sizes[k].
+        best, prev = [0.0] * len(sizes), [-1] * len(sizes)
+        for k, size in enumerate(sizes):
+            padding = self.reuse * self.frame_seconds * size
+            best[k], prev[k] = min(
+                ((0.0 if j < 0 else best[j]) + fixed[k] + padding * int(counts[j + 1 : k + 1].sum()), j)
+                for j in range(-1, k)
+            )
+        chosen, k = [], len(sizes) - 1
+        while k >= 0:
+            chosen.append(sizes[k])
+            k = prev[k]
+        return [min(b for b in chosen if b >= n) for n in lengths]
+
+
 def cpu_workers() -> int:
     """CPU cores this process may use."""
     try:
@@ -376,6 +448,7 @@ def refine_batch(
     devices: Sequence[jax.Device] | None = None,
     workers: int | None = None,
     progress: Callable[[dict], None] | None = None,
+    plan: BucketPlan | None = None,
 ) -> list[Refined | BatchFailure]:
     """Refine many clips (Algorithm 1 of the paper on each), one compiled program per bucket shape.
 
@@ -384,8 +457,13 @@ def refine_batch(
     - `clips`: the clips, of any lengths and topologies (grouped by topology, then bucketed by
       length).
     - `config`: one `RefineConfig` shared by every clip; default `RefineConfig()`.
-    - `bucket_sizes`: padded lengths to use (frames); default `default_bucket` (16, 24, 32, 48,
-      64, 96, …). A clip longer than every given size falls back to `default_bucket`.
+    - `bucket_sizes`: padded lengths to use (frames); a clip longer than every given size falls
+      back to `default_bucket`. Default: the buckets `plan` chooses.
+    - `plan`: a `BucketPlan` (default `BucketPlan()`): which of the default buckets (16, 24, 32,
+      48, 64, 96, …) to use, trading programs to compile against padding; used where
+      `bucket_sizes` is not given. `BucketPlan(compile_seconds=0)` puts every clip in the
+      smallest default bucket that holds it (`default_bucket`, the rule before 0.5.3), whatever
+      else is in the batch.
     - `strategy`: `"loop"` (one compiled solve per clip, per bucket shape), `"threads"` (the same
       solves on `workers` threads at once), `"vmap"` (one vmapped solve per chunk of a bucket,
       batch axis sharded over `devices`), or `"auto"` (`default_strategy()`: threads on a
@@ -414,7 +492,7 @@ def refine_batch(
     if strategy not in STRATEGIES:
         raise ValueError(f"strategy must be one of {STRATEGIES}, got {strategy!r}")
     results = _Results(len(clips), progress)
-    buckets: dict[tuple[Topology, int], list[tuple[int, Clip]]] = {}
+    work: dict[Topology, list[tuple[int, Clip]]] = {}
     grids: dict[int, TimeGrid] = {}
     for index, clip in enumerate(clips):
         bad = _pre_check(clip)
@@ -429,8 +507,8 @@ def refine_batch(
                 continue
             if not grid.regular:
                 grids[index], clip = grid, grid.clip
-        key = (clip.topology, bucket_length(clip.n_frames, bucket_sizes))
-        buckets.setdefault(key, []).append((index, clip))
+        work.setdefault(clip.topology, []).append((index, clip))
+    buckets = _buckets(work, config, bucket_sizes, BucketPlan() if plan is None else plan, strategy)
     cached = {} if strategy == "vmap" else {key: _program_cached(key, items[0][1], config) for key, items in buckets.items()}
     known = bool(cached) and all(c is not None for c in cached.values())
     _notify(progress, event="start", clips=len(clips), buckets=len(buckets),
@@ -446,6 +524,27 @@ def refine_batch(
             _first_solve(((topology, length), items), config, results, progress, cached.get((topology, length)))
             _run_loop(items[1:], length, config, topology, results)
     return _at_input_frames(results.items, clips, grids)
+
+
+def _buckets(work: dict[Topology, list[tuple[int, Clip]]], config: RefineConfig, bucket_sizes, plan: BucketPlan,
+             strategy: str) -> dict[tuple[Topology, int], list[tuple[int, Clip]]]:
+    """The clips of each topology (`(index, clip)`, in input order) by bucket: `bucket_sizes`
+    where given, else `plan`'s choice (the program store consulted except for `"vmap"`, whose
+    programs the store does not hold)."""
+    buckets: dict[tuple[Topology, int], list[tuple[int, Clip]]] = {}
+    for topology, items in work.items():
+        lengths = [clip.n_frames for _, clip in items]
+        if bucket_sizes:
+            sizes = [bucket_length(n, bucket_sizes) for n in lengths]
+        else:
+            shortest = min((clip for _, clip in items), key=lambda c: c.n_frames)  # fits every candidate size
+
+            def cached(size, clip=shortest):
+                return strategy != "vmap" and bool(_program_cached((topology, size), clip, config))
+            sizes = plan.choose(lengths, cached)
+        for (index, clip), size in zip(items, sizes):
+            buckets.setdefault((topology, size), []).append((index, clip))
+    return buckets
 
 
 def _program_cached(bucket: tuple[Topology, int], clip: Clip, config: RefineConfig) -> bool | None:

@@ -211,7 +211,7 @@ def search_on_cluster(client, buckets, weights: dict, config, *, chunk, strategy
 
 def refine_files_task(
     files: list[str], targets: list[str], fmt_name: str, config: dict, input_format: str | None,
-    topology: str | None, jax_flags: dict,
+    topology: str | None, jax_flags: dict, batch_args: dict | None = None,
 ) -> dict[str, Any]:
     """Run on a worker: read, refine and write `files` (to `targets`) as `skeljax batch` does
     in-process; returns the partial report (see `BatchReport.partial`)."""
@@ -230,7 +230,8 @@ def refine_files_task(
         if clips is not None:
             pending.append((Path(f), clips))
     target_of = {Path(f): Path(t) for f, t in zip(files, targets, strict=True)}
-    _refine_files(pending, target_of, FORMATS[fmt_name], RefineConfig.from_dict(config), "loop", report)
+    _refine_files(pending, target_of, FORMATS[fmt_name], RefineConfig.from_dict(config), "loop", report,
+                  batch_args=batch_args)
     return report.partial()
 
 
@@ -252,6 +253,7 @@ def by_length(files: list[Path], per_task: int) -> list[list[Path]]:
 def run_on_cluster(
     client, todo: list[Path], targets: dict[Path, Path], fmt_name: str, config, *, input_format: str | None,
     topology: str | None, files_per_task: int, report, on_task: Callable[[int], None],
+    batch_args: dict | None = None,
 ) -> None:
     """Submit `todo` in tasks of `files_per_task` files (`by_length`: similar sizes together, in
     that order, so the buckets come one after another); merge each finished task's partial report
@@ -263,7 +265,7 @@ def run_on_cluster(
     def submit(group: list[Path]):
         return client.submit(
             refine_files_task, [str(f) for f in group], [str(targets[f]) for f in group], fmt_name, config_dict,
-            input_format, topology, flags, pure=False,
+            input_format, topology, flags, batch_args, pure=False,
         )
 
     # No worker restrictions: Dask never moves a task restricted to a worker that died, even a

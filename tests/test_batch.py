@@ -6,6 +6,7 @@ other and with tests/test_search.py.
 """
 
 import functools
+import itertools
 import io
 import json
 import os
@@ -21,11 +22,13 @@ import skeljax
 from skeljax import synth
 from skeljax._batch import (
     BatchFailure,
+    BucketPlan,
     bucket_length,
     count_compilations,
     cpu_workers,
     default_bucket,
     default_strategy,
+    ladder,
     refine_batch,
 )
 from skeljax._cli.batch import find_inputs, run_batch
@@ -137,6 +140,50 @@ def test_default_buckets():
     assert bucket_length(60, [50, 100]) == 100
     assert bucket_length(150, [50, 100]) == default_bucket(150) == 192
     assert default_strategy() == ("threads" if cpu_workers() > 1 else "loop")  # on a CPU
+
+
+def _plan_cost(plan, sizes, cached):
+    return (sum(plan.load_seconds if cached(b) else plan.compile_seconds for b in set(sizes))
+            + plan.reuse * plan.frame_seconds * sum(sizes))
+
+
+def test_bucket_plan_is_the_cheapest_subset_of_the_ladder():
+    rng = np.random.default_rng(0)
+    for _ in range(150):
+        lengths = [int(n) for n in rng.integers(1, 700, size=rng.integers(1, 10))]
+        plan = BucketPlan(compile_seconds=float(rng.choice([0.0, 0.5, 3.0, 8.0, 50.0])),
+                          frame_seconds=float(rng.choice([1e-4, 4e-4, 1e-2])), reuse=float(rng.choice([1, 10])))
+        sizes = ladder(min(lengths), max(lengths))
+        held = {int(b) for b in rng.permutation(sizes)[: rng.integers(0, len(sizes) + 1)]}
+        chosen = plan.choose(lengths, lambda b: b in held)
+        assert all(b >= n and b in sizes for b, n in zip(chosen, lengths))
+        # Every subset of the ladder holding its top (brute force) costs at least as much.
+        best = min(
+            _plan_cost(plan, [min(b for b in (*sub, sizes[-1]) if b >= n) for n in lengths], lambda b: b in held)
+            for r in range(len(sizes)) for sub in itertools.combinations(sizes[:-1], r)
+        )
+        assert _plan_cost(plan, chosen, lambda b: b in held) == pytest.approx(best, rel=1e-12, abs=1e-12)
+
+
+def test_bucket_plan_trades_compilations_against_padding():
+    lengths = [70, 82, 100, 124, 160, 190, 213, 371]
+    # Compiling is free: each clip in its own default bucket (the rule before 0.5.3).
+    assert BucketPlan(compile_seconds=0.0).choose(lengths) == [default_bucket(n) for n in lengths]
+    # A few clips: one program for all (padding 8 clips to 384 frames costs ≈ 1.2 s, a second
+    # program 8 s).
+    assert BucketPlan().choose(lengths) == [384] * len(lengths)
+    # The same clips as one chunk of a long run: the padding counts for every later chunk too.
+    assert BucketPlan(reuse=1000.0).choose(lengths) == [default_bucket(n) for n in lengths]
+    # A program in the store costs a load, not a compilation: with 128 held (and the padding
+    # counted 10 times over), the short clips use it; without it, 384 serves all.
+    assert BucketPlan(reuse=10.0).choose(lengths, lambda b: b == 128) == [128] * 4 + [384] * 4
+    assert BucketPlan(reuse=10.0).choose(lengths) == [384] * len(lengths)
+    assert BucketPlan().choose([]) == []
+    assert ladder(70, 371) == [96, 128, 192, 256, 384] and ladder(5, 5) == [16]
+    with pytest.raises(ValueError, match="reuse"):
+        BucketPlan(reuse=0.5)
+    with pytest.raises(ValueError, match="frame_seconds"):
+        BucketPlan(frame_seconds=-1.0)
 
 
 def test_pad_clips_masks_padding():
@@ -305,7 +352,7 @@ def test_batch_command_other_format_progress_and_usage_errors(tmp_path, data, ca
     src.mkdir()
     skeljax.write(src / "walk.npz", clips[0])
     out = tmp_path / "out"
-    assert run_batch([src], out, format="csv", config=TIGHT) == 0
+    assert run_batch([src], out, format="csv", config=TIGHT, buckets="ladder") == 0
     captured = capsys.readouterr()
     assert "[1/1 files] 1 clips, 48 frames" in captured.err and "frames/s" in captured.err
     assert "done" in captured.out and "report:" in captured.out
@@ -321,6 +368,25 @@ def test_batch_command_other_format_progress_and_usage_errors(tmp_path, data, ca
         run_batch([src, src / "sub"], tmp_path / "out2", progress=False)
     # (--float64: main() sets the process-wide x64 flag, which the test session keeps on.)
     assert main(["--float64", "batch", str(tmp_path / "nothing*"), "-o", str(tmp_path / "o")]) == 2
+    for bad in ("fast", "0,96", ""):
+        with pytest.raises(skeljax.InputError, match="--buckets"):
+            run_batch([src], tmp_path / "o3", buckets=bad, progress=False)
+    assert main(["--float64", "batch", str(src), "-o", str(tmp_path / "o4"), "--buckets", "96;192"]) == 2
+    assert "--buckets" in capsys.readouterr().err
+
+
+def test_batch_command_bucket_arguments():
+    from skeljax._cli.batch import batch_arguments, parse_buckets
+
+    assert parse_buckets(None) == parse_buckets("auto") == parse_buckets(" AUTO ") == "auto"
+    assert parse_buckets("ladder") == "ladder" and parse_buckets("96, 192,384") == (96, 192, 384)
+    assert parse_buckets([64, 128]) == (64, 128)
+    assert batch_arguments((64, 128), 5.0) == {"bucket_sizes": [64, 128]}
+    # Each chunk of a long run counts the files still to come (the programs it compiles serve them).
+    assert batch_arguments("auto", 40.0) == {"plan": BucketPlan(reuse=40.0)}
+    assert batch_arguments("auto", 0.2) == {"plan": BucketPlan(reuse=1.0)}
+    plan = batch_arguments("ladder", 1.0)["plan"]
+    assert plan.choose([20, 70, 300]) == [default_bucket(n) for n in (20, 70, 300)]
 
 
 def test_batch_command_keeps_a_result_that_ran_out_of_steps(tmp_path, data, monkeypatch):

@@ -12,6 +12,7 @@ import json
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 from ._common import (
@@ -143,7 +144,7 @@ class _Progress:
                     self._say(f"{ev['clips']} clips in {buckets}: every program loaded from the cache")
             elif kind == "bucket":
                 what = "loading its program" if ev.get("cached") else "compiling its program"
-                self._say(f"  {ev['clips']} clips of ≤ {ev['length']} frames ({ev['topology']}): {what}…")
+                self._say(f"  {ev['clips']} clip{'s' * (ev['clips'] != 1)} of ≤ {ev['length']} frames ({ev['topology']}): {what}…")
             elif kind == "ready":
                 self._say(f"  ≤ {ev['length']} frames ready in {ev['seconds']:.1f} s")
             elif kind == "clip":
@@ -177,6 +178,7 @@ def run_batch(
     progress: bool = True,
     out=None,
     dask=None,
+    buckets: str | Sequence[int] | None = None,
 ) -> int:
     """Refine every body track of every input file, writing one output file per input.
 
@@ -191,6 +193,11 @@ def run_batch(
     - `topology`, `input_format`: passed to `skeljax.read`.
     - `config`: a `RefineConfig` (default `RefineConfig()`); `strategy`: as in `refine_batch`.
     - `progress`: print a status line on stderr; `out`: where the summary goes (default stdout).
+    - `buckets`: the padded lengths (`--buckets`): `None` or `"auto"` (`BucketPlan`: fewer,
+      longer buckets for a small run, every default bucket for a large one; each chunk's choice
+      counts the files still to come, which the programs it compiles will serve too), `"ladder"`
+      (every clip in the smallest default bucket that holds it, whatever else the run holds), or
+      a sequence of frame counts.
     - `dask`: run on a Dask cluster instead (`local:N`, `tcp://HOST:PORT`, a scheduler file, or
       a `distributed.Client`; see `skeljax._dask`): same outputs, report and exit status; the output folder must be on a
       file system every worker sees.
@@ -212,6 +219,7 @@ def run_batch(
     if batch_size < 1:
         raise InputError(f"--batch-size must be ≥ 1, got {batch_size}")
     fmt = _output_format(format)
+    buckets = parse_buckets(buckets)
     output_dir = Path(output_dir)
     if output_dir.exists() and not output_dir.is_dir():
         raise InputError("output path exists and is not a folder", path=output_dir)
@@ -238,12 +246,15 @@ def run_batch(
     bar = _Progress(len(files), progress)
     bar.update(0, 0, 0, 0.0)  # a first line at once: reading and compiling come next
     if dask is not None:
-        _run_dask(dask, files, targets, fmt, config, overwrite, input_format, topology, batch_size, report, bar)
+        _run_dask(dask, files, targets, fmt, config, overwrite, input_format, topology, batch_size, report, bar,
+                  buckets)
         bar.close()
         final = report.write(finished=True)
         _print_summary(final, report.path, out)
         return EXIT_FAILED if report.failed else EXIT_OK
     pending: list[tuple[Path, list]] = []
+    todo = sum(overwrite or not targets[f].exists() for f in files)
+    done = 0  # files of `todo` already handed to a chunk (or unreadable)
     for processed, f in enumerate(files, 1):
         target = targets[f]
         if target.exists() and not overwrite:
@@ -251,14 +262,18 @@ def run_batch(
             continue
         clips = read_input(f, input_format, topology, report)
         if clips is None:
+            done += 1
             continue
         pending.append((f, clips))
         if sum(len(cs) for _, cs in pending) >= batch_size:
-            _refine_files(pending, targets, fmt, config, strategy, report, bar.event)
+            # The programs this chunk compiles serve the files still to come as well.
+            _refine_files(pending, targets, fmt, config, strategy, report, bar.event,
+                          batch_arguments(buckets, (todo - done) / len(pending)))
+            done += len(pending)
             report.write()
             pending = []
             bar.update(processed, report.clips, report.frames, report.refine_seconds)
-    _refine_files(pending, targets, fmt, config, strategy, report, bar.event)
+    _refine_files(pending, targets, fmt, config, strategy, report, bar.event, batch_arguments(buckets, 1.0))
     bar.update(len(files), report.clips, report.frames, report.refine_seconds)
     bar.close()
     final = report.write(finished=True)
@@ -266,7 +281,8 @@ def run_batch(
     return EXIT_FAILED if report.failed else EXIT_OK
 
 
-def _run_dask(spec, files, targets, fmt, config, overwrite, input_format, topology, batch_size, report, bar) -> None:
+def _run_dask(spec, files, targets, fmt, config, overwrite, input_format, topology, batch_size, report, bar,
+              buckets=None) -> None:
     """The batch on a Dask cluster: skip finished outputs here, refine the rest on the workers."""
     import math
 
@@ -290,9 +306,11 @@ def _run_dask(spec, files, targets, fmt, config, overwrite, input_format, topolo
             bar._show(f"Dask: {workers} workers, {math.ceil(len(todo) / per_task)} tasks of ≤ {per_task} files…",
                       force=True)
         skipped = len(report.skipped)
+        # A worker's programs serve its later tasks too: about tasks / workers of them.
+        reuse = max(1.0, math.ceil(len(todo) / per_task) / workers)
         run_on_cluster(
             client, todo, targets, fmt.name, config, input_format=input_format, topology=topology,
-            files_per_task=per_task, report=report,
+            files_per_task=per_task, report=report, batch_args=batch_arguments(buckets, reuse),
             on_task=lambda n: bar.update(skipped + n, report.clips, report.frames, report.refine_seconds),
         )
     finally:
@@ -435,8 +453,45 @@ def read_input(path, input_format, topology, report: BatchReport) -> list | None
     return clips
 
 
-def _refine_files(pending, targets, fmt, config, strategy, report: BatchReport, progress=None) -> None:
-    """Refine the clips of `pending` files in one `refine_batch` call; write each file's output."""
+def parse_buckets(value) -> str | tuple[int, ...]:
+    """`--buckets` as given (`"auto"`, `"ladder"`, `"N,N,…"`, or a sequence of frame counts):
+    `"auto"`, `"ladder"` or a tuple of sizes; `InputError` otherwise."""
+    from .._errors import InputError
+
+    if value is None:
+        return "auto"
+    if isinstance(value, str):
+        text = value.strip().lower()
+        if text in ("auto", "ladder"):
+            return text
+        parts = [p for p in text.replace(" ", "").split(",") if p]
+    else:
+        parts = list(value)
+    try:
+        sizes = tuple(int(p) for p in parts)
+    except (TypeError, ValueError):
+        raise InputError(f"--buckets must be auto, ladder or frame counts such as 96,192,384; got {value!r}") from None
+    if not sizes or min(sizes) < 1:
+        raise InputError(f"--buckets: frame counts must be ≥ 1, got {value!r}")
+    return sizes
+
+
+def batch_arguments(buckets, reuse: float) -> dict:
+    """`refine_batch`'s `bucket_sizes`/`plan` for a `parse_buckets` value; `reuse` is how many
+    times over this call's programs will serve clips like these (`BucketPlan.reuse`)."""
+    from .._batch import BucketPlan
+
+    if buckets == "ladder":
+        return {"plan": BucketPlan(compile_seconds=0.0, load_seconds=0.0)}
+    if isinstance(buckets, tuple):
+        return {"bucket_sizes": list(buckets)}
+    return {"plan": BucketPlan(reuse=max(1.0, float(reuse)))}
+
+
+def _refine_files(pending, targets, fmt, config, strategy, report: BatchReport, progress=None,
+                  batch_args: dict | None = None) -> None:
+    """Refine the clips of `pending` files in one `refine_batch` call (`batch_args`: its
+    `bucket_sizes` or `plan`); write each file's output."""
     from .. import write
     from .._batch import BatchFailure, refine_batch
 
@@ -453,7 +508,7 @@ def _refine_files(pending, targets, fmt, config, strategy, report: BatchReport, 
 
     t = time.perf_counter()
     try:
-        results = refine_batch(clips, config, strategy=strategy, progress=on_event)
+        results = refine_batch(clips, config, strategy=strategy, progress=on_event, **(batch_args or {}))
     except Exception as e:  # refine_batch isolates clips; this is a last resort
         results = [BatchFailure(i, c, "error", f"{type(e).__name__}: {e}") for i, c in enumerate(clips)]
     report.refine_seconds += time.perf_counter() - t
@@ -527,6 +582,7 @@ def run(args) -> int:
         args.inputs, args.output, format=args.output_format, batch_size=args.batch_size,
         overwrite=args.overwrite, topology=args.topology, input_format=args.input_format,
         config=config_from_args(args), strategy=args.strategy, progress=not args.quiet, dask=args.dask,
+        buckets=args.buckets,
     )
 
 
@@ -547,6 +603,11 @@ def register_parser(subparsers) -> None:
     p.add_argument("--input-format", help="input format (default: detected per file)")
     p.add_argument("--topology", help="reduce or map inputs to this topology (e.g. kinect_v2_21)")
     p.add_argument("--batch-size", type=int, default=64, help="clips per refine_batch call (default 64)")
+    p.add_argument("--buckets", default="auto", metavar="auto|ladder|N,N,…",
+                   help="padded clip lengths: auto (default: fewer, longer buckets for a small run, where "
+                        "compiling would cost more than the padding), ladder (each clip in the smallest of "
+                        "16, 24, 32, 48, 64, 96, … frames that holds it, whatever else the run holds), or "
+                        "frame counts such as 96,192,384")
     p.add_argument("--overwrite", action="store_true", help="refine again where an output exists")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress line")
     p.add_argument("--dask", metavar="CLUSTER",
