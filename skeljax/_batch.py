@@ -39,6 +39,8 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from ._cache import enable_compilation_cache
 from ._clip import Clip
 from ._config import RefineConfig
+from ._host import MIN_BUCKET as MIN_BUCKET
+from ._host import default_bucket as default_bucket
 from ._refine import (
     ClipArrays,
     Refined,
@@ -54,8 +56,6 @@ from ._timegrid import TimeGrid, to_time_grid
 from ._topology import Topology
 
 STRATEGIES = ("auto", "threads", "loop", "vmap")
-# The smallest default bucket: clips shorter than this share one shape.
-MIN_BUCKET = 16
 # Most clips one vmapped program takes (before padding to the device count); larger buckets are cut.
 DEFAULT_CHUNK = 64
 
@@ -82,22 +82,6 @@ class BatchFailure:
     code: str
     reason: str
     result: Refined | None = None
-
-
-def default_bucket(n_frames: int) -> int:
-    """The default padded length of a clip of `n_frames` frames.
-
-    Buckets are `2^k` and `3·2^(k−1)` (16, 24, 32, 48, 64, 96, 128, 192, 256, 384, 512, 768, …):
-    at most a third of a bucket is padding (≈ 15 % on average over NTU-like lengths of 30–300
-    frames) while the number of shapes, hence of compilations, grows only with the logarithm of
-    the longest clip (five buckets cover 30–300 frames).
-    """
-    n = max(int(n_frames), 1)
-    if n <= MIN_BUCKET:
-        return MIN_BUCKET
-    k = math.ceil(math.log2(n))
-    low = 3 * 2 ** (k - 2)  # 3·2^(k−2) lies between 2^(k−1) and 2^k
-    return low if n <= low else 2**k
 
 
 def bucket_length(n_frames: int, bucket_sizes: Sequence[int] | None = None) -> int:

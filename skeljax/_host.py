@@ -5,6 +5,7 @@ path (`skeljax._cli._lean`) shares them with `refine` without importing JAX's so
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -13,6 +14,37 @@ import numpy as np
 from ._clip import Clip
 from ._swap_groups import swap_counts
 from ._topology import Topology
+
+
+# The smallest default bucket: clips shorter than this share one shape.
+MIN_BUCKET = 16
+# `refine` pads a clip to its default bucket up to this many frames; a longer clip is solved at its
+# own length (padding a 54 000-frame clip to 65 536 would add a fifth to its memory and time,
+# while a compilation is small beside its solve).
+MAX_PADDED_REFINE = 8192
+
+
+def default_bucket(n_frames: int) -> int:
+    """The default padded length of a clip of `n_frames` frames.
+
+    Buckets are `2^k` and `3·2^(k−1)` (16, 24, 32, 48, 64, 96, 128, 192, 256, 384, 512, 768, …):
+    at most a third of a bucket is padding (≈ 15 % on average over NTU-like lengths of 30–300
+    frames) while the number of shapes, hence of compilations, grows only with the logarithm of
+    the longest clip (five buckets cover 30–300 frames).
+    """
+    n = max(int(n_frames), 1)
+    if n <= MIN_BUCKET:
+        return MIN_BUCKET
+    k = math.ceil(math.log2(n))
+    low = 3 * 2 ** (k - 2)  # 3·2^(k−2) lies between 2^(k−1) and 2^k
+    return low if n <= low else 2**k
+
+
+def refine_length(n_frames: int) -> int:
+    """The padded length `refine` solves a clip of `n_frames` frames at: its default bucket, so
+    that clips of many lengths share a few compiled programs, up to `MAX_PADDED_REFINE` frames;
+    beyond, its own length."""
+    return default_bucket(n_frames) if n_frames <= MAX_PADDED_REFINE else int(n_frames)
 
 
 def padded_fields(clips: Sequence[Clip], length: int, dtype: np.dtype) -> dict[str, np.ndarray]:

@@ -16,7 +16,7 @@ from ._cache import enable_compilation_cache
 from ._clip import Clip
 from ._config import RefineConfig
 from ._energy import EnergyArgs
-from ._host import Refined, padded_fields, unpack
+from ._host import Refined, padded_fields, refine_length, unpack
 from ._programs import program_key, program_store
 from ._solve import Solution, initial_unknowns, solve
 from ._timegrid import TimeGrid, to_time_grid
@@ -227,13 +227,19 @@ def program_cached(clip: Clip, config: RefineConfig | None = None) -> bool | Non
         _, work = _grid_work(clip, config, warn=False)
     except ValueError:
         return None
-    store, key = refine_program_key(clip_arrays(work), config, clip.topology)
+    store, key = refine_program_key(solved_arrays(work), config, clip.topology)
     return key is not None and store.has(key)
 
 
 def clip_arrays(clip: Clip, dtype=None) -> ClipArrays:
     """`ClipArrays` of a clip, unpadded (NaN → invalid)."""
     return ClipArrays.from_clip(clip, dtype=dtype)
+
+
+def solved_arrays(clip: Clip, dtype=None) -> ClipArrays:
+    """`ClipArrays` of a clip as `refine` solves it: padded to `refine_length` (its default
+    bucket up to 8 192 frames), so that clips of many lengths share a few compiled programs."""
+    return ClipArrays.from_clip(clip, refine_length(clip.n_frames), dtype=dtype)
 
 
 def refine(clip: Clip, config: RefineConfig | None = None) -> Refined:
@@ -247,8 +253,11 @@ def refine(clip: Clip, config: RefineConfig | None = None) -> Refined:
 
     **Returns:** a `Refined`. Never raises for a non-converged solve: check `converged`.
 
-    Compiled programs are kept on disk (`skeljax._cache`: `SKELJAX_CACHE_DIR`, `off` to disable),
-    so a new process refining the same clip length does not compile again.
+    The clip is solved padded to its default bucket (`_host.refine_length`: 16, 24, 32, 48, 64,
+    96, … frames, up to 8 192; the padded frames are inert), so that clips of many lengths share
+    a few compiled programs, and those are kept on disk (`skeljax._cache`: `SKELJAX_CACHE_DIR`,
+    `off` to disable): a new process refining a clip of a length in the same bucket does not
+    compile again.
     """
     config = RefineConfig() if config is None else config
     if clip.n_frames < 1:
@@ -256,7 +265,7 @@ def refine(clip: Clip, config: RefineConfig | None = None) -> Refined:
     enable_compilation_cache()
     start = time.perf_counter()
     grid, work = _grid_work(clip, config)
-    out = jax.block_until_ready(run_refine_arrays(clip_arrays(work), config, clip.topology))
+    out = jax.block_until_ready(run_refine_arrays(solved_arrays(work), config, clip.topology))
     refined = unpack(work, out, seconds=time.perf_counter() - start)
     return refined if work is clip else at_input_frames(refined, clip, grid)
 

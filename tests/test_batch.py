@@ -213,10 +213,10 @@ def test_loop_equals_single_refine_padding_and_topologies(data):
         np.testing.assert_allclose(r.group_lengths, s.group_lengths, rtol=0, atol=TOL)
         np.testing.assert_array_equal(r.reliable, s.reliable)
         np.testing.assert_allclose(r.obs_weight, s.obs_weight, rtol=0, atol=1e-12)
-    # The 40-frame clip of the other topology ran padded to 48 frames: same result as unpadded,
-    # to solver precision (the energy, lengths and predictions ignore padded frames).
+    # The 40-frame clip of the other topology ran padded to 48 frames, as `refine` runs it: the
+    # same program, the same bits.
     assert bucket_length(clips[3].n_frames) == FRAMES and clips[3].topology == SUB
-    assert np.abs(results[3].positions - single[3].positions).max() > 0  # a different program ran
+    np.testing.assert_array_equal(results[3].positions, single[3].positions)
     # Bad data gets its own failure record, in place.
     assert isinstance(results[4], BatchFailure) and results[4].code == "no_data" and results[4].index == 4
     assert isinstance(results[5], BatchFailure) and results[5].code == "empty" and results[5].result is None
@@ -231,6 +231,27 @@ def test_explicit_bucket_equals_unpadded(data):
     clips, single = data
     (r,) = refine_batch(clips[:1], TIGHT, bucket_sizes=[FRAMES])
     np.testing.assert_array_equal(r.positions, single[0].positions)  # the very program refine runs
+
+
+def test_refine_solves_at_its_bucket_as_unpadded(data):
+    """`refine` pads a clip to its default bucket (`refine_length`): clips of 37 and 45 frames
+    share the 48-frame program, and the result is the unpadded solve's to solver precision (the
+    energy, lengths and predictions ignore padded frames)."""
+    from skeljax._host import MAX_PADDED_REFINE, refine_length
+    from skeljax._refine import clip_arrays, refine_arrays
+
+    clips, _ = data
+    skeljax.refine(clips[0], TIGHT)  # the 48-frame program (compiled by the tests above)
+    short = [clips[1].frames(slice(0, 45)), clips[2].frames(slice(0, 37))]
+    with count_compilations() as c:
+        padded = [skeljax.refine(clip, TIGHT) for clip in short]
+    assert c.count == 0, c.names
+    for clip, r in zip(short, padded):
+        assert r.positions.shape == clip.positions.shape and r.obs_weight.shape == clip.positions.shape[:2]
+    exact = refine_arrays(clip_arrays(short[1]), TIGHT, short[1].topology)  # at the clip's own length
+    np.testing.assert_allclose(padded[1].positions, np.asarray(exact.solution.y[0]), rtol=0, atol=TOL)
+    assert [refine_length(n) for n in (1, 37, 48, 49, 300, MAX_PADDED_REFINE, MAX_PADDED_REFINE + 1)] == [
+        16, 48, 48, 64, 384, MAX_PADDED_REFINE, MAX_PADDED_REFINE + 1]
 
 
 def test_second_batch_compiles_nothing(data):

@@ -91,10 +91,11 @@ def _float_dtype() -> np.dtype:
 
 
 def clip_fields(clip) -> dict[str, np.ndarray]:
-    """`ClipArrays.from_clip(clip)`'s fields (numpy, unpadded), in the field order."""
-    from .._host import padded_fields
+    """`_refine.solved_arrays(clip)`'s fields (numpy, padded to `refine_length`), in the field order."""
+    from .._host import padded_fields, refine_length
 
-    return {k: np.asarray(v[0]) for k, v in padded_fields([clip], clip.n_frames, _float_dtype()).items()}
+    fields = padded_fields([clip], refine_length(clip.n_frames), _float_dtype())
+    return {k: np.asarray(v[0]) for k, v in fields.items()}
 
 
 def clip_key(rkey: str, clip, fields: Mapping[str, np.ndarray]) -> str | None:
@@ -209,11 +210,11 @@ def record(request: Mapping[str, Any], config, clip) -> None:
     """After the full path refined `clip` with `config` (built from `request`): write the records
     that let the next run take the warm path. Does nothing where that path cannot serve it."""
     from .._programs import array_leaves
-    from .._refine import clip_arrays, refine_program_key
+    from .._refine import refine_program_key, solved_arrays
 
     if not _regular(clip, config.time_grid):
         return
-    store, pkey = refine_program_key(clip_arrays(clip), config, clip.topology)
+    store, pkey = refine_program_key(solved_arrays(clip), config, clip.topology)
     rkey = None if store is None else request_key(request)
     if rkey is None:
         return
