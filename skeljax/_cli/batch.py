@@ -144,7 +144,8 @@ class _Progress:
                     self._say(f"{ev['clips']} clips in {buckets}: every program loaded from the cache")
             elif kind == "bucket":
                 what = "loading its program" if ev.get("cached") else "compiling its program"
-                self._say(f"  {ev['clips']} clip{'s' * (ev['clips'] != 1)} of ≤ {ev['length']} frames ({ev['topology']}): {what}…")
+                clips = f"{ev['clips']} clip{'s' * (ev['clips'] != 1)}"
+                self._say(f"  {clips} of ≤ {ev['length']} frames ({ev['topology']}): {what}…")
             elif kind == "ready":
                 self._say(f"  ≤ {ev['length']} frames ready in {ev['seconds']:.1f} s")
             elif kind == "clip":
