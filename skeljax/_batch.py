@@ -140,7 +140,7 @@ class BucketPlan:
     def choose(self, lengths: Sequence[int], cached: Callable[[int], bool | None] | None = None) -> list[int]:
         """The bucket of each of `lengths` (frames, ≥ 1), in order. `cached(size)` says whether
         the program of a bucket `size` is in the store (`True`: `load_seconds` instead of
-        `compile_seconds`); default: none is."""
+        `compile_seconds`, the smaller of the two); default: none is."""
         if not len(lengths):
             return []
         sizes = ladder(min(lengths), max(lengths))
@@ -148,7 +148,9 @@ class BucketPlan:
         counts = np.zeros(len(sizes), np.int64)
         for n in lengths:
             counts[slot[default_bucket(n)]] += 1
-        fixed = [self.load_seconds if cached is not None and cached(s) else self.compile_seconds for s in sizes]
+        # A stored program costs a load, but never more than compiling it would.
+        load = min(self.load_seconds, self.compile_seconds)
+        fixed = [load if cached is not None and cached(s) else self.compile_seconds for s in sizes]
         # best[k]: the least cost of buckets up to sizes[k], with sizes[k] one of them; the clips
         # whose default bucket lies in (sizes[j], sizes[k]] go to sizes[k].
         best, prev = [0.0] * len(sizes), [-1] * len(sizes)

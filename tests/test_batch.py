@@ -143,7 +143,8 @@ def test_default_buckets():
 
 
 def _plan_cost(plan, sizes, cached):
-    return (sum(plan.load_seconds if cached(b) else plan.compile_seconds for b in set(sizes))
+    load = min(plan.load_seconds, plan.compile_seconds)  # a stored program never costs more than compiling
+    return (sum(load if cached(b) else plan.compile_seconds for b in set(sizes))
             + plan.reuse * plan.frame_seconds * sum(sizes))
 
 
@@ -169,6 +170,8 @@ def test_bucket_plan_trades_compilations_against_padding():
     lengths = [70, 82, 100, 124, 160, 190, 213, 371]
     # Compiling is free: each clip in its own default bucket (the rule before 0.5.3).
     assert BucketPlan(compile_seconds=0.0).choose(lengths) == [default_bucket(n) for n in lengths]
+    # ... whatever the store holds (a load never costs more than the free compilation).
+    assert BucketPlan(compile_seconds=0.0).choose(lengths, lambda b: b == 96) == [default_bucket(n) for n in lengths]
     # A few clips: one program for all (padding 8 clips to 384 frames costs ≈ 1.2 s, a second
     # program 8 s).
     assert BucketPlan().choose(lengths) == [384] * len(lengths)
