@@ -493,8 +493,16 @@ def refine_batch(
             if not grid.regular:
                 grids[index], clip = grid, grid.clip
         work.setdefault(clip.topology, []).append((index, clip))
-    buckets = _buckets(work, config, bucket_sizes, BucketPlan() if plan is None else plan, strategy)
-    cached = {} if strategy == "vmap" else {key: _program_cached(key, items[0][1], config) for key, items in buckets.items()}
+    stored: dict[tuple[Topology, int], bool | None] = {}  # the store's answers, asked once per bucket
+
+    def in_store(bucket: tuple[Topology, int], clip: Clip) -> bool | None:
+        if bucket not in stored:
+            stored[bucket] = _program_cached(bucket, clip, config)
+        return stored[bucket]
+
+    buckets = _buckets(work, bucket_sizes, BucketPlan() if plan is None else plan,
+                       None if strategy == "vmap" else in_store)
+    cached = {} if strategy == "vmap" else {key: in_store(key, items[0][1]) for key, items in buckets.items()}
     known = bool(cached) and all(c is not None for c in cached.values())
     _notify(progress, event="start", clips=len(clips), buckets=len(buckets),
             programs=sum(not c for c in cached.values()) if known else None)
@@ -511,11 +519,12 @@ def refine_batch(
     return _at_input_frames(results.items, clips, grids)
 
 
-def _buckets(work: dict[Topology, list[tuple[int, Clip]]], config: RefineConfig, bucket_sizes, plan: BucketPlan,
-             strategy: str) -> dict[tuple[Topology, int], list[tuple[int, Clip]]]:
+def _buckets(work: dict[Topology, list[tuple[int, Clip]]], bucket_sizes, plan: BucketPlan,
+             in_store: Callable[[tuple[Topology, int], Clip], bool | None] | None,
+             ) -> dict[tuple[Topology, int], list[tuple[int, Clip]]]:
     """The clips of each topology (`(index, clip)`, in input order) by bucket: `bucket_sizes`
-    where given, else `plan`'s choice (the program store consulted except for `"vmap"`, whose
-    programs the store does not hold)."""
+    where given, else `plan`'s choice, asking `in_store((topology, size), clip)` whether the
+    program store holds a bucket's program (`None`: it holds none of them, as for `"vmap"`)."""
     buckets: dict[tuple[Topology, int], list[tuple[int, Clip]]] = {}
     for topology, items in work.items():
         lengths = [clip.n_frames for _, clip in items]
@@ -525,7 +534,7 @@ def _buckets(work: dict[Topology, list[tuple[int, Clip]]], config: RefineConfig,
             shortest = min((clip for _, clip in items), key=lambda c: c.n_frames)  # fits every candidate size
 
             def cached(size, clip=shortest):
-                return strategy != "vmap" and bool(_program_cached((topology, size), clip, config))
+                return in_store is not None and bool(in_store((topology, size), clip))
             sizes = plan.choose(lengths, cached)
         for (index, clip), size in zip(items, sizes):
             buckets.setdefault((topology, size), []).append((index, clip))

@@ -254,11 +254,12 @@ def run_batch(
         _print_summary(final, report.path, out)
         return EXIT_FAILED if report.failed else EXIT_OK
     pending: list[tuple[Path, list]] = []
-    todo = sum(overwrite or not targets[f].exists() for f in files)
+    finished = set() if overwrite else {f for f in files if targets[f].exists()}  # outputs to keep
+    todo = len(files) - len(finished)
     done = 0  # files of `todo` already handed to a chunk (or unreadable)
     for processed, f in enumerate(files, 1):
         target = targets[f]
-        if target.exists() and not overwrite:
+        if f in finished:
             report.skipped.append({"file": str(f), "output": str(target)})
             continue
         clips = read_input(f, input_format, topology, report)
