@@ -189,7 +189,8 @@ def default_strategy() -> str:
 _COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
 _counters: list[CompileCounter] = []
 _counter_lock = threading.Lock()
-_listener_installed = False
+_PROBE = "/skeljax/listener_probe"
+_heard: list[bool] = []
 
 
 @dataclasses.dataclass
@@ -201,6 +202,8 @@ class CompileCounter:
 
 
 def _on_event(event: str, duration_secs: float, **kwargs) -> None:
+    if event == _PROBE:
+        _heard.append(True)
     if event != _COMPILE_EVENT:
         return
     with _counter_lock:
@@ -213,11 +216,12 @@ def _on_event(event: str, duration_secs: float, **kwargs) -> None:
 def count_compilations() -> Iterator[CompileCounter]:
     """Count XLA backend compilations in a block (via `jax.monitoring`):
     `with count_compilations() as c: ...; c.count`."""
-    global _listener_installed
     with _counter_lock:
-        if not _listener_installed:
+        # Registered again if a probe goes unheard (other code may clear JAX's listeners).
+        _heard.clear()
+        jax.monitoring.record_event_duration_secs(_PROBE, 0.0)
+        if not _heard:
             jax.monitoring.register_event_duration_secs_listener(_on_event)
-            _listener_installed = True
         counter = CompileCounter()
         _counters.append(counter)
     try:

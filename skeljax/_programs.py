@@ -203,7 +203,6 @@ class Program:
 
 _CACHE_HIT = "/jax/compilation_cache/cache_hits"
 _hits = threading.local()
-_listening: list[bool] = []
 _listen_lock = threading.Lock()
 _bypass_lock = threading.Lock()
 # XLA:CPU options for every program the store compiles: the older (non-MLIR) fusion emitters
@@ -214,18 +213,26 @@ CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 _DUMP_OFF = {"xla_dump_hlo_as_text": False}  # the default, so the same code
 
 
+_PROBE = "/skeljax/listener_probe"
+
+
 def _count_hit(event: str, **_) -> None:
     if event == _CACHE_HIT:
         _hits.count = getattr(_hits, "count", 0) + 1
+    elif event == _PROBE:
+        _hits.heard = True
 
 
 def _jax_cache_hits() -> int:
     """JAX persistent-cache hits in this thread so far (JAX records the event in the compiling
-    thread; the listener is registered once per process)."""
+    thread). The listener is registered again whenever a probe event goes unheard: other code
+    may clear JAX's listeners (`jax.monitoring.clear_event_listeners`), and a hit then went
+    uncounted, so the store saved what JAX's cache served, a program that fails when loaded."""
     with _listen_lock:
-        if not _listening:
+        _hits.heard = False
+        jax.monitoring.record_event(_PROBE)
+        if not _hits.heard:
             jax.monitoring.register_event_listener(_count_hit)
-            _listening.append(True)
     return getattr(_hits, "count", 0)
 
 

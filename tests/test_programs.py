@@ -243,6 +243,33 @@ def test_a_compilation_served_by_jax_cache_is_compiled_afresh_before_it_is_saved
     np.testing.assert_array_equal(out.scaled, 2 * (x + 1))
 
 
+def test_jax_listeners_cleared_by_other_code_do_not_let_a_cache_served_program_be_saved(tmp_path):
+    """Other code may clear JAX's event listeners (a test did, then a stored program failed in
+    the CLI's warm path): the store registers its listener again and still saves a fresh
+    compilation that runs when loaded."""
+    if not _in_fresh_process("test_jax_listeners_cleared_by_other_code_do_not_let_a_cache_served_program_be_saved"):
+        return
+    from skeljax._batch import count_compilations
+
+    _jax_cache_in(tmp_path / "jax")
+    x, y = np.linspace(0, 1, 5), np.arange(3.0)
+    key = program_key("fn", x, y)
+    ProgramStore(tmp_path / "a").get(key, _fn, x, y)  # fills JAX's cache
+    with count_compilations():
+        pass
+    jax.monitoring.clear_event_listeners()
+    hits = _programs._jax_cache_hits()
+    store = ProgramStore(tmp_path / "b")
+    with count_compilations() as c:
+        store.get(key, _fn, x, y)  # JAX's cache serves it, then a fresh compilation is saved
+    assert _programs._jax_cache_hits() == hits + 1 and store.path(key).is_file()
+    assert c.count >= 1  # the compilation counter heard it too
+    loaded = ProgramStore(tmp_path / "b")
+    out = loaded.get(key, _fn, x, y)(x + 1, y)
+    assert loaded.stats.loaded == 1 and loaded.stats.rejected == 0 and loaded.stats.compiled == 0
+    np.testing.assert_array_equal(out.value, jax.jit(_fn)(x + 1, y).value)
+
+
 def test_threads_compiling_jax_cache_hits_at_once_save_runnable_programs(tmp_path):
     """`skeljax batch` may compile several buckets' programs in threads: JAX's cache is bypassed
     one compilation at a time, switched back on after, and every saved entry runs when loaded."""

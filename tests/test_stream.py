@@ -92,8 +92,8 @@ def test_no_recompilation_after_the_first_frame_and_bounded_state(clips):
         other = Stream(noisy.topology, options=OPTIONS, fps=noisy.fps)
         for i in range(5):
             other.push(noisy.positions[i], noisy.states[i], noisy.times[i])
-    finally:
-        jax.monitoring.clear_event_listeners()
+    finally:  # its own listener only: clearing them all would silence skeljax's
+        jax.monitoring.unregister_event_duration_listener(listener)
     assert events == []
     # The state is the fixed-size window, whatever the stream's length.
     assert jax.tree.map(np.shape, stream._state) == shapes
