@@ -369,16 +369,22 @@ def _first_solve(bucket, config, results, progress, cached) -> None:
 
 def _run_threads(buckets, config, results, workers: int, progress=None, cached=None):
     """Every clip of every bucket on a pool of threads (XLA runs each solve on the calling thread
-    and releases the GIL): one clip per bucket first, alone, so that each program compiles once."""
-    jobs = []
-    for key, items in buckets.items():
-        _first_solve((key, items), config, results, progress, (cached or {}).get(key))
-        topology, length = key
-        jobs.extend((index, clip, length, topology) for index, clip in items[1:])
+    and releases the GIL). Each bucket's first clip runs alone and compiles (or loads) its
+    program; the buckets' first clips come first in the queue, so that programs compile side by
+    side (XLA compiles with the GIL released), and a bucket's other clips are queued when its
+    first is done (`_first_solve` returns their futures), so no thread waits on a compilation."""
+    cached = cached or {}
     with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
-        futures = [pool.submit(_solve_one, i, c, n, config, t) for i, c, n, t in jobs]
-        for (index, *_), fut in zip(jobs, futures):
-            results[index] = fut.result()
+
+        def first_then_rest(key, items):
+            _first_solve((key, items), config, results, progress, cached.get(key))
+            topology, length = key
+            return [(index, pool.submit(_solve_one, index, clip, length, config, topology)) for index, clip in items[1:]]
+
+        firsts = [pool.submit(first_then_rest, key, items) for key, items in buckets.items()]
+        for first in firsts:
+            for index, fut in first.result():
+                results[index] = fut.result()
 
 
 def _run_vmap(items, length, config, topology, results, chunk, devices, progress=None):

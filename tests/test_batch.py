@@ -230,6 +230,31 @@ def test_loop_equals_single_refine_padding_and_topologies(data):
     assert [type(t) for t in threaded] == [type(r) for r in results]
 
 
+def test_threads_start_every_buckets_first_solve_at_once(data):
+    """With threads the buckets' first solves (which compile their programs) run side by side: the
+    first bucket's callback waits for the second bucket to start, which it could not if they ran
+    one after another; the results are the loop's."""
+    import threading
+
+    clips, _ = data
+    started, events = threading.Event(), []
+
+    def progress(ev):
+        events.append((ev["event"], ev.get("topology")))
+        if ev["event"] == "bucket":
+            if sum(e == "bucket" for e, _ in events) == 2:
+                started.set()
+            else:
+                assert started.wait(120), "the second bucket's first solve did not start meanwhile"
+
+    picked = [clips[0], clips[3], clips[1]]  # two topologies: two buckets
+    threaded = refine_batch(picked, TIGHT, strategy="threads", workers=2, progress=progress)
+    assert started.is_set() and [e for e, _ in events].count("ready") == 2
+    looped = refine_batch(picked, TIGHT, strategy="loop")
+    for t, r in zip(threaded, looped):
+        np.testing.assert_array_equal(t.positions, r.positions)
+
+
 def test_explicit_bucket_equals_unpadded(data):
     clips, single = data
     (r,) = refine_batch(clips[:1], TIGHT, bucket_sizes=[FRAMES])

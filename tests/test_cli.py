@@ -1,6 +1,7 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -188,3 +189,17 @@ def test_warnings_print_as_one_line_during_a_command_only(npz, monkeypatch):
     assert main(["info", str(npz)]) == 0
     assert seen == ["warning: a.csv: 3 timestamp(s) off the grid\n", "warning: DeprecationWarning: old\n"]
     assert warnings.formatwarning is before
+
+
+def test_the_batch_report_counts_overlapping_first_solves_once():
+    """Buckets' first solves run side by side in threads: the report's compile time is the wall
+    time while any ran (the union of their spans), not their sum."""
+    from skeljax._cli.batch import BatchReport
+
+    report = BatchReport(path=Path("report.json"), output_dir="out", format="npz", strategy="threads", config={}, version="",
+                         total_files=0)
+    report.compiled(4.0, 100, end=10.0)  # 6–10 s
+    report.compiled(3.0, 50, end=9.0)  # 6–9 s: inside the first
+    report.compiled(2.0, 60, end=11.0)  # 9–11 s: overlaps its end
+    report.compiled(1.0, 10, end=20.0)  # 19–20 s: apart
+    assert report.compile_seconds == pytest.approx(6.0) and report.compile_frames == 220

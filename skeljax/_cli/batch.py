@@ -348,9 +348,11 @@ class BatchReport:
     clips: int = 0
     frames: int = 0
     refine_seconds: float = 0.0
-    # Each bucket's first solve, which compiles (or loads) its program: seconds and frames.
+    # Each bucket's first solve, which compiles (or loads) its program: the wall time while one
+    # ran (first solves run side by side in threads: the union of their spans) and their frames.
     compile_seconds: float = 0.0
     compile_frames: int = 0
+    compile_spans: list = dataclasses.field(default_factory=list)
     cv_before: list = dataclasses.field(default_factory=list)
     cv_after: list = dataclasses.field(default_factory=list)
     swaps: dict = dataclasses.field(default_factory=dict)
@@ -391,6 +393,17 @@ class BatchReport:
             setattr(self, k, getattr(self, k) + partial[k])
         for group, frames in partial.get("swaps", {}).items():
             self.swaps[group] = self.swaps.get(group, 0) + frames
+
+    def compiled(self, seconds: float, frames: int, end: float | None = None) -> None:
+        """A bucket's first solve of `seconds` and `frames` ended at `end` (`perf_counter`; now)."""
+        end = time.perf_counter() if end is None else end
+        self.compile_spans.append((end - seconds, end))
+        self.compile_frames += frames
+        total, reach = 0.0, -float("inf")
+        for start, stop in sorted(self.compile_spans):
+            total += max(0.0, stop - max(start, reach))
+            reach = max(reach, stop)
+        self.compile_seconds = total
 
     def fail(self, file, stage: str, reason: str, **extra) -> None:
         self.failed.append({"file": str(file), "stage": stage, "reason": reason, **extra})
@@ -503,8 +516,7 @@ def _refine_files(pending, targets, fmt, config, strategy, report: BatchReport, 
 
     def on_event(ev: dict) -> None:
         if ev["event"] == "ready":  # a bucket's first solve: compiling or loading its program
-            report.compile_seconds += ev["seconds"]
-            report.compile_frames += ev["frames"]
+            report.compiled(ev["seconds"], ev["frames"])
         if progress is not None:
             progress(ev)
 
