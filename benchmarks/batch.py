@@ -6,12 +6,15 @@ distribution (log-normal, median 80 frames, clipped to 30–300 frames at 30 Hz)
 
 Strategies (all share one `RefineConfig()`; times after `block_until_ready`):
 
-- `refine` per clip, unpadded: what a user writes first. It compiles once per distinct length;
-  its warm time is measured on a random subset of 8 clips against the loop strategy on the same
-  clips (interleaved), and the whole set's is the loop's scaled by that ratio; its cold time is
-  `distinct lengths × measured compile time + warm time` (estimates, labelled so).
-- `refine_batch(strategy="loop")`: clips padded to length buckets, one compiled solve per bucket
-  shape, called once per clip.
+- `refine` per clip: what a user writes first. It pads each clip to its default bucket
+  (`_host.refine_length`: 16, 24, 32, 48, 64, 96, …) and compiles once per distinct bucket; its
+  warm time is measured on a random subset of 8 clips against the loop strategy on the same clips
+  (interleaved), and the whole set's is the loop's scaled by that ratio; its cold time is
+  `distinct buckets × the loop's compile time per program + warm time` (estimates, labelled so:
+  in this process its programs are mostly the loop's already).
+- `refine_batch(strategy="loop")`: clips padded to the length buckets of its default plan
+  (`BucketPlan`: a few buckets, chosen by compile and padding cost), one compiled solve per bucket
+  shape, called once per clip. The cache directory is a new, empty one, so "cold" compiles.
 - `refine_batch(strategy="threads")`: the loop's solves on 2 threads (one per core).
 - `refine_batch(strategy="vmap")`: one vmapped solve per bucket (chunks of ≤ 64 clips).
 - `refine_batch(strategy="vmap", chunk=8)`: smaller vmapped groups (less waiting for the slowest
@@ -33,6 +36,7 @@ import os
 import platform
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -89,7 +93,7 @@ def run_one(dtype: str, n_clips: int, seed: int) -> dict:
     import numpy as np
 
     import skeljax
-    from skeljax._batch import bucket_length, count_compilations, refine_batch
+    from skeljax._batch import BucketPlan, count_compilations, refine_batch
     from skeljax._metrics import mean_joint_error
 
     clips, clean = make_clips(n_clips, seed)
@@ -125,26 +129,29 @@ def run_one(dtype: str, n_clips: int, seed: int) -> dict:
     errs = [mean_joint_error(r.positions, c.positions) for r, c in zip(loop, clean) if hasattr(r, "positions")]
     raw_errs = [mean_joint_error(k.positions, c.positions) for k, c in zip(clips, clean)]
 
-    # Naive: `refine` per clip, unpadded (one compilation per distinct length). Measured on a random
-    # subset of 8 clips against the loop strategy on the same subset, interleaved.
+    # Naive: `refine` per clip (padded to its default bucket, one compilation per distinct bucket).
+    # Measured warm on a random subset of 8 clips against the loop strategy on the same subset,
+    # interleaved; its compilations are costed at the loop's compile time per program.
+    from skeljax._host import refine_length
+
     pick = np.random.default_rng(seed + 1).choice(len(clips), size=min(8, len(clips)), replace=False)
     subset = [clips[i] for i in pick]
     sub_frames = sum(c.n_frames for c in subset)
-    _, first, first_cpu = clock(lambda: [skeljax.refine(c, config) for c in subset])
+    clock(lambda: [skeljax.refine(c, config) for c in subset])
     naive_w = naive_c = loop_w = loop_c = float("inf")
     for _ in range(2):
         naive, w, c = clock(lambda: [skeljax.refine(c, config) for c in subset])
         naive_w, naive_c = min(naive_w, w), min(naive_c, c)
         _, w, c = clock(lambda: refine_batch(subset, config, strategy="loop"))
         loop_w, loop_c = min(loop_w, w), min(loop_c, c)
-    distinct = len({c.n_frames for c in clips})
-    n_sub_shapes = len({c.n_frames for c in subset})
-    compile_per_shape = (first - naive_w) / n_sub_shapes
+    distinct = len({refine_length(c.n_frames) for c in clips})
+    loop_row = rows["refine_batch loop"]
+    compile_per_shape = (loop_row["cold_s"] - loop_row["warm_s"]) / max(loop_row["compilations"], 1)
     # The whole set's naive time: the loop's, times the naive/loop ratio measured on the same clips.
-    naive_whole_w = rows["refine_batch loop"]["warm_s"] * naive_w / loop_w
-    naive_whole_c = rows["refine_batch loop"]["warm_cpu_s"] * naive_c / loop_c
+    naive_whole_w = loop_row["warm_s"] * naive_w / loop_w
+    naive_whole_c = loop_row["warm_cpu_s"] * naive_c / loop_c
     rows["naive"] = {
-        "strategy": "refine per clip, unpadded (estimated)",
+        "strategy": "refine per clip, default buckets (estimated)",
         "cold_s": distinct * compile_per_shape + naive_whole_w, "cold_cpu_s": None,
         "warm_s": naive_whole_w, "warm_cpu_s": naive_whole_c, "compilations": distinct,
         "converged": sum(r.converged for r in naive), "failed": None,
@@ -152,8 +159,9 @@ def run_one(dtype: str, n_clips: int, seed: int) -> dict:
         "note": f"refine per clip: random subset of {len(subset)} clips ({sub_frames} frames), warm "
                 f"{naive_w:.2f} s wall / {naive_c:.2f} s CPU against {loop_w:.2f} s / {loop_c:.2f} s for "
                 f"refine_batch loop on the same clips (the whole-set estimate scales the loop's time by that "
-                f"ratio); compile {compile_per_shape:.1f} s per distinct length, {distinct} distinct lengths in "
-                f"the whole set (its cold time: that many compilations + the warm estimate)",
+                f"ratio); {distinct} distinct default buckets in the whole set, each costed at the loop's "
+                f"{compile_per_shape:.1f} s per compiled program (its cold time: that many compilations + the "
+                f"warm estimate)",
         "subset_loop_warm_s": loop_w, "subset_loop_warm_cpu_s": loop_c, "subset_naive_warm_s": naive_w,
         "subset_naive_warm_cpu_s": naive_c, "subset_frames": sub_frames, "subset_clips": len(subset),
     }
@@ -163,8 +171,10 @@ def run_one(dtype: str, n_clips: int, seed: int) -> dict:
         r["frames_per_cpu_s_warm"] = frames / r["warm_cpu_s"]
         r["frames_per_s_cold"] = frames / r["cold_s"]
     lengths = [c.n_frames for c in clips]
-    buckets = sorted({bucket_length(c.n_frames) for c in clips})
-    padded = sum(bucket_length(c.n_frames) for c in clips)
+    # The buckets refine_batch's default plan chose for the cold runs (nothing stored yet).
+    sizes = BucketPlan().choose(lengths)
+    buckets = sorted(set(sizes))
+    padded = sum(sizes)
     return {
         "dtype": dtype,
         "clips": n_clips,
@@ -245,10 +255,11 @@ def conclusions(report: dict) -> list[str]:
             f"- {run['dtype']}: fastest warm is **{best['strategy']}** ({best['frames_per_s_warm']:.0f} frames/s); "
             f"threads/loop = {threads['frames_per_s_warm'] / loop['frames_per_s_warm']:.2f}×, "
             f"loop/vmap(64) = {loop['frames_per_s_warm'] / vmap['frames_per_s_warm']:.1f}×. "
-            f"Padding to buckets costs {naive['subset_loop_warm_s'] / naive['subset_naive_warm_s'] - 1:+.0%} "
-            f"of solve time on the same clips ({run['padding_fraction']:.0%} padded frames) but saves "
-            f"{naive['compilations'] - loop['compilations']} compilations: cold, the whole set takes "
-            f"{loop['cold_s']:.0f} s with buckets against ≈ {naive['cold_s']:.0f} s unpadded."
+            f"On the same clips the loop over the batch's buckets takes "
+            f"{naive['subset_loop_warm_s'] / naive['subset_naive_warm_s']:.2f}× the warm time of `refine` per clip "
+            f"over its default buckets ({run['padding_fraction']:.0%} padded frames in the batch's); cold, the "
+            f"whole set takes {loop['cold_s']:.0f} s with the batch's {loop['compilations']} compilations against "
+            f"≈ {naive['cold_s']:.0f} s for `refine` per clip ({naive['compilations']} default buckets)."
         )
     out += [
         "- `threads` reuses the programs the loop row compiled (the same jitted solve), so its cold "
@@ -285,10 +296,13 @@ def main(argv=None) -> int:
     info = machine()
     runs = []
     for dtype in (("float64", "float32") if args.dtype == "both" else (args.dtype,)):
-        out = subprocess.run(
-            [sys.executable, __file__, "--json-only", "--dtype", dtype, "--clips", str(args.clips), "--seed", str(args.seed)],
-            check=True, stdout=subprocess.PIPE, text=True,
-        )
+        # An empty cache directory per run, so that "cold" compiles (the program store and JAX's
+        # cache would otherwise serve programs of earlier runs).
+        with tempfile.TemporaryDirectory() as cache:
+            out = subprocess.run(
+                [sys.executable, __file__, "--json-only", "--dtype", dtype, "--clips", str(args.clips), "--seed", str(args.seed)],
+                check=True, stdout=subprocess.PIPE, text=True, env=dict(os.environ, SKELJAX_CACHE_DIR=cache),
+            )
         runs.append(json.loads(out.stdout.strip().splitlines()[-1]))
         print(f"{dtype}: done", file=sys.stderr)
     report = {"machine": info, "runs": runs}

@@ -218,16 +218,23 @@ def _jax_cache_in(directory) -> None:
     jax_cache.reset_cache()
 
 
+def _jax_cache_holding_fn(tmp_path):
+    """JAX's cache in `tmp_path/jax`, filled with `_fn`'s program by a store in `tmp_path/a`:
+    `(x, y, key)`, its arguments and key."""
+    _jax_cache_in(tmp_path / "jax")
+    x, y = np.linspace(0, 1, 5), np.arange(3.0)
+    key = program_key("fn", x, y)
+    ProgramStore(tmp_path / "a").get(key, _fn, x, y)
+    return x, y, key
+
+
 def test_a_compilation_served_by_jax_cache_is_compiled_afresh_before_it_is_saved(tmp_path):
     """XLA:CPU drops kernels when it serialises an executable it deserialised (what JAX's cache
     returns on a hit): the copy loads, then fails with "Function reduce_add_fusion not found"
     (`benchmarks/program_store_repro.py`). The store must save a fresh compilation instead."""
     if not _in_fresh_process("test_a_compilation_served_by_jax_cache_is_compiled_afresh_before_it_is_saved"):
         return
-    _jax_cache_in(tmp_path / "jax")
-    x, y = np.linspace(0, 1, 5), np.arange(3.0)
-    key = program_key("fn", x, y)
-    ProgramStore(tmp_path / "a").get(key, _fn, x, y)  # fills JAX's cache
+    x, y, key = _jax_cache_holding_fn(tmp_path)
     hits = _programs._jax_cache_hits()
     entries = sorted((tmp_path / "jax").iterdir())
     store = ProgramStore(tmp_path / "b")
@@ -251,10 +258,7 @@ def test_jax_listeners_cleared_by_other_code_do_not_let_a_cache_served_program_b
         return
     from skeljax._batch import count_compilations
 
-    _jax_cache_in(tmp_path / "jax")
-    x, y = np.linspace(0, 1, 5), np.arange(3.0)
-    key = program_key("fn", x, y)
-    ProgramStore(tmp_path / "a").get(key, _fn, x, y)  # fills JAX's cache
+    x, y, key = _jax_cache_holding_fn(tmp_path)
     with count_compilations():
         pass
     jax.monitoring.clear_event_listeners()
