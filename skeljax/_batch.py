@@ -372,7 +372,7 @@ def _run_threads(buckets, config, results, workers: int, progress=None, cached=N
     and releases the GIL). Each bucket's first clip runs alone and compiles (or loads) its
     program; the buckets' first clips come first in the queue, so that programs compile side by
     side (XLA compiles with the GIL released), and a bucket's other clips are queued when its
-    first is done (`_first_solve` returns their futures), so no thread waits on a compilation."""
+    first is done (by the job that ran it), so no thread waits on a compilation."""
     cached = cached or {}
     with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
 

@@ -332,6 +332,12 @@ class ProgramStore:
         self._locks: dict[str, threading.Lock] = {}
         self._lock = threading.Lock()
 
+    def _count(self, **increments) -> None:
+        """Add to `stats` (threads may compile or load at once)."""
+        with self._lock:
+            for name, value in increments.items():
+                setattr(self.stats, name, getattr(self.stats, name) + value)
+
     def path(self, key: str) -> Path:
         return self.directory / f"{key}.bin"
 
@@ -355,8 +361,7 @@ class ProgramStore:
             if program is None:
                 start = time.perf_counter()
                 program, compiled = compile_program(fn, *args, fresh=True)
-                self.stats.compiled += 1
-                self.stats.compile_seconds += time.perf_counter() - start
+                self._count(compiled=1, compile_seconds=time.perf_counter() - start)
                 if compiled is not None:
                     self._save(key, compiled, program.template)
             self._memory[key] = program
@@ -364,13 +369,12 @@ class ProgramStore:
 
     def _recompile(self, key: str, fn: Callable, args) -> Any:
         """A loaded program failed to run: drop its file and compile it here (not saved again)."""
-        self.stats.rejected += 1
+        self._count(rejected=1)
         with contextlib.suppress(OSError):
             self.path(key).unlink()
         start = time.perf_counter()
         _, compiled = compile_program(fn, *args)
-        self.stats.compiled += 1
-        self.stats.compile_seconds += time.perf_counter() - start
+        self._count(compiled=1, compile_seconds=time.perf_counter() - start)
         return compiled
 
     def template(self, key: str) -> Any:
@@ -401,10 +405,9 @@ class ProgramStore:
 
             compiled = serialize_executable.deserialize_and_load(entry["executable"], entry["in_tree"], entry["out_tree"])
         except Exception:  # noqa: BLE001 (a corrupt or foreign entry: compile instead, and overwrite it)
-            self.stats.rejected += 1
+            self._count(rejected=1)
             return None
-        self.stats.loaded += 1
-        self.stats.load_seconds += time.perf_counter() - start
+        self._count(loaded=1, load_seconds=time.perf_counter() - start)
         with contextlib.suppress(OSError):
             os.utime(path)  # recently used: pruned last
         return compiled, entry["template"]
@@ -416,7 +419,7 @@ class ProgramStore:
         try:
             template = pickle.loads(loaded[1])
         except Exception:  # noqa: BLE001 (a class that moved or no longer exists: compile afresh)
-            self.stats.rejected += 1
+            self._count(rejected=1)
             return None
         return Program(loaded[0], template)
 
