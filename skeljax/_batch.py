@@ -40,6 +40,7 @@ from ._clip import Clip
 from ._config import RefineConfig
 from ._host import MIN_BUCKET as MIN_BUCKET
 from ._host import default_bucket as default_bucket
+from ._programs import LISTENER_PROBE
 from ._refine import (
     ClipArrays,
     Refined,
@@ -189,7 +190,6 @@ def default_strategy() -> str:
 _COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
 _counters: list[CompileCounter] = []
 _counter_lock = threading.Lock()
-_PROBE = "/skeljax/listener_probe"
 _heard: list[bool] = []
 
 
@@ -202,7 +202,7 @@ class CompileCounter:
 
 
 def _on_event(event: str, duration_secs: float, **kwargs) -> None:
-    if event == _PROBE:
+    if event == LISTENER_PROBE:
         _heard.append(True)
     if event != _COMPILE_EVENT:
         return
@@ -219,7 +219,7 @@ def count_compilations() -> Iterator[CompileCounter]:
     with _counter_lock:
         # Registered again if a probe goes unheard (other code may clear JAX's listeners).
         _heard.clear()
-        jax.monitoring.record_event_duration_secs(_PROBE, 0.0)
+        jax.monitoring.record_event_duration_secs(LISTENER_PROBE, 0.0)
         if not _heard:
             jax.monitoring.register_event_duration_secs_listener(_on_event)
         counter = CompileCounter()

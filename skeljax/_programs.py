@@ -213,13 +213,15 @@ CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 _DUMP_OFF = {"xla_dump_hlo_as_text": False}  # the default, so the same code
 
 
-_PROBE = "/skeljax/listener_probe"
+# An event sent to see whether a listener of ours is still registered (`_jax_cache_hits`,
+# `_batch.count_compilations`): other code may clear JAX's listeners.
+LISTENER_PROBE = "/skeljax/listener_probe"
 
 
 def _count_hit(event: str, **_) -> None:
     if event == _CACHE_HIT:
         _hits.count = getattr(_hits, "count", 0) + 1
-    elif event == _PROBE:
+    elif event == LISTENER_PROBE:
         _hits.heard = True
 
 
@@ -230,7 +232,7 @@ def _jax_cache_hits() -> int:
     uncounted, so the store saved what JAX's cache served, a program that fails when loaded."""
     with _listen_lock:
         _hits.heard = False
-        jax.monitoring.record_event(_PROBE)
+        jax.monitoring.record_event(LISTENER_PROBE)
         if not _hits.heard:
             jax.monitoring.register_event_listener(_count_hit)
     return getattr(_hits, "count", 0)

@@ -348,9 +348,8 @@ class BatchReport:
     clips: int = 0
     frames: int = 0
     refine_seconds: float = 0.0
-    # Each bucket's first solve, which compiles (or loads) its program: the wall time while one
-    # ran (first solves run side by side in threads: the union of their spans) and their frames.
-    compile_seconds: float = 0.0
+    # Each bucket's first solve, which compiles (or loads) its program: its span (`perf_counter`
+    # start and end) and frames; `compile_seconds` is the wall time while one ran.
     compile_frames: int = 0
     compile_spans: list = dataclasses.field(default_factory=list)
     cv_before: list = dataclasses.field(default_factory=list)
@@ -399,11 +398,16 @@ class BatchReport:
         end = time.perf_counter() if end is None else end
         self.compile_spans.append((end - seconds, end))
         self.compile_frames += frames
+
+    @property
+    def compile_seconds(self) -> float:
+        """The wall time while a bucket's first solve ran: the union of their spans (first solves
+        run side by side in threads)."""
         total, reach = 0.0, -float("inf")
         for start, stop in sorted(self.compile_spans):
             total += max(0.0, stop - max(start, reach))
             reach = max(reach, stop)
-        self.compile_seconds = total
+        return total
 
     def fail(self, file, stage: str, reason: str, **extra) -> None:
         self.failed.append({"file": str(file), "stage": stage, "reason": reason, **extra})
