@@ -12,6 +12,9 @@ On XLA:CPU three patterns of the earlier code cost more than the arithmetic arou
   is three pads). Now `AccelerationTerm.energy` forms `2·Dᵀ(m·Dx)` by concatenation
   (`masked_acceleration_energy`, a `custom_jvp`, so forward and reverse derivatives of any order
   still work).
+- **a robust loss through its square-rooted residual** (`Σ |r_b·sqrt(ρ(s)/s)|²`, a square root,
+  a division and their derivatives per block). Now `AbstractRobust.energy` sums `ρ(s)` in closed
+  form (`AbstractRobust.loss`); the residual form stays for the structured solvers.
 
 The earlier forms are rebuilt here as subclasses of today's terms (`_Indexed…`), so both run in one
 process, on the same prepared clip, alternating (`--rounds`). Each time is the median over
@@ -40,7 +43,7 @@ LOOP = 50
 
 
 def _earlier_terms():
-    """The default terms' earlier forms (before 2026-12-17), as subclasses of today's."""
+    """The default terms' earlier forms (before 2026-12-17; the robust loss before 0.5.5), as subclasses of today's."""
     import jax.numpy as jnp
 
     from skeljax._energy import AbstractTerm, AccelerationTerm, Huber, SymmetricBoneLengthTerm
@@ -71,9 +74,19 @@ def _earlier_terms():
             r = self.term.residuals(y, data)
             return r * jnp.sqrt(self.ratio(jnp.sum(r * r, axis=-1, keepdims=True)))
 
+        def energy(self, y, data):  # through the residuals, as before the closed-form ρ
+            return AbstractTerm.energy(self, y, data)
+
     class _IndexedAcceleration(AccelerationTerm):
         def energy(self, y, data):
             return AbstractTerm.energy(self, y, data)
+
+    class _ResidualFormHuber(Huber):
+        def energy(self, y, data):  # today's residuals, squared: the robust energy before 0.5.5
+            return AbstractTerm.energy(self, y, data)
+
+    def residual_rho(term):
+        return _ResidualFormHuber(term=term.term, scale=term.scale) if type(term) is Huber else term
 
     def earlier(term):
         if type(term) is SymmetricBoneLengthTerm:
@@ -84,7 +97,7 @@ def _earlier_terms():
             return _IndexedAcceleration(weight=term.weight, name=term.name)
         return term
 
-    return earlier
+    return earlier, residual_rho
 
 
 def main(argv=None) -> int:
@@ -106,7 +119,7 @@ def main(argv=None) -> int:
     from skeljax._refine import ClipArrays, prepare
     from skeljax._solve import _lengths, _reduced_energy, preconditioner
 
-    earlier = _earlier_terms()
+    earlier, residual_rho = _earlier_terms()
     config = skeljax.RefineConfig()
     t_start = time.perf_counter()
 
@@ -139,7 +152,8 @@ def main(argv=None) -> int:
         clip = synth.corrupt(clean.frames(slice(0, n)), "moderate", seed=0).clip
         prepared = eqx.filter_jit(prepare)(ClipArrays.from_clip(clip, dtype="float32"), config, clip.topology)
         x0, data, y0 = prepared.y0[0], prepared.data, prepared.y0
-        forms = {"now": config.terms, "earlier": tuple(earlier(t) for t in config.terms)}
+        forms = {"now": config.terms, "earlier": tuple(earlier(t) for t in config.terms),
+                 "residual rho": tuple(residual_rho(t) for t in config.terms)}
         precond = eqx.filter_jit(preconditioner)(config.terms, y0, data)
 
         def cases(terms):
@@ -161,10 +175,11 @@ def main(argv=None) -> int:
         programs = {form: cases(terms) for form, terms in forms.items()}
         # The two forms agree (value and gradient), so the comparison is of the same function.
         for name, (run_now, a_now) in programs["now"].items():
-            run_then, a_then = programs["earlier"][name]
-            v_now, v_then = run_now(*a_now), run_then(*a_then)
-            if not np.isclose(float(v_now), float(v_then), rtol=1e-4):
-                raise SystemExit(f"{name}: the forms disagree ({float(v_now)} against {float(v_then)})")
+            for form in ("earlier", "residual rho"):
+                run_then, a_then = programs[form][name]
+                v_now, v_then = run_now(*a_now), run_then(*a_then)
+                if not np.isclose(float(v_now), float(v_then), rtol=1e-4):
+                    raise SystemExit(f"{name}: the {form} form disagrees ({float(v_now)} against {float(v_then)})")
         times = {form: {name: [] for name in programs[form]} for form in forms}
         for _ in range(args.rounds):
             for form in forms:
@@ -173,9 +188,13 @@ def main(argv=None) -> int:
         for name in programs["now"]:
             now = float(np.median(times["now"][name]))
             then = float(np.median(times["earlier"][name]))
+            rho = float(np.median(times["residual rho"][name]))
             rows.append({"frames": n, "case": name, "now_ms": now, "earlier_ms": then, "ratio": now / then,
-                         "now_rounds_ms": times["now"][name], "earlier_rounds_ms": times["earlier"][name]})
-            print(f"{n:6d} {name:18s} now {now:7.3f} ms  earlier {then:7.3f} ms  ratio {now / then:.2f}", flush=True)
+                         "residual_rho_ms": rho, "ratio_residual_rho": now / rho,
+                         "now_rounds_ms": times["now"][name], "earlier_rounds_ms": times["earlier"][name],
+                         "residual_rho_rounds_ms": times["residual rho"][name]})
+            print(f"{n:6d} {name:18s} now {now:7.3f} ms  earlier {then:7.3f} ms  ratio {now / then:.2f}  "
+                  f"residual-form rho {rho:7.3f} ms  ratio {now / rho:.2f}", flush=True)
 
     wall = time.perf_counter() - t_start
     meta = {
@@ -195,11 +214,15 @@ def main(argv=None) -> int:
         f"calls of a jitted loop of {LOOP} evaluations, per evaluation. See the script's docstring for what "
         "changed.",
         "",
-        "| frames | value and gradient of | now ms | earlier ms | now / earlier |",
-        "|---:|---|---:|---:|---:|",
+        "`residual ρ`: today's terms with the robust loss's energy formed from its square-rooted residuals "
+        "(as before 0.5.5), the closed-form `ρ` alone.",
+        "",
+        "| frames | value and gradient of | now ms | earlier ms | now / earlier | residual ρ ms | now / residual ρ |",
+        "|---:|---|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
-        lines.append(f"| {r['frames']} | {r['case']} | {r['now_ms']:.3f} | {r['earlier_ms']:.3f} | {r['ratio']:.2f} |")
+        lines.append(f"| {r['frames']} | {r['case']} | {r['now_ms']:.3f} | {r['earlier_ms']:.3f} | {r['ratio']:.2f} "
+                     f"| {r['residual_rho_ms']:.3f} | {r['ratio_residual_rho']:.2f} |")
     (args.out / "energy_speed.md").write_text("\n".join(lines) + "\n")
     return 0
 

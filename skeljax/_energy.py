@@ -488,6 +488,12 @@ class AbstractRobust(AbstractTerm):
     def ratio(self, s: Float[Array, "*blocks"]) -> Float[Array, "*blocks"]:
         """`ρ(s)/s`, finite at `s = 0` (where it is 1)."""
 
+    def loss(self, s: Float[Array, "*blocks"]) -> Float[Array, "*blocks"]:
+        """`ρ(s)` itself (default `s · ratio(s)`). A loss that overrides it with its closed form
+        makes the energy's value and gradient cheaper: the energy is `weight · Σ ρ(|r_b|²)`, so
+        it needs neither the square-rooted residual nor its derivative."""
+        return s * self.ratio(s)
+
     @abc.abstractmethod
     def derivative(self, s: Float[Array, "*blocks"]) -> Float[Array, "*blocks"]:
         """`ρ'(s)`: the reweighting of the block (IRLS), for the preconditioner."""
@@ -495,6 +501,11 @@ class AbstractRobust(AbstractTerm):
     def residuals(self, y, data):
         r = self.term.residuals(y, data)
         return scale_last(r, jnp.sqrt(self.ratio(sum_squares(r, keepdims=True))))
+
+    def energy(self, y, data):
+        # `weight · Σ |residuals|²` without the square root: Huber's value and gradient in 0.38×
+        # the time at 300 frames (benchmarks/results/energy_speed.md).
+        return self.weight * jnp.sum(self.loss(sum_squares(self.term.residuals(y, data))))
 
     def curvature(self, y, data):
         inner = self.term.curvature(y, data)
@@ -519,6 +530,10 @@ class Huber(AbstractRobust):
         safe = jnp.maximum(s, self.scale**2)
         return jnp.where(s <= self.scale**2, 1.0, (2.0 * self.scale * jnp.sqrt(safe) - self.scale**2) / safe)
 
+    def loss(self, s):
+        safe = jnp.maximum(s, self.scale**2)
+        return jnp.where(s <= self.scale**2, s, 2.0 * self.scale * jnp.sqrt(safe) - self.scale**2)
+
     def derivative(self, s):
         safe = jnp.maximum(s, self.scale**2)
         return jnp.where(s <= self.scale**2, 1.0, self.scale / jnp.sqrt(safe))
@@ -536,6 +551,10 @@ class Cauchy(AbstractRobust):
         # log1p(x)/x, with its series near 0.
         return jnp.where(x < 1e-6, 1.0 - 0.5 * x, jnp.log1p(x) / jnp.maximum(x, 1e-6))
 
+    def loss(self, s):
+        c2 = self.scale**2
+        return c2 * jnp.log1p(s / c2)
+
     def derivative(self, s):
         return 1.0 / (1.0 + s / self.scale**2)
 
@@ -550,6 +569,10 @@ class GemanMcClure(AbstractRobust):
     def ratio(self, s):
         c2 = self.scale**2
         return c2 / (s + c2)
+
+    def loss(self, s):
+        c2 = self.scale**2
+        return s * c2 / (s + c2)
 
     def derivative(self, s):
         c2 = self.scale**2

@@ -138,6 +138,23 @@ def test_robust_losses_are_quadratic_near_zero_and_grow_slower_far_away():
     assert huber.name == "observation" and float(huber.weight) == pytest.approx(0.2)
 
 
+@pytest.mark.parametrize("cls", [skeljax.Huber, skeljax.Cauchy, skeljax.GemanMcClure])
+def test_robust_energy_in_closed_form_equals_its_residual_form(cls, prepared):
+    # The energy sums ρ(|r_b|²) directly; the structured solvers square-root it into residuals.
+    # Both must be one function, its gradient included, on either side of the loss's scale.
+    data = prepared.data
+    term = cls(skeljax.ObservationTerm(0.3), scale=0.01)
+    y = (prepared.y0[0] + 0.02 * jnp.cos(jnp.arange(prepared.y0[0].size).reshape(prepared.y0[0].shape)),
+         prepared.y0[1])
+    s = jnp.asarray([0.0, 1e-6, 1e-4, 1e-2, 4.0])
+    np.testing.assert_allclose(np.asarray(term.loss(s)), np.asarray(s * term.ratio(s)), rtol=1e-12, atol=1e-18)
+    by_residuals = lambda x: term.weight * jnp.sum(term.residuals((x, y[1]), data) ** 2)
+    closed = lambda x: term.energy((x, y[1]), data)
+    assert float(closed(y[0])) == pytest.approx(float(by_residuals(y[0])), rel=1e-12)
+    np.testing.assert_allclose(np.asarray(jax.grad(closed)(y[0])), np.asarray(jax.grad(by_residuals)(y[0])),
+                               rtol=1e-9, atol=1e-14)
+
+
 def test_huber_data_term_resists_gross_outliers():
     clean, clip = noisy_clip(60, sigma=0.005)
     pos = clip.positions.copy()
