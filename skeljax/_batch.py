@@ -362,9 +362,10 @@ def _first_solve(bucket, config, results, progress, cached) -> None:
     index, clip = items[0]
     _notify(progress, event="bucket", topology=topology.name, length=length, clips=len(items), cached=cached)
     start = time.perf_counter()
-    results[index] = _solve_one(index, clip, length, config, topology)
+    outcome = _solve_one(index, clip, length, config, topology)
     _notify(progress, event="ready", topology=topology.name, length=length, cached=cached,
             seconds=time.perf_counter() - start, frames=clip.n_frames)
+    results[index] = outcome  # reports the clip done after its bucket's "ready"
 
 
 def _run_threads(buckets, config, results, workers: int, progress=None, cached=None):

@@ -249,7 +249,10 @@ def test_threads_start_every_buckets_first_solve_at_once(data):
 
     picked = [clips[0], clips[3], clips[1]]  # two topologies: two buckets
     threaded = refine_batch(picked, TIGHT, strategy="threads", workers=2, progress=progress)
-    assert started.is_set() and [e for e, _ in events].count("ready") == 2
+    kinds = [e for e, _ in events]
+    assert started.is_set() and kinds.count("ready") == 2
+    # A bucket's first clip is reported done after its bucket's "ready" line, not before it.
+    assert kinds.index("ready") < kinds.index("clip")
     looped = refine_batch(picked, TIGHT, strategy="loop")
     for t, r in zip(threaded, looped):
         np.testing.assert_array_equal(t.positions, r.positions)

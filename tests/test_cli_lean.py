@@ -101,8 +101,8 @@ def test_a_warm_refine_runs_the_stored_program_bit_for_bit_and_any_miss_takes_th
     assert cli_main([*refine, str(tmp_path / "full.npz")]) == 0  # compiles; writes the records
     full, err = capsys.readouterr()
     # It says so at once, on stderr (stdout is the same whether compiled or loaded).
-    assert err.splitlines() == ["body 0: compiling the solver for 24 frames (once per machine and clip length; "
-                                "later runs load it)…"]
+    assert err.splitlines() == ["body 0: compiling the solver for 24 frames (the 24-frame bucket; once per machine "
+                                "and length bucket; later runs load it)…"]
     records = store_on / "cli"
     assert len(list(records.glob("*.npz"))) == 1 and len(list(records.glob("*.json"))) == 1
 

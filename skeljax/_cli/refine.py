@@ -92,14 +92,17 @@ def _refine_one(args, clip, config):
     import sys
 
     from .._errors import InputError
+    from .._host import refine_length
     from .._refine import program_cached, refine
 
     body = _body(clip)
     if program_cached(clip, config) is False:
         # The first run on a machine compiles for ~10 s: say so at once (stderr, so stdout stays
         # the same whether the program was compiled or loaded).
-        print(f"body {body}: compiling the solver for {clip.n_frames} frames (once per machine and clip "
-              f"length; later runs load it)…", file=sys.stderr, flush=True)
+        # A program serves a whole length bucket (`refine_length`): name the bucket, so that a user
+        # sees why a clip of another length in it does not compile again.
+        print(f"body {body}: compiling the solver for {clip.n_frames} frames (the {refine_length(clip.n_frames)}-frame "
+              f"bucket; once per machine and length bucket; later runs load it)…", file=sys.stderr, flush=True)
     try:
         return refine(clip, config)
     except ValueError as e:  # e.g. an empty track, timestamps going back, dense BFGS on a long clip
