@@ -92,7 +92,7 @@ def _refine_one(args, clip, config):
     import sys
 
     from .._errors import InputError
-    from .._host import refine_length
+    from .._host import MAX_PADDED_REFINE, refine_length
     from .._refine import program_cached, refine
 
     body = _body(clip)
@@ -101,8 +101,10 @@ def _refine_one(args, clip, config):
         # the same whether the program was compiled or loaded).
         # A program serves a whole length bucket (`refine_length`): name the bucket, so that a user
         # sees why a clip of another length in it does not compile again.
-        print(f"body {body}: compiling the solver for {clip.n_frames} frames (the {refine_length(clip.n_frames)}-frame "
-              f"bucket; once per machine and length bucket; later runs load it)…", file=sys.stderr, flush=True)
+        serves = (f"the {refine_length(clip.n_frames)}-frame bucket; once per machine and length bucket"
+                  if clip.n_frames <= MAX_PADDED_REFINE else "unpadded; once per machine and clip length")
+        print(f"body {body}: compiling the solver for {clip.n_frames} frames ({serves}; later runs load it)…",
+              file=sys.stderr, flush=True)
     try:
         return refine(clip, config)
     except ValueError as e:  # e.g. an empty track, timestamps going back, dense BFGS on a long clip
