@@ -106,6 +106,8 @@ BRACKETS = {
     "bracket[StraddleLevel]": (search.Bracket(level=search.StraddleLevel()), ("gcv", "block_holdout"),
                                "block_holdout"),
     "bracket[OverLevel]": (search.Bracket(level=search.OverLevel()), ("gcv", "block_holdout"), "block_holdout"),
+    "bracket[OverUnlessStraddledLevel]": (search.Bracket(level=search.OverUnlessStraddledLevel()),
+                                          ("gcv", "block_holdout"), "block_holdout"),
 }
 # Significance levels of the `SignificancePick` rules reported beside every candidate's minimum.
 ALPHAS = (0.05, 0.2)

@@ -98,6 +98,7 @@ __all__ = [
     "MidpointLevel",
     "MinimumPick",
     "OverLevel",
+    "OverUnlessStraddledLevel",
     "PointHoldout",
     "Scored",
     "SignificancePick",
@@ -613,6 +614,17 @@ class OverLevel(AbstractBracketLevel):
         return int(high)
 
 
+class OverUnlessStraddledLevel(AbstractBracketLevel):
+    """`OverLevel`, except that a move `under` contradicts is not taken: where the two minima lie
+    on opposite sides of the config's index (neither at it), the config's. Each criterion is biased
+    in its own direction; minima on opposite sides, in the reverse of those biases, bound nothing."""
+
+    def level(self, low, high, default):
+        if (low - default) * (high - default) < 0:
+            return int(default)
+        return OverLevel().level(low, high, default)
+
+
 # `Bracket`'s rule for its weight's level (measured: benchmarks/results/lambda_selection*.md).
 DEFAULT_BRACKET_LEVEL: AbstractBracketLevel = OverLevel()
 
@@ -638,8 +650,9 @@ class Bracket(AbstractCriterion):
     denoising the observed frames). `level` (an `AbstractBracketLevel`, from the two minima's grid
     indices along `weight`: `bracket_level`) sets the weight's level: `OverLevel` (default) takes
     `over`'s, shortened to `under`'s where that lies on the same side of the config's and nearer
-    to it; `StraddleLevel` keeps the config's when the minima straddle it; `MidpointLevel`, the
-    rule of 0.3.0, their mean. Within that level the other weights are `over`'s pick (its
+    to it; `StraddleLevel` keeps the config's when the minima straddle it;
+    `OverUnlessStraddledLevel`, `OverLevel`'s unless they lie on opposite sides of it;
+    `MidpointLevel`, the rule of 0.3.0, their mean. Within that level the other weights are `over`'s pick (its
     `default_pick`, anchored at the config's weights there). Value: `over`'s at that level, NaN
     elsewhere. Needs both criteria's solves (with `GCV`: its Hutchinson probes); a grid without
     `weight` as an axis reduces it to `over`. A rule measured on the benchmark clips

@@ -121,19 +121,22 @@ def test_search_command_checks_the_pick_level(tmp_path):
 
 def test_bracket_level_rules():
     mid, straddle, over = search.MidpointLevel(), search.StraddleLevel(), search.OverLevel()
+    guarded = search.OverUnlessStraddledLevel()
     # (under's minimum, over's, the default) → each rule's level
     cases = {
-        (0, 4, 2): (2, 2, 4),  # straddled
-        (0, 3, 2): (2, 2, 3),  # straddled, mean 1.5 rounded towards the default
-        (0, 3, 0): (1, 0, 3),  # one at the default
-        (2, 0, 2): (1, 2, 0),  # under at the default: over decides
-        (1, 0, 2): (1, 1, 1),  # both below, under nearer: mean 0.5 rounded up; under's end
-        (0, 1, 2): (1, 1, 1),  # both below, over nearer
-        (0, 0, 2): (0, 0, 0),
-        (4, 3, 0): (3, 3, 3),  # both above: mean 3.5 rounded down; the nearer end
+        (0, 4, 2): (2, 2, 4, 2),  # straddled
+        (0, 3, 2): (2, 2, 3, 2),  # straddled, mean 1.5 rounded towards the default
+        (4, 1, 2): (2, 2, 1, 2),  # straddled the other way
+        (0, 3, 0): (1, 0, 3, 3),  # one at the default
+        (2, 0, 2): (1, 2, 0, 0),  # under at the default: over decides
+        (1, 0, 2): (1, 1, 1, 1),  # both below, under nearer: mean 0.5 rounded up; under's end
+        (0, 1, 2): (1, 1, 1, 1),  # both below, over nearer
+        (0, 0, 2): (0, 0, 0, 0),
+        (4, 3, 0): (3, 3, 3, 3),  # both above: mean 3.5 rounded down; the nearer end
     }
     for (lo, hi, d), want in cases.items():
-        assert (mid.level(lo, hi, d), straddle.level(lo, hi, d), over.level(lo, hi, d)) == want, (lo, hi, d)
+        got = (mid.level(lo, hi, d), straddle.level(lo, hi, d), over.level(lo, hi, d), guarded.level(lo, hi, d))
+        assert got == want, (lo, hi, d)
     under = np.array([[1.0, 2.0, 3.0, 4.0, 5.0]] * 3)  # minimum at λ_accel index 0
     high = np.array([[5.0, 4.0, 3.0, 1.0, 2.0]] * 3)  # at index 3
     assert search.bracket_level(under, high, axis=1, default=0, rule=mid) == 1
