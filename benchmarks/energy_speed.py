@@ -42,8 +42,10 @@ HERE = Path(__file__).resolve().parent
 LOOP = 50
 
 
-def _earlier_terms():
-    """The default terms' earlier forms (before 2026-12-17; the robust loss before 0.5.5), as subclasses of today's."""
+def _term_forms():
+    """Two maps of a default term to an earlier form of it (subclasses of today's): `earlier`, every
+    change listed above undone (before 2026-12-17; the robust loss before 0.5.5), and
+    `residual_rho`, only the closed-form robust loss undone."""
     import jax.numpy as jnp
 
     from skeljax._energy import AbstractTerm, AccelerationTerm, Huber, SymmetricBoneLengthTerm
@@ -69,20 +71,17 @@ def _earlier_terms():
             den = jax.ops.segment_sum(jnp.ones_like(per_bone), group, num_segments=data.n_groups)
             return num / den
 
-    class _IndexedHuber(Huber):
+    class _ResidualFormHuber(Huber):
+        def energy(self, y, data):  # the residuals, squared: the robust energy before 0.5.5
+            return AbstractTerm.energy(self, y, data)
+
+    class _IndexedHuber(_ResidualFormHuber):
         def residuals(self, y, data):
             r = self.term.residuals(y, data)
             return r * jnp.sqrt(self.ratio(jnp.sum(r * r, axis=-1, keepdims=True)))
 
-        def energy(self, y, data):  # through the residuals, as before the closed-form ρ
-            return AbstractTerm.energy(self, y, data)
-
     class _IndexedAcceleration(AccelerationTerm):
         def energy(self, y, data):
-            return AbstractTerm.energy(self, y, data)
-
-    class _ResidualFormHuber(Huber):
-        def energy(self, y, data):  # today's residuals, squared: the robust energy before 0.5.5
             return AbstractTerm.energy(self, y, data)
 
     def residual_rho(term):
@@ -119,7 +118,7 @@ def main(argv=None) -> int:
     from skeljax._refine import ClipArrays, prepare
     from skeljax._solve import _lengths, _reduced_energy, preconditioner
 
-    earlier, residual_rho = _earlier_terms()
+    earlier, residual_rho = _term_forms()
     config = skeljax.RefineConfig()
     t_start = time.perf_counter()
 
