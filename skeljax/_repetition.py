@@ -36,7 +36,8 @@ stage (not in the paper) runs after trust detection and before the solve:
 The fill enters the energy as the prediction of those joint-frames (`PredictionTerm`'s `p`) with
 weight `u = weight`, and as their initial guess. Everything is a pure function of arrays
 (jittable, `vmap`-able; O(frames² · joints) time and O(frames²) memory for the matching, its
-per-frame offset search run in blocks of frames); padded frames are never sources. Per-joint
+offset search run only at the first frame of each stretch that may be filled); padded frames
+are never sources. Per-joint
 loops over the chains are static index tables (`_tables`), not updates unrolled into the traced
 program: XLA compiles one kernel per unfused update, and compile time follows the kernel count.
 """
@@ -53,10 +54,11 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from ._cumulative import running_max, running_min, running_sum
 from ._energy import _scalar
 from ._swaps import swap_groups
 from ._topology import Topology, _role
-from ._trust import bridge_gaps
+from ._trust import bridge_gaps, sum_last, sum_squares
 
 
 class FillResult(eqx.Module):
@@ -150,8 +152,8 @@ def stretch_bounds(failed: Bool[Array, "frames chains"]) -> tuple[Int[Array, "fr
     (elsewhere `s = e =` the frame)."""
     n = failed.shape[0]
     t = jnp.broadcast_to(jnp.arange(n)[:, None], failed.shape)
-    s = jax.lax.cummax(jnp.where(failed, -1, t), axis=0) + 1
-    e = jax.lax.cummin(jnp.where(failed, n, t), axis=0, reverse=True)
+    s = running_max(jnp.where(failed, -1, t)) + 1
+    e = running_min(jnp.where(failed, n, t), reverse=True)
     return jnp.where(failed, s, t), jnp.where(failed, e, t)
 
 
@@ -162,6 +164,10 @@ def _diagonals(a: Float[Array, "*batch frames frames"]) -> Float[Array, "*batch 
     n, batch = a.shape[-1], a.shape[:-2]
     padded = jnp.concatenate([a[..., ::-1], jnp.zeros_like(a)], axis=-1).reshape(*batch, -1)
     return padded[..., : n * (2 * n - 1)].reshape(*batch, n, 2 * n - 1)
+
+
+# Frames per block of the offset search: one block's temporaries are [block, chains, 2·frames − 1].
+_SEARCH_BLOCK = 16
 
 
 class RepetitionFill(AbstractFill):
@@ -213,19 +219,19 @@ class RepetitionFill(AbstractFill):
                               jnp.full((n, n_chains), jnp.inf, dtype))
         bridged, has = bridge_gaps(positions, reliable)
         rot, origin = body_frames(bridged, topology)
-        local = jnp.sum(rot[:, None] * (bridged - origin[:, None])[..., :, None], axis=-2)  # Rᵀ (x − o), [frames, joints, 3]
+        local = sum_last(jnp.swapaxes(rot, -1, -2)[:, None] * (bridged - origin[:, None])[..., None, :])  # Rᵀ (x − o), [frames, joints, 3]
 
         # Pairwise pose distances and joint counts over joints reliable in both frames, one
         # batched product: [2, frames, frames] (distance, count).
         m = reliable.astype(dtype)
         mf = (m[..., None] * local).reshape(n, -1)
-        sq = m * jnp.sum(local * local, axis=-1)
+        sq = m * sum_squares(local)
         dist = sq @ m.T + m @ sq.T - 2.0 * mf @ mf.T
         count = m @ m.T
         offsets = (n - 1) - jnp.arange(2 * n - 1)
         # Cumulative sums over τ along each offset's diagonal, [frames + 1, offsets].
-        c_dist = jnp.cumsum(jnp.concatenate([jnp.zeros((1, 2 * n - 1), dtype), _diagonals(dist)], 0), 0)
-        c_count = jnp.cumsum(jnp.concatenate([jnp.zeros((1, 2 * n - 1), dtype), _diagonals(count)], 0), 0)
+        c_dist = running_sum(jnp.concatenate([jnp.zeros((1, 2 * n - 1), dtype), _diagonals(dist)], 0))
+        c_count = running_sum(jnp.concatenate([jnp.zeros((1, 2 * n - 1), dtype), _diagonals(count)], 0))
 
         failed = jnp.any(~reliable[:, None, :] & jnp.asarray(tab.chain_of)[None], axis=-1) & frame_mask[:, None]
         s, e = stretch_bounds(failed)
@@ -233,7 +239,7 @@ class RepetitionFill(AbstractFill):
         b = jnp.clip(e + self.margin, 0, n)
         # Per frame: counts of reliable joints, and of failed or padded frames of each chain.
         counts = jnp.concatenate([jnp.sum(m, axis=1, keepdims=True), (failed | ~frame_mask[:, None]).astype(dtype)], 1)
-        c_counts = jnp.cumsum(jnp.concatenate([jnp.zeros((1, 1 + n_chains), dtype), counts]), 0)
+        c_counts = running_sum(jnp.concatenate([jnp.zeros((1, 1 + n_chains), dtype), counts]))
         chain = jnp.arange(n_chains)
 
         def search(rows):
@@ -252,20 +258,33 @@ class RepetitionFill(AbstractFill):
             # sharp minimum of it; in a clip that does not repeat the best offset is barely below it).
             typical = jnp.sum(jnp.where(shaped, cost, 0.0), -1) / jnp.maximum(jnp.sum(shaped, -1), 1)
             cost = jnp.where(shaped & (src_bad < 0.5) & (cost <= self.max_cost), cost, jnp.inf)
-            return jnp.min(cost, axis=-1), jnp.argmin(cost, axis=-1), typical
+            return jnp.min(cost, axis=-1), jnp.argmin(cost, axis=-1).astype(jnp.int32), typical
 
-        # Frames in blocks of about 2¹⁸ frame-offsets (one block up to 362 frames): the
-        # temporaries are [block, chains, offsets], not [frames, chains, offsets]. The frames are
-        # padded to whole blocks (a remainder block would be a second copy of `search` to compile).
-        block = max(1, min(n, 2**18 // (2 * n - 1)))
-        n_blocks = -(-n // block)
-
-        def blocks(v):
-            return jnp.pad(v, ((0, n_blocks * block - n), (0, 0))).reshape(n_blocks, block, n_chains)
-
-        found = jax.lax.map(jax.vmap(search), tuple(blocks(v) for v in (s, e, a, b)))
-        cost, k, typical = (v.reshape(n_blocks * block, n_chains)[:n] for v in found)
+        # Only the first frame of each stretch that may be filled needs the search (every frame
+        # of a stretch has the same rows): those frames are sorted first and searched in blocks
+        # of `_SEARCH_BLOCK`, and the blocks past them skipped, so a clip pays for its stretches,
+        # not for frames × offsets. Under `vmap` the skip is a select (every block runs).
         length = e - s
+        starts = failed & (s == jnp.arange(n)[:, None]) & (length <= self.max_frames) & (length >= self.min_frames)
+        needed = jnp.any(starts, axis=1)
+        block = min(n, _SEARCH_BLOCK)
+        n_blocks = -(-n // block)
+        order = jnp.argsort(~needed, stable=True)
+        order = jnp.pad(order, (0, n_blocks * block - n), constant_values=n)  # n: no frame (dropped below)
+        n_needed = jnp.sum(needed)
+        skipped = (jnp.full((block, n_chains), jnp.inf, dtype), jnp.zeros((block, n_chains), jnp.int32),
+                   jnp.zeros((block, n_chains), dtype))
+
+        def search_block(i):
+            rows = jnp.minimum(jax.lax.dynamic_slice_in_dim(order, i * block, block), n - 1)
+            return jax.lax.cond(i * block < n_needed, lambda: jax.vmap(search)((s[rows], e[rows], a[rows], b[rows])),
+                                lambda: skipped)
+
+        found = jax.lax.map(search_block, jnp.arange(n_blocks))
+        # Back to frame order, then each frame reads its stretch's first frame.
+        at_start = tuple(jnp.zeros((n, n_chains), v.dtype).at[order].set(v.reshape(n_blocks * block, n_chains), mode="drop")
+                         for v in found)
+        cost, k, typical = (jnp.take_along_axis(v, s, axis=0) for v in at_start)
         candidate = failed & jnp.isfinite(cost) & (length <= self.max_frames) & (length >= self.min_frames)
         relative = jnp.where(candidate, cost / jnp.maximum(typical, 1e-9), jnp.inf)
         accept = candidate & (relative <= self.max_relative_cost)
@@ -279,8 +298,8 @@ class RepetitionFill(AbstractFill):
         gap = jnp.sqrt(jnp.sum((positions[:, joints] - fill[:, joints]) ** 2, -1))
         in_chain = jnp.asarray(tab.in_chain, dtype)  # [chains, chain joints]
         per_chain = jnp.stack([jnp.where(take, gap, 0.0), take.astype(dtype)], -1)  # [frames, chain joints, 2]
-        c_gap = jnp.cumsum(jnp.concatenate([jnp.zeros((1, n_chains, 2), dtype),
-                                            jnp.einsum("fjk,cj->fck", per_chain, in_chain)]), 0)
+        c_gap = running_sum(jnp.concatenate([jnp.zeros((1, n_chains, 2), dtype),
+                                             jnp.einsum("fjk,cj->fck", per_chain, in_chain)]))
         span = c_gap[e, chain[None, :]] - c_gap[s, chain[None, :]]
         mean_gap = span[..., 0] / jnp.maximum(span[..., 1], 1.0)
         mean_gap = jnp.where(candidate, mean_gap, 0.0)
@@ -375,9 +394,9 @@ def _transplant(
     # R(at) R(src)ᵀ once per chain (not per chain joint: the products were most of the
     # transplant's run time on short clips), then read by each chain joint.
     ra, rs = rot[at], rot[src]  # [3, frames, chains, 3, 3]
-    turn = jnp.sum(ra[..., :, None, :] * rs[..., None, :, :], axis=-1)[:, :, cj]  # [3, frames, chain joints, 3, 3]
+    turn = sum_last(ra[..., :, None, :] * rs[..., None, :, :])[:, :, cj]  # [3, frames, chain joints, 3, 3]
     v = bone[src[:, :, cj], joints[None, None, :]]  # [3, frames, chain joints, 3]
-    vector = jnp.sum(turn * v[..., None, :], axis=-1)
+    vector = sum_last(turn * v[..., None, :])
     # Mismatches at the two ends (where the bone is seen there), [2, frames, chain joints, 3].
     ends = at[:2, :, cj]
     ok = jnp.stack([s >= 1, e <= n - 1])[:, :, cj]

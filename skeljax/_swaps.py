@@ -49,6 +49,7 @@ from jaxtyping import Array, Bool, Float, Int
 from ._energy import _scalar
 from ._swap_groups import SwapGroup, swap_counts, swap_groups  # noqa: F401 (SwapGroup, swap_counts: re-exported)
 from ._topology import Topology
+from ._trust import sum_squares
 
 
 @dataclasses.dataclass(frozen=True)
@@ -319,7 +320,7 @@ class ViterbiSwaps(AbstractSwapRepair):
                     a, b = grp.pairs[i]
                     perms[k, local[a]], perms[k, local[b]] = local[b], local[a]
             y = x[:, joints][:, perms]  # [frames, options, n, 3]
-            d2 = jnp.sum((y[1:, None, :, :] - y[:-1, :, None, :]) ** 2, axis=-1)  # [t, prev, next, n]
+            d2 = sum_squares(y[1:, None, :, :] - y[:-1, :, None, :])  # [t, prev, next, n]
             # A pair counts only where both its joints are usable in both frames: the same terms
             # for every state, so that no state gets cheaper by reading fewer observations.
             pv = valid[:, joints[0::2]] & valid[:, joints[1::2]]
@@ -344,7 +345,7 @@ class ViterbiSwaps(AbstractSwapRepair):
             # costs far more on a CPU).
             ends = np.stack([np.stack([pm, cm]), np.stack([pm, mirror[cm]]),
                              np.stack([mirror[pm], cm]), np.stack([mirror[pm], mirror[cm]])])  # [4, 2, bones]
-            length = jnp.sqrt(jnp.sum((x[:, ends[:, 0]] - x[:, ends[:, 1]]) ** 2, axis=-1) + 1e-12)  # [frames, 4, bones]
+            length = jnp.sqrt(sum_squares(x[:, ends[:, 0]] - x[:, ends[:, 1]]) + 1e-12)  # [frames, 4, bones]
             reading = 2 * (tab.perm[:, pm] != pm) + (tab.perm[:, cm] != cm)  # [states, bones] index into the 4
             spread = np.zeros((len(tab.perm), 4, moved.size))
             spread[np.arange(len(tab.perm))[:, None], reading, np.arange(moved.size)[None, :]] = 1.0

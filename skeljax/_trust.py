@@ -12,21 +12,28 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+from ._cumulative import running_max, running_min
+
 # Guard for |x_j − x_i| at zero length: sqrt(d·d + ε²) keeps the gradient finite.
 LENGTH_EPS = 1e-9
 
 
-def sum_squares(d: Float[Array, "... k"], keepdims: bool = False) -> Float[Array, "..."]:
-    """`Σ_k d_k²` over the last axis. A short axis (≤ 4: a 3-vector) is summed as explicit
+def sum_last(p: Float[Array, "... k"], keepdims: bool = False) -> Float[Array, "..."]:
+    """`Σ_k p_k` over the last axis. A short axis (≤ 4: a 3-vector) is summed as explicit
     additions: XLA:CPU (jaxlib 0.10.2) hands a reduction over a minor axis of 3 to a YNNPACK
     fusion that took 2–3× as long as the whole elementwise remainder of a robust term's value and
     gradient (`benchmarks/energy_speed.py`)."""
-    if d.shape[-1] > 4:
-        return jnp.sum(d * d, axis=-1, keepdims=keepdims)
-    total = d[..., 0] * d[..., 0]
-    for k in range(1, d.shape[-1]):
-        total = total + d[..., k] * d[..., k]
+    if p.shape[-1] > 4:
+        return jnp.sum(p, axis=-1, keepdims=keepdims)
+    total = p[..., 0]
+    for k in range(1, p.shape[-1]):
+        total = total + p[..., k]
     return total[..., None] if keepdims else total
+
+
+def sum_squares(d: Float[Array, "... k"], keepdims: bool = False) -> Float[Array, "..."]:
+    """`Σ_k d_k²` over the last axis (explicit additions for a short axis: `sum_last`)."""
+    return sum_last(d * d, keepdims)
 
 
 def scale_last(d: Float[Array, "... k"], f: Float[Array, "... 1"]) -> Float[Array, "... k"]:
@@ -141,15 +148,21 @@ def reference_bone_lengths(
         r = jnp.clip(1.0 - dev / max_deviation, 0.0, 1.0)
     w3 = jnp.where(seen, t_factor * r * (w_angle if angle_in_eq3 else 1.0), 0.0)
     l_star, den3 = _group_mean(lengths, w3, group, n_groups)
-    # Fallback: the median over the whole clip of every finite observation in the group.
-    all_seen = valid[:, parents] & valid[:, children]
-    full = jnp.sqrt(jnp.sum(d * d, axis=-1))
-    per_group = jnp.where(
-        (group[None, :, None] == jnp.arange(n_groups)[None, None, :]) & all_seen[:, :, None],
-        full[:, :, None],
-        jnp.nan,
-    )
-    median = jnp.nanmedian(per_group.reshape(-1, n_groups), axis=0)
+    # Fallback: the median over the whole clip of every finite observation in the group. It
+    # sorts frames × bones values per group (most of this function's time), so it is computed
+    # only where some group needs it (under `vmap` both branches run).
+    def fallback_median():
+        all_seen = valid[:, parents] & valid[:, children]
+        full = jnp.sqrt(jnp.sum(d * d, axis=-1))
+        per_group = jnp.where(
+            (group[None, :, None] == jnp.arange(n_groups)[None, None, :]) & all_seen[:, :, None],
+            full[:, :, None],
+            jnp.nan,
+        )
+        return jnp.nanmedian(per_group.reshape(-1, n_groups), axis=0).astype(l_star.dtype)
+
+    needs = ~((den3 > 0) | (den1 > 0))
+    median = jax.lax.cond(jnp.any(needs), fallback_median, lambda: jnp.full_like(l_star, jnp.nan))
     return jnp.where(den3 > 0, l_star, jnp.where(den1 > 0, l_ref, median))
 
 
@@ -209,7 +222,7 @@ def combined_prediction(
 def consecutive_count(flags: Bool[Array, "frames joints"]) -> Int[Array, "frames joints"]:
     """The counter `k` of Sec. 4.3: `k_t = k_{t−1} + 1` where `flags` is set, else 0."""
     t = jnp.arange(flags.shape[0])[:, None]
-    last_clear = jax.lax.cummax(jnp.where(flags, -1, t), axis=0)
+    last_clear = running_max(jnp.where(flags, -1, t))
     return jnp.where(flags, t - last_clear, 0)
 
 
@@ -274,8 +287,8 @@ def bridge_gaps(
     nearest kept frames, followed for at most `max_extrapolation` frames and then held. Returns `(filled, has_any)`; joints never kept are 0."""
     n = positions.shape[0]
     t = jnp.arange(n)[:, None]
-    prev = jax.lax.cummax(jnp.where(keep, t, -1), axis=0)
-    nxt = jax.lax.cummin(jnp.where(keep, t, n), axis=0, reverse=True)
+    prev = running_max(jnp.where(keep, t, -1))
+    nxt = running_min(jnp.where(keep, t, n), reverse=True)
     has_prev, has_next = prev >= 0, nxt < n
     prev_c, next_c = jnp.clip(prev, 0, n - 1), jnp.clip(nxt, 0, n - 1)
     joint = jnp.arange(positions.shape[1])[None, :]

@@ -62,6 +62,48 @@ def test_reference_bone_lengths_eq1_to_eq4():
     np.testing.assert_allclose(np.asarray(got), [expected_lit], rtol=1e-12)
 
 
+def test_reference_lengths_fall_back_to_the_median_only_where_a_group_has_no_usable_frame():
+    # Two bones: bone 0 seen in 5 frames; bone 1 is only seen outside `init_mask`, so eq. 1–3 have
+    # nothing for it and it takes the median of its observed lengths over the whole clip.
+    n = 6
+    lengths = np.array([[1.0, 2.0], [1.0, 2.4], [1.0, 3.0], [1.0, 2.2], [1.0, 9.0], [1.0, 2.1]])
+    pos = np.zeros((n, 3, 3))
+    pos[:, 1, 0] = lengths[:, 0]
+    pos[:, 2, 1] = lengths[:, 1]  # perpendicular to the camera axis: angle weight 1
+    valid = np.ones((n, 3), bool)
+    valid[:3, 2] = False  # bone 1 unseen in the frames eq. 1–3 read
+    init_mask = np.arange(n) < 3
+    args = (jnp.asarray(pos), jnp.asarray(valid), jnp.asarray(valid), jnp.asarray(init_mask),
+            jnp.array([0, 0]), jnp.array([1, 2]), jnp.array([0, 1]), 2)
+    got = np.asarray(skeljax.reference_bone_lengths(*args))
+    np.testing.assert_allclose(got, [1.0, np.median([2.2, 9.0, 2.1])], rtol=1e-12)
+    # Where every group has usable frames the fallback is not needed (and not computed).
+    all_frames = jnp.ones(n, bool)
+    got = np.asarray(skeljax.reference_bone_lengths(*args[:3], all_frames, *args[4:]))
+    assert abs(got[0] - 1.0) < 1e-12 and np.isfinite(got[1]) and got[1] != np.median([2.2, 9.0, 2.1])
+    # Never observed at all: NaN (the caller places such bones itself).
+    never = np.array(valid)
+    never[:, 2] = False
+    got = np.asarray(skeljax.reference_bone_lengths(args[0], jnp.asarray(never), jnp.asarray(never), *args[3:]))
+    assert got[0] == 1.0 and np.isnan(got[1])
+
+
+def test_running_extrema_and_sums_along_frames_match_jax():
+    from skeljax._cumulative import running_max, running_min, running_sum
+
+    rng = np.random.default_rng(3)
+    for shape in [(1,), (9,), (17, 4), (6, 3, 2)]:
+        ints = jnp.asarray(rng.integers(-40, 40, size=shape), jnp.int32)
+        floats = jnp.asarray(rng.normal(size=shape))
+        for reverse in (False, True):
+            np.testing.assert_array_equal(running_max(ints, reverse), jax.lax.cummax(ints, 0, reverse=reverse))
+            np.testing.assert_array_equal(running_min(ints, reverse), jax.lax.cummin(ints, 0, reverse=reverse))
+            np.testing.assert_array_equal(running_sum(ints, reverse), jax.lax.cumsum(ints, 0, reverse=reverse))
+            expected = np.cumsum(np.asarray(floats)[::-1], 0)[::-1] if reverse else np.cumsum(np.asarray(floats), 0)
+            np.testing.assert_allclose(np.asarray(running_sum(floats, reverse)), expected, rtol=1e-12, atol=1e-12)
+    assert running_sum(jnp.zeros((0, 3))).shape == (0, 3)
+
+
 def test_reference_lengths_pool_symmetric_bones():
     clean = clean_motion(40)
     valid = jnp.ones(clean.shape[:2], bool)

@@ -222,3 +222,28 @@ def test_long_clip_offset_search_in_blocks(periodic):
     assert err[400:430][:, arm].max() < 1e-6
     chain = limb_chains(topo).index(tuple(topo.index[n] for n in ("ShoulderLeft", "ElbowLeft", "WristLeft", "HandLeft")))
     assert (np.asarray(out.offset)[400:430, chain] % 90 == 0).all()
+
+
+def test_offset_search_over_many_stretches_runs_in_blocks_like_one_block(periodic, monkeypatch):
+    """28 fillable stretches starting on 28 different frames (more than one search block of
+    `_SEARCH_BLOCK` frames): the fill equals the one searched in a single block of every frame."""
+    import jax
+
+    import skeljax._repetition as repetition
+
+    topo = periodic.topology
+    x = periodic.positions.copy()
+    reliable = np.ones(x.shape[:2], bool)
+    for c, chain in enumerate(limb_chains(topo)):
+        for k in range(7):
+            start = 20 * k + 5 * c
+            reliable[start:start + 5, list(chain[1:])] = False
+            x[start:start + 5, list(chain[1:])] += np.array([0.4, -0.3, 0.2])
+    args = (jnp.asarray(x), jnp.asarray(reliable), jnp.ones(N, bool))
+    blocked = jax.jit(lambda x, r, m: skeljax.RepetitionFill()(x, r, m, topo))(*args)
+    assert repetition._SEARCH_BLOCK < 28
+    monkeypatch.setattr(repetition, "_SEARCH_BLOCK", N)
+    whole = jax.jit(lambda x, r, m: skeljax.RepetitionFill()(x, r, m, topo))(*args)
+    assert np.asarray(blocked.filled).sum() > 0
+    for name in ("positions", "filled", "offset", "cost", "relative_cost", "disagreement", "end_mismatch"):
+        np.testing.assert_array_equal(np.asarray(getattr(blocked, name)), np.asarray(getattr(whole, name)), err_msg=name)
