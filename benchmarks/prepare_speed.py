@@ -13,15 +13,13 @@ package: `git archive <commit> skeljax | tar -x -C DIR`) → `benchmarks/results
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
-import subprocess
 import sys
 import time
-from pathlib import Path
 
-HERE = Path(__file__).resolve().parent
+from _alternate import alternate, parse
+
 VARIANTS = ("default", "no fill", "no fill, no swaps")
 
 
@@ -57,28 +55,15 @@ def case() -> dict:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--baseline", type=Path)
-    p.add_argument("--rounds", type=int, default=3)
-    p.add_argument("--out", type=Path, default=HERE / "results")
-    p.add_argument("--case", action="store_true", help=argparse.SUPPRESS)
-    args = p.parse_args(argv)
+    args = parse(__doc__.splitlines()[0], argv)
     if args.case:
         print(json.dumps(case()))
         return 0
-    if args.baseline is None or not (args.baseline / "skeljax").is_dir():
-        p.error("--baseline DIR must hold a skeljax package")
     import numpy as np
 
-    rows = []
-    for k in range(args.rounds):
-        for label, tree in (("baseline", args.baseline), ("this tree", HERE.parent)):
-            env = dict(os.environ, PYTHONPATH=str(tree))
-            res = subprocess.run([sys.executable, __file__, "--case"], capture_output=True, text=True, check=True, env=env)
-            r = {"round": k, "tree": label, **json.loads(res.stdout.strip().splitlines()[-1])}
-            rows.append(r)
-            print(f"round {k} {label:10s} " + "  ".join(f"{v}: {r['variants'][v]['compile_s']:.2f} s, {r['variants'][v]['run_ms']:.1f} ms"
-                                                    for v in VARIANTS) + f"  load {r['load_avg_1min']:.1f}", flush=True)
+    rows = alternate(__file__, args.baseline, args.rounds, lambda r: "  ".join(
+        f"{v}: {r['variants'][v]['compile_s']:.2f} s, {r['variants'][v]['run_ms']:.1f} ms" for v in VARIANTS)
+        + f"  load {r['load_avg_1min']:.1f}")
     med = {t: {v: {m: float(np.median([r["variants"][v][m] for r in rows if r["tree"] == t])) for m in ("compile_s", "run_ms")}
                for v in VARIANTS} for t in ("baseline", "this tree")}
     command = "python benchmarks/prepare_speed.py " + " ".join(argv if argv is not None else sys.argv[1:])

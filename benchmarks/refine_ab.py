@@ -16,15 +16,12 @@ package, e.g. `git archive <commit> skeljax | tar -x -C DIR`) → `benchmarks/re
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
-import subprocess
 import sys
 import time
-from pathlib import Path
 
-HERE = Path(__file__).resolve().parent
+from _alternate import alternate, parse
 
 
 def case() -> dict:
@@ -61,27 +58,14 @@ def case() -> dict:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--baseline", type=Path, required=False)
-    p.add_argument("--rounds", type=int, default=3)
-    p.add_argument("--out", type=Path, default=HERE / "results")
-    p.add_argument("--case", action="store_true", help=argparse.SUPPRESS)
-    args = p.parse_args(argv)
+    args = parse(__doc__.splitlines()[0], argv)
     if args.case:
         print(json.dumps(case()))
         return 0
-    if args.baseline is None or not (args.baseline / "skeljax").is_dir():
-        p.error("--baseline DIR must hold a skeljax package")
     t_start = time.perf_counter()
-    rows = []
-    for k in range(args.rounds):
-        for label, tree in (("baseline", args.baseline), ("this tree", HERE.parent)):
-            env = dict(os.environ, PYTHONPATH=str(tree))
-            res = subprocess.run([sys.executable, __file__, "--case"], capture_output=True, text=True, check=True, env=env)
-            rows.append({"round": k, "tree": label, **json.loads(res.stdout.strip().splitlines()[-1])})
-            r = rows[-1]
-            print(f"round {k} {label:10s} first {r['first_s']:6.2f} s  warm {r['warm_s']:6.3f} s  "
-                  f"batch {r['batch_frames_per_s']:7.0f} frames/s  load {r['load_avg_1min']:.1f}", flush=True)
+    rows = alternate(__file__, args.baseline, args.rounds, lambda r: (
+        f"first {r['first_s']:6.2f} s  warm {r['warm_s']:6.3f} s  batch {r['batch_frames_per_s']:7.0f} frames/s  "
+        f"load {r['load_avg_1min']:.1f}"))
 
     import numpy as np
 

@@ -14,15 +14,13 @@ Run: `python benchmarks/tree_preconditioner.py --baseline DIR [--rounds 2]` (`DI
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
-import subprocess
 import sys
 import time
-from pathlib import Path
 
-HERE = Path(__file__).resolve().parent
+from _alternate import alternate, parse
+
 LENGTHS = (120, 300, 180, 240, 150, 270)
 SEVERITIES = ("mild", "moderate", "severe")
 
@@ -71,28 +69,15 @@ def case() -> dict:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--baseline", type=Path)
-    p.add_argument("--rounds", type=int, default=2)
-    p.add_argument("--out", type=Path, default=HERE / "results")
-    p.add_argument("--case", action="store_true", help=argparse.SUPPRESS)
-    args = p.parse_args(argv)
+    args = parse(__doc__.splitlines()[0], argv, rounds=2)
     if args.case:
         print(json.dumps(case()))
         return 0
-    if args.baseline is None or not (args.baseline / "skeljax").is_dir():
-        p.error("--baseline DIR must hold a skeljax package")
     import numpy as np
 
-    runs = []
-    for k in range(args.rounds):
-        for label, tree in (("baseline", args.baseline), ("this tree", HERE.parent)):
-            env = dict(os.environ, PYTHONPATH=str(tree))
-            res = subprocess.run([sys.executable, __file__, "--case"], capture_output=True, text=True, check=True, env=env)
-            r = {"round": k, "tree": label, **json.loads(res.stdout.strip().splitlines()[-1])}
-            runs.append(r)
-            print(f"round {k} {label:10s} apply " + " ".join(f"{c['apply_ms']:.3f}" for c in r["clips"]) + " ms; solve " +
-                  " ".join(f"{c['solve_ms']:.0f}" for c in r["clips"]) + f" ms; load {r['load_avg_1min']:.1f}", flush=True)
+    runs = alternate(__file__, args.baseline, args.rounds, lambda r: "apply " + " ".join(
+        f"{c['apply_ms']:.3f}" for c in r["clips"]) + " ms; solve " + " ".join(f"{c['solve_ms']:.0f}" for c in r["clips"])
+        + f" ms; load {r['load_avg_1min']:.1f}")
     command = "python benchmarks/tree_preconditioner.py " + " ".join(argv if argv is not None else sys.argv[1:])
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "tree_preconditioner.json").write_text(json.dumps({"runs": runs, "command": command}, indent=1))
