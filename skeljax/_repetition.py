@@ -58,7 +58,7 @@ from ._cumulative import running_max, running_min, running_sum
 from ._energy import _scalar
 from ._swaps import swap_groups
 from ._topology import Topology, _role
-from ._trust import bridge_gaps, sum_last, sum_squares
+from ._trust import bridge_gaps, matvec3, sum_last, sum_squares
 
 
 class FillResult(eqx.Module):
@@ -219,7 +219,7 @@ class RepetitionFill(AbstractFill):
                               jnp.full((n, n_chains), jnp.inf, dtype))
         bridged, has = bridge_gaps(positions, reliable)
         rot, origin = body_frames(bridged, topology)
-        local = sum_last(jnp.swapaxes(rot, -1, -2)[:, None] * (bridged - origin[:, None])[..., None, :])  # Rᵀ (x − o), [frames, joints, 3]
+        local = matvec3(rot[:, None], bridged - origin[:, None], transpose=True)  # Rᵀ (x − o), [frames, joints, 3]
 
         # Pairwise pose distances and joint counts over joints reliable in both frames, one
         # batched product: [2, frames, frames] (distance, count).
@@ -265,7 +265,8 @@ class RepetitionFill(AbstractFill):
         # of `_SEARCH_BLOCK`, and the blocks past them skipped, so a clip pays for its stretches,
         # not for frames × offsets. Under `vmap` the skip is a select (every block runs).
         length = e - s
-        starts = failed & (s == jnp.arange(n)[:, None]) & (length <= self.max_frames) & (length >= self.min_frames)
+        fits = (length <= self.max_frames) & (length >= self.min_frames)  # a stretch the fill may fill
+        starts = failed & (s == jnp.arange(n)[:, None]) & fits
         needed = jnp.any(starts, axis=1)
         block = min(n, _SEARCH_BLOCK)
         n_blocks = -(-n // block)
@@ -285,7 +286,7 @@ class RepetitionFill(AbstractFill):
         at_start = tuple(jnp.zeros((n, n_chains), v.dtype).at[order].set(v.reshape(n_blocks * block, n_chains), mode="drop")
                          for v in found)
         cost, k, typical = (jnp.take_along_axis(v, s, axis=0) for v in at_start)
-        candidate = failed & jnp.isfinite(cost) & (length <= self.max_frames) & (length >= self.min_frames)
+        candidate = failed & jnp.isfinite(cost) & fits
         relative = jnp.where(candidate, cost / jnp.maximum(typical, 1e-9), jnp.inf)
         accept = candidate & (relative <= self.max_relative_cost)
         offset = jnp.where(candidate, offsets[k], 0).astype(jnp.int32)
@@ -396,7 +397,7 @@ def _transplant(
     ra, rs = rot[at], rot[src]  # [3, frames, chains, 3, 3]
     turn = sum_last(ra[..., :, None, :] * rs[..., None, :, :])[:, :, cj]  # [3, frames, chain joints, 3, 3]
     v = bone[src[:, :, cj], joints[None, None, :]]  # [3, frames, chain joints, 3]
-    vector = sum_last(turn * v[..., None, :])
+    vector = matvec3(turn, v)
     # Mismatches at the two ends (where the bone is seen there), [2, frames, chain joints, 3].
     ends = at[:2, :, cj]
     ok = jnp.stack([s >= 1, e <= n - 1])[:, :, cj]

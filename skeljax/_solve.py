@@ -37,6 +37,7 @@ from ._energy import (
     energy_terms,
     length_term,
 )
+from ._trust import matmul3, matvec3
 
 # Dense BFGS stores an n×n inverse Hessian: refuse sizes that would take gigabytes.
 MAX_DENSE_UNKNOWNS = 6000
@@ -313,7 +314,7 @@ class TreePreconditioner(eqx.Module):
             ik = _inv3(blocks[:, k])
             inv = inv.at[:, k].set(ik)
             c = coupling[:, b]
-            schur = _matmul3(c, _matmul3(ik, c), transpose=True)  # cᵀ ik c
+            schur = matmul3(c, matmul3(ik, c), transpose=True)  # cᵀ ik c
             blocks = blocks.at[:, p].add(-schur)
         roots = sorted(set(range(diag.shape[1])) - set(children))
         r = jnp.asarray(roots)
@@ -325,28 +326,15 @@ class TreePreconditioner(eqx.Module):
         b_vec = v
         for bones, kids, pars in tree:
             b, k, p = jnp.asarray(bones), jnp.asarray(kids), jnp.asarray(pars)
-            y = _matvec3(self.inv[:, k], b_vec[:, k])
-            b_vec = b_vec.at[:, p].add(-_matvec3(self.coupling[:, b], y, transpose=True))
+            y = matvec3(self.inv[:, k], b_vec[:, k])
+            b_vec = b_vec.at[:, p].add(-matvec3(self.coupling[:, b], y, transpose=True))
         r = jnp.asarray(roots)
-        x = jnp.zeros_like(v).at[:, r].set(_matvec3(self.inv[:, r], b_vec[:, r]))
+        x = jnp.zeros_like(v).at[:, r].set(matvec3(self.inv[:, r], b_vec[:, r]))
         for bones, kids, pars in reversed(tree):
             b, k, p = jnp.asarray(bones), jnp.asarray(kids), jnp.asarray(pars)
-            rhs = b_vec[:, k] - _matvec3(self.coupling[:, b], x[:, p])
-            x = x.at[:, k].set(_matvec3(self.inv[:, k], rhs))
+            rhs = b_vec[:, k] - matvec3(self.coupling[:, b], x[:, p])
+            x = x.at[:, k].set(matvec3(self.inv[:, k], rhs))
         return x
-
-
-def _matvec3(a: Float[Array, "*batch 3 3"], v: Float[Array, "*batch 3"], transpose: bool = False) -> Float[Array, "*batch 3"]:
-    """`a v` (or `aᵀ v`) for batches of 3×3 blocks, as explicit products and additions: XLA:CPU
-    runs the equivalent `einsum` as a batched dot of 3×3 blocks, several times slower
-    (`benchmarks/results/tree_preconditioner.md`)."""
-    col = (lambda k: a[..., k, :]) if transpose else (lambda k: a[..., :, k])
-    return col(0) * v[..., 0:1] + col(1) * v[..., 1:2] + col(2) * v[..., 2:3]
-
-
-def _matmul3(a: Float[Array, "*batch 3 3"], b: Float[Array, "*batch 3 3"], transpose: bool = False) -> Float[Array, "*batch 3 3"]:
-    """`a b` (or `aᵀ b`) for batches of 3×3 blocks, column by column (`_matvec3`)."""
-    return jnp.stack([_matvec3(a, b[..., :, k], transpose) for k in range(3)], axis=-1)
 
 
 def _tree_levels(children: tuple[int, ...], parents: tuple[int, ...]):

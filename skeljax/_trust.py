@@ -36,6 +36,19 @@ def sum_squares(d: Float[Array, "... k"], keepdims: bool = False) -> Float[Array
     return sum_last(d * d, keepdims)
 
 
+def matvec3(a: Float[Array, "*#batch 3 3"], v: Float[Array, "*#batch 3"], transpose: bool = False) -> Float[Array, "... 3"]:
+    """`a v` (or `aᵀ v`) for batches of 3×3 blocks (batch axes broadcast), as explicit products
+    and additions (see `sum_last`): XLA:CPU runs the equivalent `einsum` as a batched dot of 3×3
+    blocks, several times slower (`benchmarks/results/tree_preconditioner.md`)."""
+    col = (lambda k: a[..., k, :]) if transpose else (lambda k: a[..., :, k])
+    return col(0) * v[..., 0:1] + col(1) * v[..., 1:2] + col(2) * v[..., 2:3]
+
+
+def matmul3(a: Float[Array, "*#batch 3 3"], b: Float[Array, "*#batch 3 3"], transpose: bool = False) -> Float[Array, "... 3 3"]:
+    """`a b` (or `aᵀ b`) for batches of 3×3 blocks, column by column (`matvec3`)."""
+    return jnp.stack([matvec3(a, b[..., :, k], transpose) for k in range(3)], axis=-1)
+
+
 def scale_last(d: Float[Array, "... k"], f: Float[Array, "... 1"]) -> Float[Array, "... k"]:
     """`d · f`, `f` broadcast along the last axis. For a short axis (≤ 4) the product is formed
     per component, so that its gradient in `f` is additions rather than the reduction over a minor
@@ -133,9 +146,9 @@ def reference_bone_lengths(
     over the whole clip (NaN if it was never observed).
     """
     d = bone_vectors(positions, parents, children)
-    lengths = jnp.sqrt(jnp.sum(d * d, axis=-1))
+    full = jnp.sqrt(jnp.sum(d * d, axis=-1))
     seen = (valid[:, parents] & valid[:, children]) & init_mask[:, None]
-    lengths = jnp.where(seen, lengths, 0.0)
+    lengths = jnp.where(seen, full, 0.0)
     t_factor = bone_tracking_factor(tracked, parents, children, half_tracked)
     w_angle = angle_weights(positions, parents, children, camera_axis)
     w1 = jnp.where(seen, w_angle * (t_factor if tracking_in_eq1 else 1.0), 0.0)
@@ -153,7 +166,6 @@ def reference_bone_lengths(
     # only where some group needs it (under `vmap` both branches run).
     def fallback_median():
         all_seen = valid[:, parents] & valid[:, children]
-        full = jnp.sqrt(jnp.sum(d * d, axis=-1))
         per_group = jnp.where(
             (group[None, :, None] == jnp.arange(n_groups)[None, None, :]) & all_seen[:, :, None],
             full[:, :, None],

@@ -73,14 +73,14 @@ def _tree_system(n_frames, seed=0):
 
 
 def test_block_products_by_components_match_einsum():
-    from skeljax._solve import _matmul3, _matvec3
+    from skeljax._trust import matmul3, matvec3
 
     rng = np.random.default_rng(4)
     a, b, v = rng.normal(size=(2, 5, 3, 3)), rng.normal(size=(2, 5, 3, 3)), rng.normal(size=(2, 5, 3))
-    np.testing.assert_allclose(_matvec3(jnp.asarray(a), jnp.asarray(v)), np.einsum("fbij,fbj->fbi", a, v), rtol=1e-12)
-    np.testing.assert_allclose(_matvec3(jnp.asarray(a), jnp.asarray(v), transpose=True), np.einsum("fbji,fbj->fbi", a, v), rtol=1e-12)
-    np.testing.assert_allclose(_matmul3(jnp.asarray(a), jnp.asarray(b)), a @ b, rtol=1e-12)
-    np.testing.assert_allclose(_matmul3(jnp.asarray(a), jnp.asarray(b), transpose=True), np.swapaxes(a, -1, -2) @ b, rtol=1e-12)
+    np.testing.assert_allclose(matvec3(jnp.asarray(a), jnp.asarray(v)), np.einsum("fbij,fbj->fbi", a, v), rtol=1e-12)
+    np.testing.assert_allclose(matvec3(jnp.asarray(a), jnp.asarray(v), transpose=True), np.einsum("fbji,fbj->fbi", a, v), rtol=1e-12)
+    np.testing.assert_allclose(matmul3(jnp.asarray(a), jnp.asarray(b)), a @ b, rtol=1e-12)
+    np.testing.assert_allclose(matmul3(jnp.asarray(a), jnp.asarray(b), transpose=True), np.swapaxes(a, -1, -2) @ b, rtol=1e-12)
 
 
 @pytest.mark.parametrize("n_frames", [1, 5])
