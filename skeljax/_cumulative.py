@@ -33,7 +33,7 @@ def _running(op, x: Shaped[Array, "frames *rest"], reverse: bool, start=None) ->
 
 def running_sum(x: Shaped[Array, "frames *rest"], reverse: bool = False) -> Shaped[Array, "frames *rest"]:
     """`jnp.cumsum(x, axis=0)` (from the last frame with `reverse`)."""
-    return _running(jnp.add, x, reverse, jnp.zeros_like(x[0])) if x.shape[0] else x
+    return _running(jnp.add, x, reverse, jnp.zeros(x.shape[1:], x.dtype))
 
 
 def running_max(x: Shaped[Array, "frames *rest"], reverse: bool = False) -> Shaped[Array, "frames *rest"]:
