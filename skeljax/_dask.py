@@ -296,7 +296,7 @@ def run_on_cluster(
                 suspects.extend(group)
                 continue
             finished += len(group)
-            report.write()
+            report.write_partial()
             on_task(finished)
         for f in suspects:
             fut = submit([f])
@@ -305,7 +305,7 @@ def run_on_cluster(
             if not settle([f], fut):
                 report.fail(f, "worker", "refining this file killed a Dask worker twice (a crash or out of memory)")
             finished += 1
-            report.write()
+            report.write_partial()
             on_task(finished)
     except _NoWorkers as e:
         done = {d["file"] for d in report.done} | {d["file"] for d in report.failed}

@@ -203,3 +203,33 @@ def test_the_batch_report_counts_overlapping_first_solves_once():
     report.compiled(2.0, 60, end=11.0)  # 9–11 s: overlaps its end
     report.compiled(1.0, 10, end=20.0)  # 19–20 s: apart
     assert report.compile_seconds == pytest.approx(6.0) and report.compile_frames == 220
+
+
+def test_the_partial_batch_report_is_rewritten_at_most_every_ten_seconds_and_twenty_writes(tmp_path):
+    """It lists every finished file, so rewriting it after every chunk would grow quadratically
+    with the run; `write_partial` waits `PARTIAL_EVERY` seconds and 20 times the last write's
+    duration, and `write` (the final report) always writes."""
+    import time
+
+    from skeljax._cli.batch import BatchReport
+
+    path = tmp_path / "report.json"
+    report = BatchReport(path=path, output_dir="out", format="npz", strategy="threads", config={}, version="",
+                         total_files=3)
+    report.write_partial()  # just created: too soon
+    assert not path.exists()
+    report.last_write = time.perf_counter() - BatchReport.PARTIAL_EVERY - 1.0
+    report.write_partial()
+    assert json.loads(path.read_text())["finished"] is False
+    report.done.append({"file": "a"})
+    report.write_seconds = 1.0  # a slow write: wait 20 s, not 10
+    report.last_write = time.perf_counter() - 15.0
+    report.write_partial()
+    assert json.loads(path.read_text())["files"]["done"] == 0
+    report.last_write = time.perf_counter() - 21.0
+    report.write_partial()
+    assert json.loads(path.read_text())["files"]["done"] == 1
+    report.done.append({"file": "b"})
+    report.write(finished=True)  # at once
+    data = json.loads(path.read_text())
+    assert data["finished"] is True and data["files"]["done"] == 2

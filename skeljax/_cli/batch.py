@@ -13,6 +13,7 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
+from typing import ClassVar
 from pathlib import Path
 
 from ._common import (
@@ -272,7 +273,7 @@ def run_batch(
             _refine_files(pending, targets, fmt, config, strategy, report, bar.event,
                           batch_arguments(buckets, (todo - done) / len(pending)))
             done += len(pending)
-            report.write()
+            report.write_partial()
             pending = []
             bar.update(processed, report.clips, report.frames, report.refine_seconds)
     _refine_files(pending, targets, fmt, config, strategy, report, bar.event, batch_arguments(buckets, 1.0))
@@ -355,6 +356,12 @@ class BatchReport:
     cv_before: list = dataclasses.field(default_factory=list)
     cv_after: list = dataclasses.field(default_factory=list)
     swaps: dict = dataclasses.field(default_factory=dict)
+    # When the report was last written (`perf_counter`) and how long that took (`write_partial`).
+    last_write: float = dataclasses.field(default_factory=time.perf_counter, repr=False)
+    write_seconds: float = dataclasses.field(default=0.0, repr=False)
+
+    # The partial report is rewritten at most this often (seconds; `write_partial`).
+    PARTIAL_EVERY: ClassVar[float] = 10.0
 
     def carry_over(self, targets: dict, overwrite: bool) -> None:
         """Keep an earlier report's finished entries whose outputs this run will not redo."""
@@ -450,9 +457,21 @@ class BatchReport:
         }
 
     def write(self, finished: bool = False) -> dict:
+        start = time.perf_counter()
         data = self.to_json(finished)
         write_json(self.path, data)
+        self.last_write = time.perf_counter()
+        self.write_seconds = self.last_write - start
         return data
+
+    def write_partial(self) -> None:
+        """`write` the unfinished report, unless it was written less than `PARTIAL_EVERY` seconds
+        ago or less than 20 times its last write's duration ago. It lists every finished file, so
+        writing it after every chunk grew quadratically with the run: 2.2 s a write at 10⁵ files
+        (37 MB), which after each chunk of 64 would have cost ≈ 30 min over an NTU-sized run. The
+        outputs, not the report, are what a rerun skips, so a report that lags loses no work."""
+        if time.perf_counter() - self.last_write >= max(self.PARTIAL_EVERY, 20.0 * self.write_seconds):
+            self.write()
 
 
 def read_input(path, input_format, topology, report: BatchReport) -> list | None:
