@@ -13,8 +13,8 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
-from typing import ClassVar
 from pathlib import Path
+from typing import ClassVar
 
 from ._common import (
     EXIT_FAILED,
