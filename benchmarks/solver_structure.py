@@ -59,13 +59,12 @@ def main(argv=None) -> int:
 
     if args.float64:
         jax.config.update("jax_enable_x64", True)
-    import equinox as eqx
     import jax.numpy as jnp
 
     import skeljax
     from skeljax import synth
-    from skeljax._refine import prepare, solved_arrays
-    from skeljax._solve import GaussNewtonCG, solve
+    from skeljax._refine import refine_arrays, solved_arrays
+    from skeljax._solve import GaussNewtonCG
 
     dtype = jnp.float64 if args.float64 else jnp.float32
     clips = []
@@ -76,10 +75,8 @@ def main(argv=None) -> int:
     arrays = [solved_arrays(c, dtype=dtype) for c in clips]
     config = skeljax.RefineConfig()
 
-    @eqx.filter_jit
     def run(a, terms, solver):
-        prepared = prepare(a, config, topology)
-        return solve(terms, prepared.y0, prepared.data, solver=solver, max_steps=config.max_steps)
+        return refine_arrays(a, config.replace(terms=terms, solver=solver), topology).solution
 
     def best(f, *x):
         out = jax.block_until_ready(f(*x))

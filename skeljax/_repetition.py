@@ -58,7 +58,7 @@ from ._cumulative import running_max, running_min, running_sum
 from ._energy import _scalar
 from ._swaps import swap_groups
 from ._topology import Topology, _role
-from ._trust import bridge_gaps, matvec3, sum_last, sum_squares
+from ._trust import bridge_gaps, matmul3, matvec3, sum_squares
 
 
 class FillResult(eqx.Module):
@@ -395,7 +395,7 @@ def _transplant(
     # R(at) R(src)ᵀ once per chain (not per chain joint: the products were most of the
     # transplant's run time on short clips), then read by each chain joint.
     ra, rs = rot[at], rot[src]  # [3, frames, chains, 3, 3]
-    turn = sum_last(ra[..., :, None, :] * rs[..., None, :, :])[:, :, cj]  # [3, frames, chain joints, 3, 3]
+    turn = matmul3(ra, jnp.swapaxes(rs, -1, -2))[:, :, cj]  # ra rsᵀ, [3, frames, chain joints, 3, 3]
     v = bone[src[:, :, cj], joints[None, None, :]]  # [3, frames, chain joints, 3]
     vector = matvec3(turn, v)
     # Mismatches at the two ends (where the bone is seen there), [2, frames, chain joints, 3].

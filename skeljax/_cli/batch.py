@@ -357,8 +357,8 @@ class BatchReport:
     cv_after: list = dataclasses.field(default_factory=list)
     swaps: dict = dataclasses.field(default_factory=dict)
     # When the report was last written (`perf_counter`) and how long that took (`write_partial`).
-    last_write: float = dataclasses.field(default_factory=time.perf_counter, repr=False)
-    write_seconds: float = dataclasses.field(default=0.0, repr=False)
+    last_write: float = dataclasses.field(default_factory=time.perf_counter, init=False, repr=False)
+    write_seconds: float = dataclasses.field(default=0.0, init=False, repr=False)
 
     # The partial report is rewritten at most this often (seconds; `write_partial`).
     PARTIAL_EVERY: ClassVar[float] = 10.0
