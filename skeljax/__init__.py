@@ -80,6 +80,8 @@ if TYPE_CHECKING:  # what static tools see; at run time each name is imported on
     from ._solve import AbstractStructuredSolver as AbstractStructuredSolver
     from ._solve import GaussNewtonCG as GaussNewtonCG
     from ._solve import ResidualProblem as ResidualProblem
+    from ._solve import ResolvedArmijo as ResolvedArmijo
+    from ._solve import ResolvedLBFGS as ResolvedLBFGS
     from ._solve import Solution as Solution
     from ._solve import TreePreconditioner as TreePreconditioner
     from ._solve import initial_unknowns as initial_unknowns
@@ -111,7 +113,7 @@ if TYPE_CHECKING:  # what static tools see; at run time each name is imported on
     from ._weighting import TrustedWeighting as TrustedWeighting
     from ._weighting import Weights as Weights
 
-__version__ = "0.5.7"
+__version__ = "0.5.8"
 
 # Imported on first use (PEP 562), so that `skeljax refine` does not pay for them at start-up.
 _LAZY = {
@@ -157,8 +159,8 @@ _EXPORTS: dict[str, tuple[str, ...]] = {
     "skeljax._refine": ("ClipArrays", "Prepared", "Refined", "pad_clips", "prepare", "refine", "refine_arrays"),
     "skeljax._timegrid": ("TimeGrid", "TimestampWarning", "grid_period", "to_time_grid"),
     "skeljax._solve": (
-        "AbstractStructuredSolver", "GaussNewtonCG", "ResidualProblem", "Solution", "TreePreconditioner",
-        "initial_unknowns", "solve"
+        "AbstractStructuredSolver", "GaussNewtonCG", "ResidualProblem", "ResolvedArmijo", "ResolvedLBFGS",
+        "Solution", "TreePreconditioner", "initial_unknowns", "solve"
     ),
     "skeljax._repetition": ("AbstractFill", "FillResult", "RepetitionFill"),
     "skeljax._swaps": ("AbstractSwapRepair", "SwapResult", "ViterbiSwaps", "swap_counts", "swap_groups"),

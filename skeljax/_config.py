@@ -36,7 +36,7 @@ from jaxtyping import Array, Float
 from . import _anatomy as A
 from . import _energy as E
 from ._energy import AbstractTerm, _scalar, length_term
-from ._solve import GaussNewtonCG
+from ._solve import GaussNewtonCG, ResolvedLBFGS
 from ._repetition import AbstractFill, RepetitionFill
 from ._swaps import AbstractSwapRepair, ViterbiSwaps
 from ._weighting import AbstractWeighting, PaperWeighting, TrustedWeighting
@@ -87,7 +87,7 @@ class TrustOptions(eqx.Module):
 
 
 # Solver names the CLI's `--solver` takes (a boundary convenience; configs hold the objects).
-SOLVERS = {"lbfgs": optx.LBFGS, "bfgs": optx.BFGS, "nonlinear_cg": optx.NonlinearCG, "gauss_newton": GaussNewtonCG}
+SOLVERS = {"lbfgs": ResolvedLBFGS, "bfgs": optx.BFGS, "nonlinear_cg": optx.NonlinearCG, "gauss_newton": GaussNewtonCG}
 DEFAULT_TOLERANCE = 1e-6
 
 # Weight names shared by several terms or naming a built-in term to add when absent.
@@ -135,8 +135,9 @@ class RefineConfig(eqx.Module):
       acceleration at 0.2, damping).
     - `weighting`: an `AbstractWeighting` (default `TrustedWeighting()`; `PaperWeighting()`).
     - `reference`: `ReferenceLengthOptions` (eq. 1–5); `trust`: `TrustOptions` (Sec. 4.3).
-    - `solver`: an optimistix minimiser (default `optx.LBFGS(rtol=1e-6, atol=1e-6)`; tolerances
-      on the preconditioned problem).
+    - `solver`: an optimistix minimiser (default `ResolvedLBFGS(rtol=1e-6, atol=1e-6)`, `optx.LBFGS`
+      with a line search that stops at the energy's rounding; tolerances on the preconditioned
+      problem, `solve`).
     - `max_steps`: the solver's step cap (never raises: `Refined.converged` says).
     - `time_grid`: place frames with timestamps on their regular time grid before refining
       (`to_time_grid`: dropped frames become not-tracked slots; results are returned at the
@@ -181,7 +182,7 @@ class RefineConfig(eqx.Module):
         self.weighting = TrustedWeighting() if weighting is None else weighting
         self.reference = ReferenceLengthOptions() if reference is None else reference
         self.trust = TrustOptions() if trust is None else trust
-        self.solver = optx.LBFGS(rtol=DEFAULT_TOLERANCE, atol=DEFAULT_TOLERANCE) if solver is None else solver
+        self.solver = ResolvedLBFGS(rtol=DEFAULT_TOLERANCE, atol=DEFAULT_TOLERANCE) if solver is None else solver
         self.max_steps = int(max_steps)
         self.time_grid = bool(time_grid)
         self.swaps = _swaps_part(swaps)
@@ -494,6 +495,7 @@ def _builtin_classes() -> dict[str, type]:
             if isinstance(obj, type) and issubclass(obj, eqx.Module) and not name.startswith("_"):
                 classes[name] = obj
     classes["GaussNewtonCG"] = GaussNewtonCG
+    classes["ResolvedLBFGS"] = ResolvedLBFGS
     classes["ReferenceLengthOptions"] = ReferenceLengthOptions
     classes["TrustOptions"] = TrustOptions
     return classes

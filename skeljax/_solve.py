@@ -200,11 +200,128 @@ def _reduced_energy(zx: Float[Array, "frames joints 3"], pargs) -> Float[Array, 
     return energy(terms, (joints, _lengths(length_term(terms), joints, data, y0[1])), data)
 
 
+# The minimisers see the energy scaled to this value at the initial guess (`_normalised`).
+NORMALISED_ENERGY = 1000.0
+
+
+def _normalised(pargs):
+    """`(k, pargs)` such that `k · _reduced_energy(w, pargs)` is `NORMALISED_ENERGY` at `w = 0`,
+    `pargs`'s preconditioner scaled by `1/√k` (so the problem's curvature is unchanged); `k` and
+    the preconditioner carry no derivative (the minimiser does not depend on them).
+
+    Why: optimistix's L-BFGS and BFGS skip a curvature pair unless `sᵀy` exceeds the float's
+    machine epsilon in absolute terms, and near the optimum `sᵀy ≈ 2·(the step's decrease)`. An
+    energy of ≈ 0.1 (a clip in metres) then stops updating its Hessian model long before float32
+    stops resolving the energy: 7.6 mm (worst joint-frame) from the optimum on a 235-frame clip
+    against 1.1 mm once scaled (benchmarks/results/solver_gap.md)."""
+    terms, data, y0, precond = pargs
+    e0 = jax.lax.stop_gradient(_reduced_energy(jnp.zeros_like(y0[0]), pargs))
+    k = jnp.where(jnp.isfinite(e0) & (e0 > 0), NORMALISED_ENERGY / jnp.where(e0 > 0, e0, 1.0), 1.0)
+    scaled = jax.lax.stop_gradient(eqx.tree_at(lambda p: p.scale, precond, precond.scale / jnp.sqrt(k)))
+    return k, (terms, data, y0, scaled)
+
+
+def _normalised_energy(w: Float[Array, "frames joints 3"], kargs) -> Float[Array, ""]:
+    k, pargs = kargs
+    return k * _reduced_energy(w, pargs)
+
+
 def _offset_energy(dx: Float[Array, "frames joints 3"], args) -> Float[Array, ""]:
     # The energy of `x0 + dx` with the lengths eliminated (the structured solvers' objective).
     terms, data, y0 = args
     joints = y0[0] + dx
     return energy(terms, (joints, _lengths(length_term(terms), joints, data, y0[1])), data)
+
+
+class _ArmijoState(eqx.Module):
+    step_size: Float[Array, ""]
+
+
+class ResolvedArmijo(optx.AbstractSearch):
+    """optimistix's `BacktrackingArmijo`, except that it stops backtracking once the decrease it
+    would test next is below the energy's floating-point rounding.
+
+    Near the optimum a float32 energy no longer resolves the decrease that a step predicts. The
+    plain search then halves the step until the step vanishes, and only then does the minimiser
+    stop, where it stood: ≈ 25 evaluations at the end of every default solve, a quarter of its
+    steps (benchmarks/results/solver_gap.md). Here the next step is zero as soon as the next
+    trial's predicted decrease, `decrease_factor · |∇f·Δ|`, is below `resolution` units in the last
+    place of `f`: the minimiser then takes that zero step (accepted without a test), and its
+    Cauchy test ends the solve.
+
+    **Fields:** `decrease_factor`, `slope`, `step_init` (as `optx.BacktrackingArmijo`: the
+    backtracking rate, the Armijo slope, the first trial step); `resolution` (ulps of `f`, 1.0).
+    """
+
+    decrease_factor: float = 0.5
+    slope: float = 0.1
+    step_init: float = 1.0
+    resolution: float = 1.0
+
+    def init(self, y, f_info_struct):
+        del y, f_info_struct
+        return _ArmijoState(step_size=jnp.array(self.step_init))
+
+    def step(self, first_step, y, y_eval, f_info, f_eval_info, state):
+        if not hasattr(f_info, "grad"):
+            raise ValueError("ResolvedArmijo needs the gradient of the objective (a quasi-Newton or gradient solver)")
+        predicted = f_info.compute_grad_dot(jax.tree.map(lambda a, b: a - b, y_eval, y))
+        f, decrease = f_info.as_min(), f_eval_info.as_min() - f_info.as_min()
+        # A zero step (below) re-evaluates the current point: accepted as it is, since a re-evaluation
+        # need not reproduce the stored value bit for bit (measured under vmap on XLA:CPU).
+        accept = first_step | (state.step_size == 0) | ((decrease <= self.slope * predicted) & (predicted <= 0))
+        following = self.decrease_factor * state.step_size
+        unresolved = self.decrease_factor * jnp.abs(predicted) < self.resolution * jnp.finfo(f.dtype).eps * jnp.abs(f)
+        step_size = jnp.where(accept, self.step_init, jnp.where(unresolved, 0.0, following))
+        return step_size, accept, optx.RESULTS.successful, _ArmijoState(step_size=step_size)
+
+
+def _quiet(**kwargs) -> None:
+    del kwargs
+
+
+def _print_progress(**kwargs) -> None:
+    for name, value in kwargs.values():
+        jax.debug.print(name + ": {}", value)
+
+
+class ResolvedLBFGS(optx.AbstractLBFGS):
+    """`optx.LBFGS` with `ResolvedArmijo` as its line search: the default solver of `solve`.
+
+    The same iteration (two-loop recursion, history `history_length`), which no longer spends
+    its last ≈ 25 evaluations halving a step that the energy's rounding cannot test: 0.73× the
+    steps of `optx.LBFGS` on 16 clips of 120–300 frames in float32, as close to the optimum
+    (benchmarks/results/solver_gap.md). Arguments as `optx.LBFGS`'s, plus `resolution` (the
+    search's, in ulps of the energy)."""
+
+    rtol: float
+    atol: float
+    norm: Callable = eqx.field(static=True)
+    use_inverse: bool
+    descent: optx.NewtonDescent
+    search: ResolvedArmijo
+    history_length: int
+    verbose: Callable[..., None] = eqx.field(static=True)
+
+    def __init__(
+        self,
+        rtol: float,
+        atol: float,
+        norm: Callable = optx.max_norm,
+        use_inverse: bool = True,
+        history_length: int = 10,
+        resolution: float = 1.0,
+        verbose: bool | Callable[..., None] = False,
+    ):
+        self.rtol, self.atol, self.norm = rtol, atol, norm
+        self.use_inverse, self.history_length = use_inverse, history_length
+        self.descent = optx.NewtonDescent()
+        self.search = ResolvedArmijo(resolution=resolution)
+        self.verbose = verbose if callable(verbose) else (_print_progress if verbose else _quiet)
+
+    @property
+    def resolution(self) -> float:
+        return self.search.resolution
 
 
 def implicit_adjoint(rtol: float = 1e-8, atol: float = 1e-8, max_steps: int = 2000) -> optx.ImplicitAdjoint:
@@ -229,14 +346,15 @@ def solve(
     - `terms`: the energy's terms (at most one `AbstractBoneLengthTerm`).
     - `y0`: initial joints `[frames, joints, 3]` and lengths (metres; `initial_unknowns`).
     - `data`: `EnergyArgs`.
-    - `solver`: an optimistix minimiser; default `optx.LBFGS(rtol=1e-6, atol=1e-6)`. Its
-      tolerances apply to the preconditioned problem.
+    - `solver`: an optimistix minimiser; default `ResolvedLBFGS(rtol=1e-6, atol=1e-6)`. Its
+      tolerances apply to the preconditioned problem, whose energy is scaled to
+      `NORMALISED_ENERGY` at `y0` (the structured solvers: to the joint offsets, metres).
     - `max_steps`: step cap; never raises: `converged` is False instead (`throw=False`).
     - `adjoint`: for differentiating through the solve; default `implicit_adjoint()`.
 
     **Returns:** a `Solution`.
     """
-    solver = optx.LBFGS(rtol=1e-6, atol=1e-6) if solver is None else solver
+    solver = ResolvedLBFGS(rtol=1e-6, atol=1e-6) if solver is None else solver
     n = y0[0].size
     if isinstance(solver, optx.BFGS) and n > MAX_DENSE_UNKNOWNS:
         raise ValueError(
@@ -255,12 +373,12 @@ def solve(
         )
         joints = y0[0] + sol.value
     else:
-        precond = jax.lax.stop_gradient(preconditioner(terms, y0, data))
+        k, pargs = _normalised((terms, data, y0, preconditioner(terms, y0, data)))
         sol = optx.minimise(
-            _reduced_energy, solver, jnp.zeros_like(y0[0]), (terms, data, y0, precond),
+            _normalised_energy, solver, jnp.zeros_like(y0[0]), (k, pargs),
             max_steps=max_steps, throw=False, adjoint=adjoint, tags=tags,
         )
-        joints = y0[0] + precond(sol.value)
+        joints = y0[0] + pargs[3](sol.value)
     y = (joints, _lengths(owner, joints, data, y0[1]))
     bone_lengths = _mean_bone_lengths(joints, data) if owner is None else owner.bone_lengths(y[1], data)
     return Solution(

@@ -163,3 +163,36 @@ def test_gauss_newton_is_a_config_solver():
     assert config.replace(atol=1e-7).solver.atol == 1e-7
     custom = RefineConfig(solver=GaussNewtonCG(cg_rtol=0.3, cg_max_steps=20))
     assert RefineConfig.from_json(custom.to_json()).solver.cg_max_steps == 20
+
+
+def test_the_default_lbfgs_stops_where_the_energys_rounding_no_longer_resolves_a_step(clip32):
+    # Tolerances below float64's resolution: optimistix's search halves the last step until it
+    # vanishes (≈ 50 evaluations in float64); `ResolvedArmijo` stops once the decrease it would
+    # test next is below one ulp of the energy, at the same point.
+    terms, p = clip32
+    tight = {"rtol": 1e-15, "atol": 1e-15}
+    plain = _solve(terms, p.y0, p.data, optx.LBFGS(**tight))
+    resolved = _solve(terms, p.y0, p.data, skeljax.ResolvedLBFGS(**tight))
+    assert bool(plain.converged) and bool(resolved.converged)
+    assert int(resolved.steps) <= int(plain.steps) - 20
+    assert float(resolved.energy_final) <= float(plain.energy_final) * (1 + 1e-12)
+    assert _max_mm(resolved.y[0], plain.y[0]) < 1e-4
+    assert isinstance(RefineConfig().solver, skeljax.ResolvedLBFGS)
+    assert isinstance(RefineConfig(solver="lbfgs").solver, skeljax.ResolvedLBFGS)
+    back = RefineConfig.from_dict(RefineConfig(solver=skeljax.ResolvedLBFGS(1e-7, 1e-7, history_length=5)).to_dict()).solver
+    assert isinstance(back, skeljax.ResolvedLBFGS) and back.history_length == 5 and back.rtol == 1e-7
+    assert isinstance(RefineConfig.from_dict(RefineConfig(solver=optx.LBFGS(1e-6, 1e-6)).to_dict()).solver, optx.LBFGS)
+
+
+@pytest.mark.parametrize("solver", [skeljax.ResolvedLBFGS(rtol=1e-6, atol=1e-6), optx.LBFGS(rtol=1e-6, atol=1e-6)])
+def test_the_quasi_newton_solve_does_not_depend_on_the_energys_unit(clip32, solver):
+    # optimistix skips a curvature pair unless sᵀy > machine epsilon, in absolute terms: an
+    # energy in small units would turn L-BFGS into preconditioned gradient descent. `solve`
+    # scales the energy to `NORMALISED_ENERGY` at the start, so its unit does not matter.
+    terms, p = clip32
+    small = tuple(t.with_weight(t.weight * 1e-9) for t in terms)
+    a = _solve(terms, p.y0, p.data, solver)
+    b = _solve(small, p.y0, p.data, solver)
+    assert bool(a.converged) and bool(b.converged)
+    assert abs(int(a.steps) - int(b.steps)) <= 2
+    assert _max_mm(a.y[0], b.y[0]) < 1e-3

@@ -286,7 +286,7 @@ def test_gauss_newton_window_solvers_agree_with_a_converged_lbfgs(window_problem
     e0, e_ref = value(y0[0]), value(ref.y[0])
     two = value(WindowGaussNewtonCG()(terms, y0, data, 2).joints)
     assert e_ref < two < e0 and (two - e_ref) < 0.5 * (e0 - e_ref)
-    assert isinstance(WindowLBFGS().for_config(skeljax.RefineConfig()).solver, optx.LBFGS)
+    assert isinstance(WindowLBFGS().for_config(skeljax.RefineConfig()).solver, skeljax.ResolvedLBFGS)
 
 
 def test_temporal_eigen_matches_the_decomposition_of_the_temporal_model(window_problem):
