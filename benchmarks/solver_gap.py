@@ -4,7 +4,7 @@
 apart on one of its 16 clips. This script tells which one is off: the same 16 `kinect_like_demo`
 clips of 120–300 frames (seed 0), refined by `refine_batch` in float32 with each solver. Then, in a
 float64 process, the `top` clips where the two differ most are refined by both solvers in float64.
-The optimum is float64 Gauss–Newton; float64 L-BFGS is shown beside it as a check.
+The optimum is float64 Gauss–Newton at rtol = atol = 1e-10; float64 L-BFGS is shown beside it as a check.
 
 Per clip: the largest distance of a refined joint to the optimum (mm), and the final energies.
 
@@ -65,7 +65,7 @@ def _phase_f64(tmp: Path, top: int) -> None:
            for i in range(len(clips))]
     rows = []
     for i in [int(k) for k in np.argsort(gap)[::-1][:top]]:
-        opt = skeljax.refine(clips[i], skeljax.RefineConfig(solver="gauss_newton"))
+        opt = skeljax.refine(clips[i], skeljax.RefineConfig(solver=skeljax.GaussNewtonCG(rtol=1e-10, atol=1e-10)))
         lb = skeljax.refine(clips[i], skeljax.RefineConfig(solver="lbfgs"))
         row = {"clip": i, "frames": clips[i].n_frames, "gap_f32_mm": 1e3 * gap[i],
                "optimum_energy": float(opt.energy_final), "optimum_steps": int(opt.steps),
@@ -103,7 +103,7 @@ def main(argv=None) -> int:
             "lbfgs f64 → opt max mm", "energy: opt f64", "lbfgs f32", "gn f32", "steps lbfgs / gn f32"]
     lines = ["# Float32 solvers against the float64 optimum (`speed.py`'s batch clips)", "",
              (f"Command: `python benchmarks/solver_gap.py --top {args.top}`; {time.perf_counter() - start:.0f} s. "
-              "Optimum: float64 `gauss_newton`. See the script's docstring."), "",
+              "Optimum: float64 `GaussNewtonCG(rtol=1e-10, atol=1e-10)`. See the script's docstring."), "",
              "| " + " | ".join(head) + " |", "|" + "---:|" * len(head)]
     for r in rows:
         cells = [r["clip"], r["frames"], f"{r['gap_f32_mm']:.2f}",
