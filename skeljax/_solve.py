@@ -330,6 +330,14 @@ def implicit_adjoint(rtol: float = 1e-8, atol: float = 1e-8, max_steps: int = 20
     return optx.ImplicitAdjoint(linear_solver=lx.CG(rtol=rtol, atol=atol, max_steps=max_steps))
 
 
+def adjoint_tolerance(dtype) -> float:
+    """`solve`'s default CG tolerance (rtol = atol) for derivatives in `dtype`: 1e-8, or 100 ulps
+    of 1 where that is coarser (float32: 1.2e-5). Float32 CG does not reach 1e-8: the adjoint ran
+    to its step cap and raised, so `search.tune` failed in float32 (on three 150-frame clips its
+    gradients at 1e-4 … 1e-6 agree with float64's to 0.3 %)."""
+    return max(1e-8, 100.0 * float(jnp.finfo(dtype).eps))
+
+
 def solve(
     terms: tuple[AbstractTerm, ...],
     y0: Unknowns,
@@ -350,7 +358,8 @@ def solve(
       tolerances apply to the preconditioned problem, whose energy is scaled to
       `NORMALISED_ENERGY` at `y0` (the structured solvers: to the joint offsets, metres).
     - `max_steps`: step cap; never raises: `converged` is False instead (`throw=False`).
-    - `adjoint`: for differentiating through the solve; default `implicit_adjoint()`.
+    - `adjoint`: for differentiating through the solve; default `implicit_adjoint()` at
+      `adjoint_tolerance(dtype)`.
 
     **Returns:** a `Solution`.
     """
@@ -363,7 +372,9 @@ def solve(
         )
     terms = tuple(terms)
     owner = length_term(terms)
-    adjoint = implicit_adjoint() if adjoint is None else adjoint
+    if adjoint is None:
+        tol = adjoint_tolerance(y0[0].dtype)
+        adjoint = implicit_adjoint(rtol=tol, atol=tol)
     tags = frozenset({lx.symmetric_tag, lx.positive_semidefinite_tag})
     if isinstance(solver, AbstractStructuredSolver):
         problem = jax.lax.stop_gradient(ResidualProblem.build(terms, y0, data))

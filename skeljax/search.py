@@ -864,6 +864,17 @@ CRITERION_TYPES: dict[str, type[AbstractCriterion]] = {
 CRITERIA = tuple(CRITERION_TYPES)
 
 
+def influence_probes(criterion: AbstractCriterion) -> int:
+    """The Hutchinson probes `criterion` takes through the solve, its components' included (0: none).
+
+    Those probes are linear solves of the implicit adjoint, and in float32 they do not converge
+    (on the demo clip CG, GMRES and BiCGStab all ran to their caps, whatever the tolerance down
+    to 1e-4): such criteria need 64-bit JAX (`jax_enable_x64`), which `skeljax search` turns on
+    for them."""
+    parts = criterion.components() if isinstance(criterion, Bracket) else ()
+    return max([criterion.probes(), *(influence_probes(c) for c in parts)])
+
+
 def as_criterion(criterion: AbstractCriterion | str, holdout_fraction: float = DEFAULT_HOLDOUT_FRACTION) -> AbstractCriterion:
     """A criterion object from itself or its name (`CRITERIA`); the holdout criteria get `holdout_fraction`."""
     if isinstance(criterion, AbstractCriterion):
@@ -1199,6 +1210,13 @@ def block_statistics(
     **Returns:** `(statistics, converged)`: name → `[p, b, k]` each criterion's per-lane
     statistics (`AbstractCriterion.statistics`), and bool `[p, b]`.
     """
+    if probes is not None and not jax.config.jax_enable_x64:
+        names = ", ".join(c.name for c in criteria if influence_probes(c))
+        raise ValueError(
+            f"criterion {names} probes the influence matrix through the solve, and those linear solves do not "
+            "converge in float32: enable 64-bit JAX first (jax.config.update('jax_enable_x64', True), or "
+            "JAX_ENABLE_X64=1; `skeljax search` does it for these criteria), or choose block_holdout"
+        )
     b = arrays.positions.shape[0]
     n_points = next(iter(weights.values())).size
     # Lane k is grid point k // b, clip k % b.

@@ -6,6 +6,9 @@ are shared between the two files (a 4-lane grid is the 4-lane vmapped batch of t
 
 import dataclasses
 import json
+import os
+import subprocess
+import sys
 
 import equinox as eqx
 import numpy as np
@@ -413,3 +416,37 @@ def test_widened_extends_the_edge(pair):
     assert len(w["lambda2"]) == 6 and w["lambda2"][0] < axes["lambda2"][0] and w["lambda2"][2:] == axes["lambda2"]
     inner = dataclasses.replace(g, best_index=(1,))
     assert inner.edges() == {} and search.widened(inner, axes) is None
+
+
+def test_tune_and_a_ground_truth_free_search_work_in_a_float32_process(tmp_path):
+    # The suite runs in float64. In float32 (the CLI's default) the adjoint's CG never reached
+    # its 1e-8 tolerance (tune raised), and the influence probes of gcv / sure / the default
+    # bracket do not converge at all: `skeljax search` switches to float64 for them, and the
+    # library says so instead of raising from inside the solve.
+    script = f"""
+import math, sys
+import jax
+assert not jax.config.jax_enable_x64
+import skeljax
+from skeljax import search, synth
+motion = synth.demo_motion(1.6, 30, seed=0)
+clip = synth.corrupt(motion, "moderate", seed=1).clip
+r = search.tune([clip], [motion], steps=1)
+assert math.isfinite(r.value) and all(math.isfinite(g) for g in r.history[-1]["grad_log"].values()), r.history
+try:
+    search.ratio_grid([clip], [1.0], criterion="gcv")
+except ValueError as e:
+    assert "float32" in str(e) and "gcv" in str(e), e
+else:
+    raise AssertionError("a float32 gcv grid did not refuse")
+skeljax.write({str(tmp_path / 'raw.npz')!r}, clip)
+"""
+    env = {k: v for k, v in os.environ.items() if k != "JAX_ENABLE_X64"}
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=600, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    proc = subprocess.run([sys.executable, "-m", "skeljax", "search", str(tmp_path / "raw.npz"), "--ratios", "1", "10",
+                           "--accel-ratios", "1", "-o", str(tmp_path / "picked.json")],
+                          capture_output=True, text=True, timeout=600, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "criterion bracket: solving in float64" in proc.stderr
+    assert "best:" in proc.stdout or "picked" in proc.stdout, proc.stdout

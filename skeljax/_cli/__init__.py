@@ -29,6 +29,12 @@ def _setup_jax(args) -> None:
 
     if getattr(args, "float64", False):  # otherwise leave JAX's (or JAX_ENABLE_X64's) choice
         jax.config.update("jax_enable_x64", True)
+    elif args.command == "search" and not jax.config.jax_enable_x64:
+        name = search.influence_probed(args)
+        if name is not None:
+            jax.config.update("jax_enable_x64", True)
+            print(f"criterion {name}: solving in float64 (its influence probes are linear solves through the "
+                  "refinement, which do not converge in float32)", file=sys.stderr)
     from .._cache import disable_compilation_cache, enable_compilation_cache
 
     if getattr(args, "no_cache", False):

@@ -400,6 +400,19 @@ def _rounds(clips, refs, crit, config, l1, r2, ra, widen, seed, strategy, dask, 
     return result, rounds, config
 
 
+def influence_probed(args) -> str | None:
+    """The name of the criterion `skeljax search` will select by when it probes the influence
+    matrix through the solve (gcv, sure, discrepancy, the default bracket), else None: those
+    run in float64 (`search.influence_probes`)."""
+    from ..search import CRITERION_TYPES, DEFAULT_CRITERION, influence_probes
+
+    name = args.criterion or ("mpjpe" if args.reference else DEFAULT_CRITERION)
+    if name not in CRITERION_TYPES:
+        return None  # run_search reports the unknown name
+    crit = _criterion(CRITERION_TYPES[name], args.holdout_fraction, args.probes, args.block_frames)
+    return name if influence_probes(crit) else None
+
+
 def _criterion(crit_type, holdout_fraction, probes, block):
     from ..search import (
         GCV,
