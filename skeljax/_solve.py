@@ -212,8 +212,8 @@ def _normalised(pargs):
     Why: optimistix's L-BFGS and BFGS skip a curvature pair unless `sᵀy` exceeds the float's
     machine epsilon in absolute terms, and near the optimum `sᵀy ≈ 2·(the step's decrease)`. An
     energy of ≈ 0.1 (a clip in metres) then stops updating its Hessian model long before float32
-    stops resolving the energy: 7.6 mm (worst joint-frame) from the optimum on a 235-frame clip
-    against 1.1 mm once scaled (benchmarks/results/solver_gap.md)."""
+    stops resolving the energy: 8.6 mm (worst joint-frame of 16 clips) from the optimum against
+    1.2 mm once scaled (benchmarks/results/line_search.md)."""
     terms, data, y0, precond = pargs
     e0 = jax.lax.stop_gradient(_reduced_energy(jnp.zeros_like(y0[0]), pargs))
     k = jnp.where(jnp.isfinite(e0) & (e0 > 0), NORMALISED_ENERGY / jnp.where(e0 > 0, e0, 1.0), 1.0)
@@ -244,7 +244,7 @@ class ResolvedArmijo(optx.AbstractSearch):
     Near the optimum a float32 energy no longer resolves the decrease that a step predicts. The
     plain search then halves the step until the step vanishes, and only then does the minimiser
     stop, where it stood: ≈ 25 evaluations at the end of every default solve, a quarter of its
-    steps (benchmarks/results/solver_gap.md). Here the next step is zero as soon as the next
+    steps (benchmarks/results/line_search.md). Here the next step is zero as soon as the next
     trial's predicted decrease, `decrease_factor · |∇f·Δ|`, is below `resolution` units in the last
     place of `f`: the minimiser then takes that zero step (accepted without a test), and its
     Cauchy test ends the solve.
@@ -291,7 +291,7 @@ class ResolvedLBFGS(optx.AbstractLBFGS):
     The same iteration (two-loop recursion, history `history_length`), which no longer spends
     its last ≈ 25 evaluations halving a step that the energy's rounding cannot test: 0.73× the
     steps of `optx.LBFGS` on 16 clips of 120–300 frames in float32, as close to the optimum
-    (benchmarks/results/solver_gap.md). Arguments as `optx.LBFGS`'s, plus `resolution` (the
+    (benchmarks/results/line_search.md). Arguments as `optx.LBFGS`'s, plus `resolution` (the
     search's, in ulps of the energy)."""
 
     rtol: float
