@@ -274,7 +274,6 @@ def run_search(
         CRITERIA,
         CRITERION_TYPES,
         DEFAULT_ACCEL_RATIOS,
-        DEFAULT_CRITERION,
         DEFAULT_SEARCH_RATIOS,
         MinimumPick,
         SignificancePick,
@@ -282,7 +281,7 @@ def run_search(
 
     out = sys.stdout if out is None else out
     config = RefineConfig() if config is None else config
-    criterion = criterion or ("mpjpe" if references else DEFAULT_CRITERION)
+    criterion = criterion_name(criterion, references)
     if criterion not in CRITERIA:
         raise InputError(f"unknown criterion {criterion!r}; choose one of {', '.join(CRITERIA)}")
     crit_type = CRITERION_TYPES[criterion]
@@ -400,13 +399,21 @@ def _rounds(clips, refs, crit, config, l1, r2, ra, widen, seed, strategy, dask, 
     return result, rounds, config
 
 
+def criterion_name(criterion: str | None, references) -> str:
+    """The criterion `skeljax search` selects by: the one named, else `mpjpe` with references and
+    `DEFAULT_CRITERION` without."""
+    from ..search import DEFAULT_CRITERION
+
+    return criterion or ("mpjpe" if references else DEFAULT_CRITERION)
+
+
 def influence_probed(args) -> str | None:
     """The name of the criterion `skeljax search` will select by when it probes the influence
     matrix through the solve (gcv, sure, discrepancy, the default bracket), else None: those
     run in float64 (`search.influence_probes`)."""
-    from ..search import CRITERION_TYPES, DEFAULT_CRITERION, influence_probes
+    from ..search import CRITERION_TYPES, influence_probes
 
-    name = args.criterion or ("mpjpe" if args.reference else DEFAULT_CRITERION)
+    name = criterion_name(args.criterion, args.reference)
     if name not in CRITERION_TYPES:
         return None  # run_search reports the unknown name
     crit = _criterion(CRITERION_TYPES[name], args.holdout_fraction, args.probes, args.block_frames)
