@@ -98,7 +98,8 @@ class Refined:
     - `swapped`: bool `[frames, joints]`, joint-frames whose observation was taken from the
       mirror partner by the swap repair (all False without it); `swap_counts`: frames repaired
       per group (`"arms"`, `"legs"`, …, and `"body"` for whole-body flips).
-    - `linear_steps`: the structured solvers' CG iterations (`GaussNewtonCG`; 0 for the others).
+    - `linear_steps`: CG iterations, each one Hessian(-model)–vector product: `GaussNewtonCG`'s, or
+      the Newton finish of `ResolvedLBFGS` (0 for the other solvers).
     """
 
     clip: Clip

@@ -47,10 +47,10 @@ class Solution(eqx.Module):
     """Output of `solve`.
 
     **Fields:** `y` (joints `[frames, joints, 3]` m, the bone-length term's lengths), `bone_lengths`
-    `[bones]` m, `steps`, `converged` (bool: optimistix reported success), `result` (the
-    optimistix `RESULTS` item), `energy_initial`, `energy_final`, `term_values` (each term's
-    final weighted value, by name), `linear_steps` (the structured solvers' CG iterations, all
-    steps together; 0 for the others).
+    `[bones]` m, `steps` (the minimiser's, plus the Newton finish's), `converged` (bool: optimistix
+    reported success), `result` (the optimistix `RESULTS` item), `energy_initial`, `energy_final`,
+    `term_values` (each term's final weighted value, by name), `linear_steps` (CG iterations, all steps together: the
+    structured solvers', or the Newton finish of `ResolvedLBFGS`; 0 for the others).
     """
 
     y: Unknowns
@@ -286,13 +286,21 @@ def _print_progress(**kwargs) -> None:
 
 
 class ResolvedLBFGS(optx.AbstractLBFGS):
-    """`optx.LBFGS` with `ResolvedArmijo` as its line search: the default solver of `solve`.
+    """`optx.LBFGS` with `ResolvedArmijo` as its line search, finished by truncated Newton steps:
+    the default solver of `solve`.
 
     The same iteration (two-loop recursion, history `history_length`), which no longer spends
     its last ≈ 25 evaluations halving a step that the energy's rounding cannot test: 0.73× the
     steps of `optx.LBFGS` on 16 clips of 120–300 frames in float32, as close to the optimum
-    (benchmarks/results/line_search.md). Arguments as `optx.LBFGS`'s, plus `resolution` (the
-    search's, in ulps of the energy)."""
+    (benchmarks/results/line_search.md).
+
+    Where the energy's rounding stops the line search, in float32 up to ≈ 1 mm from the optimum,
+    the gradient still resolves the remaining step: `solve` then takes `newton_steps` Newton steps
+    (`finish`), each solving `H δ = −∇f` by conjugate gradients on exact Hessian–vector products
+    to a relative residual `newton_cg_rtol` (at most `newton_cg_max_steps` products). One step
+    takes the worst joint-frame of those 16 clips from 1.18 to 0.028 mm of the float64 optimum,
+    at 0.82× the warm `refine_batch` throughput (benchmarks/results/newton_finish.md). Arguments as `optx.LBFGS`'s, plus `resolution` (the
+    search's, in ulps of the energy) and the three `newton_*` (`newton_steps=0`: plain L-BFGS)."""
 
     rtol: float
     atol: float
@@ -302,6 +310,9 @@ class ResolvedLBFGS(optx.AbstractLBFGS):
     search: ResolvedArmijo
     history_length: int
     verbose: Callable[..., None] = eqx.field(static=True)
+    newton_steps: int = eqx.field(static=True)
+    newton_cg_rtol: float
+    newton_cg_max_steps: int = eqx.field(static=True)
 
     def __init__(
         self,
@@ -312,16 +323,72 @@ class ResolvedLBFGS(optx.AbstractLBFGS):
         history_length: int = 10,
         resolution: float = 1.0,
         verbose: bool | Callable[..., None] = False,
+        newton_steps: int = 1,
+        newton_cg_rtol: float = 0.03,
+        newton_cg_max_steps: int = 100,
     ):
         self.rtol, self.atol, self.norm = rtol, atol, norm
         self.use_inverse, self.history_length = use_inverse, history_length
         self.descent = optx.NewtonDescent()
         self.search = ResolvedArmijo(resolution=resolution)
         self.verbose = verbose if callable(verbose) else (_print_progress if verbose else _quiet)
+        if int(newton_steps) < 0 or int(newton_cg_max_steps) < 1 or not 0.0 < float(newton_cg_rtol) < 1.0:
+            raise ValueError("ResolvedLBFGS needs newton_steps >= 0, newton_cg_max_steps >= 1 and 0 < newton_cg_rtol < 1")
+        self.newton_steps, self.newton_cg_rtol = int(newton_steps), float(newton_cg_rtol)
+        self.newton_cg_max_steps = int(newton_cg_max_steps)
 
     @property
     def resolution(self) -> float:
         return self.search.resolution
+
+    def finish(
+        self, fn: Callable, y: Float[Array, "*shape"], args
+    ) -> tuple[Float[Array, "*shape"], Int[Array, ""], Int[Array, ""]]:
+        """`newton_steps` truncated Newton steps on `fn(y, args)` from where the L-BFGS
+        iteration stopped: `(y, steps taken, Hessian–vector products)`. A step is taken unless
+        it raises the energy by more than 64 ulps (rounding) plus 10⁻⁴ of the decrease its
+        quadratic model predicts: near the optimum the energy cannot tell steps apart, far from
+        it (a solve stopped by its step cap) a Newton step can head for a saddle, and is refused."""
+        grad = jax.grad(fn)
+        taken = jnp.zeros((), jnp.int32)
+        products = jnp.zeros((), jnp.int32)
+        f0 = fn(y, args)
+        for _ in range(self.newton_steps):
+            g, hvp = jax.linearize(lambda u: grad(u, args), y)
+            delta, k = _truncated_cg(hvp, -g, self.newton_cg_rtol, self.newton_cg_max_steps)
+            f1 = fn(y + delta, args)
+            slack = 64.0 * jnp.finfo(f0.dtype).eps * jnp.abs(f0)
+            ok = jnp.isfinite(f1) & (f1 - f0 <= 1e-4 * jnp.sum(g * delta) + slack)
+            y = jnp.where(ok, y + delta, y)
+            f0 = jnp.where(ok, f1, f0)
+            taken, products = taken + (ok & jnp.any(delta != 0)).astype(jnp.int32), products + k
+        return y, taken, products
+
+
+def _truncated_cg(matvec, b, rtol, max_steps):
+    """Conjugate gradients for `A x = b` from `x = 0`, stopped at `|r| ≤ rtol |b|` or at a
+    direction of non-positive curvature (truncated Newton: `A` need not be definite away from
+    the optimum); `(x, products)`."""
+    bb = jnp.sum(b * b)
+
+    def cond(c):
+        _, _, _, rr, k, ok = c
+        return ok & (k < max_steps) & (rr > rtol**2 * bb)
+
+    def body(c):
+        x, r, p, rr, k, _ = c
+        ap = matvec(p)
+        pap = jnp.sum(p * ap)
+        curved = pap > 0
+        alpha = jnp.where(curved, rr / jnp.where(curved, pap, 1.0), 0.0)
+        x, r = x + alpha * p, r - alpha * ap
+        rr_new = jnp.sum(r * r)
+        p = r + (rr_new / jnp.where(rr > 0, rr, 1.0)) * p
+        return x, r, p, rr_new, k + 1, curved
+
+    init = (jnp.zeros_like(b), b, b, bb, jnp.zeros((), jnp.int32), jnp.asarray(True))
+    x, _, _, _, k, _ = jax.lax.while_loop(cond, body, init)
+    return x, k
 
 
 def implicit_adjoint(rtol: float = 1e-8, atol: float = 1e-8, max_steps: int = 2000) -> optx.ImplicitAdjoint:
@@ -356,7 +423,8 @@ def solve(
     - `data`: `EnergyArgs`.
     - `solver`: an optimistix minimiser; default `ResolvedLBFGS(rtol=1e-6, atol=1e-6)`. Its
       tolerances apply to the preconditioned problem, whose energy is scaled to
-      `NORMALISED_ENERGY` at `y0` (the structured solvers: to the joint offsets, metres).
+      `NORMALISED_ENERGY` at `y0` (the structured solvers: to the joint offsets, metres). A
+      `ResolvedLBFGS` that converged is finished by its Newton steps (`ResolvedLBFGS.finish`).
     - `max_steps`: step cap; never raises: `converged` is False instead (`throw=False`).
     - `adjoint`: for differentiating through the solve; default `implicit_adjoint()` at
       `adjoint_tolerance(dtype)`.
@@ -383,25 +451,34 @@ def solve(
             max_steps=max_steps, throw=False, adjoint=adjoint, tags=tags,
         )
         joints = y0[0] + sol.value
+        steps, products = sol.stats["num_steps"], sol.stats.get("cg_steps", jnp.zeros((), jnp.int32))
     else:
         k, pargs = _normalised((terms, data, y0, preconditioner(terms, y0, data)))
         sol = optx.minimise(
             _normalised_energy, solver, jnp.zeros_like(y0[0]), (k, pargs),
             max_steps=max_steps, throw=False, adjoint=adjoint, tags=tags,
         )
-        joints = y0[0] + pargs[3](sol.value)
+        w, steps, products = sol.value, sol.stats["num_steps"], jnp.zeros((), jnp.int32)
+        if isinstance(solver, ResolvedLBFGS) and solver.newton_steps:
+            finished, taken, products = solver.finish(_normalised_energy, *jax.lax.stop_gradient((w, (k, pargs))))
+            # Only a converged iteration is finished (one cut by its step cap may be far from a
+            # minimum); derivatives stay those of the implicit adjoint at the L-BFGS point.
+            converged = sol.result == optx.RESULTS.successful
+            w = w + jax.lax.stop_gradient(jnp.where(converged, finished - w, 0.0))
+            steps = steps + jnp.where(converged, taken, 0)
+        joints = y0[0] + pargs[3](w)
     y = (joints, _lengths(owner, joints, data, y0[1]))
     bone_lengths = _mean_bone_lengths(joints, data) if owner is None else owner.bone_lengths(y[1], data)
     return Solution(
         y=y,
         bone_lengths=bone_lengths,
-        steps=sol.stats["num_steps"],
+        steps=steps,
         converged=sol.result == optx.RESULTS.successful,
         result=sol.result,
         energy_initial=energy(terms, y0, data),
         energy_final=energy(terms, y, data),
         term_values=energy_terms(terms, y, data),
-        linear_steps=sol.stats.get("cg_steps", jnp.zeros((), jnp.int32)),
+        linear_steps=products,
     )
 
 

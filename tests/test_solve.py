@@ -2,6 +2,10 @@
 dense references; the Gauss–Newton solver against L-BFGS, in float32, for a user's term, through
 derivatives and the configuration."""
 
+import os
+import subprocess
+import sys
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -196,3 +200,52 @@ def test_the_quasi_newton_solve_does_not_depend_on_the_energys_unit(clip32, solv
     assert bool(a.converged) and bool(b.converged)
     assert abs(int(a.steps) - int(b.steps)) <= 2
     assert _max_mm(a.y[0], b.y[0]) < 1e-3
+
+
+def test_the_newton_finish_is_taken_only_after_a_converged_lbfgs_and_is_configurable(clip32):
+    terms, p = clip32
+    plain = skeljax.ResolvedLBFGS(rtol=1e-6, atol=1e-6, newton_steps=0)
+    finished = _solve(terms, p.y0, p.data, skeljax.ResolvedLBFGS(rtol=1e-6, atol=1e-6))
+    unfinished = _solve(terms, p.y0, p.data, plain)
+    assert bool(finished.converged) and bool(unfinished.converged)
+    assert int(finished.steps) == int(unfinished.steps) + 1 and int(finished.linear_steps) > 0
+    assert int(unfinished.linear_steps) == 0
+    assert float(finished.energy_final) <= float(unfinished.energy_final) * (1 + 1e-12)
+    # Cut by its step cap, a solve is left where L-BFGS stopped: a Newton step from there can head
+    # for a saddle (measured: 266 mm off after 30 L-BFGS steps on a 300-frame clip).
+    capped = eqx.filter_jit(solve)(terms, p.y0, p.data, solver=skeljax.ResolvedLBFGS(rtol=1e-6, atol=1e-6), max_steps=5)
+    capped_plain = eqx.filter_jit(solve)(terms, p.y0, p.data, solver=plain, max_steps=5)
+    assert not bool(capped.converged) and int(capped.steps) == 5
+    np.testing.assert_array_equal(np.asarray(capped.y[0]), np.asarray(capped_plain.y[0]))
+    solver = RefineConfig.from_dict(RefineConfig(
+        solver=skeljax.ResolvedLBFGS(1e-6, 1e-6, newton_steps=2, newton_cg_rtol=0.01, newton_cg_max_steps=40)).to_dict()).solver
+    assert (solver.newton_steps, solver.newton_cg_rtol, solver.newton_cg_max_steps) == (2, 0.01, 40)
+    with pytest.raises(ValueError, match="newton_cg_rtol"):
+        skeljax.ResolvedLBFGS(1e-6, 1e-6, newton_cg_rtol=1.5)
+
+
+def test_the_newton_finish_takes_float32_lbfgs_to_the_float64_optimum(tmp_path):
+    # In float32 L-BFGS stops where the energy's rounding no longer resolves its line search,
+    # here 0.24 mm from the optimum; the gradient still resolves the rest, and one truncated
+    # Newton step (CG on Hessian–vector products) takes it to ≈ 0.005 mm. The suite runs in
+    # float64, so the float32 solves run in a subprocess.
+    clip_code = "synth.corrupt(synth.demo_motion(4.0, 30, seed=3), 'moderate', seed=4).clip"
+    script = f"""
+import jax, numpy as np, skeljax
+from skeljax import synth
+assert not jax.config.jax_enable_x64
+clip = {clip_code}
+plain = skeljax.RefineConfig(solver=skeljax.ResolvedLBFGS(1e-6, 1e-6, newton_steps=0))
+np.savez({str(tmp_path / "f32.npz")!r}, finished=skeljax.refine(clip).positions, plain=skeljax.refine(clip, plain).positions)
+"""
+    env = {k: v for k, v in os.environ.items() if k != "JAX_ENABLE_X64"}
+    env.update(SKELJAX_CACHE_DIR="off", SKELJAX_PROGRAM_CACHE="off")
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=600, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    from skeljax import synth
+
+    clip = eval(clip_code)
+    optimum = skeljax.refine(clip, RefineConfig(solver=GaussNewtonCG(rtol=1e-10, atol=1e-10))).positions
+    out = np.load(tmp_path / "f32.npz")
+    finished, plain = _max_mm(out["finished"], optimum), _max_mm(out["plain"], optimum)
+    assert finished < 0.05 and plain > 0.1, (finished, plain)  # measured 0.005 and 0.24 mm

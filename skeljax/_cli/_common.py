@@ -63,7 +63,7 @@ def add_config_args(p) -> None:
     p.add_argument("--lambda1", type=float, help="weight of the data term E1 (eq. 9)")
     p.add_argument("--lambda2", type=float, help="weight of the bone-length term E2 (eq. 9)")
     p.add_argument("--lambda-accel", dest="lambda_accel", type=float, help="weight of the acceleration penalty")
-    p.add_argument("--solver", choices=("lbfgs", "bfgs", "nonlinear_cg", "gauss_newton"), help="minimiser (default lbfgs; gauss_newton: GaussNewtonCG, closer to the optimum in float32, slower here)")
+    p.add_argument("--solver", choices=("lbfgs", "bfgs", "nonlinear_cg", "gauss_newton"), help="minimiser (default lbfgs: L-BFGS finished by a Newton step; gauss_newton: GaussNewtonCG, slower here)")
     p.add_argument("--init-frames", dest="init_frames", type=int,
                    help="N: frames used for the reference lengths (default all)")
     p.add_argument("--rtol", type=float, help="solver relative tolerance (default 1e-6)")
