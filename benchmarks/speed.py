@@ -38,6 +38,9 @@ from __future__ import annotations
 import os
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+# Every case compiles afresh (its "compile s" column): no program store or JAX cache from an earlier run.
+os.environ.setdefault("SKELJAX_CACHE_DIR", "off")
+os.environ.setdefault("SKELJAX_PROGRAM_CACHE", "off")
 
 import argparse
 import json
