@@ -49,8 +49,9 @@ class Solution(eqx.Module):
     **Fields:** `y` (joints `[frames, joints, 3]` m, the bone-length term's lengths), `bone_lengths`
     `[bones]` m, `steps` (the minimiser's, plus the Newton finish's), `converged` (bool: optimistix
     reported success), `result` (the optimistix `RESULTS` item), `energy_initial`, `energy_final`,
-    `term_values` (each term's final weighted value, by name), `linear_steps` (CG iterations, all steps together: the
-    structured solvers', or the Newton finish of `ResolvedLBFGS`; 0 for the others).
+    `term_values` (each term's final weighted value, by name), `linear_steps` (CG iterations, all
+    steps together: the structured solvers', or the Newton finish of `ResolvedLBFGS`; 0 for the
+    others).
     """
 
     y: Unknowns
@@ -299,8 +300,10 @@ class ResolvedLBFGS(optx.AbstractLBFGS):
     (`finish`), each solving `H δ = −∇f` by conjugate gradients on exact Hessian–vector products
     to a relative residual `newton_cg_rtol` (at most `newton_cg_max_steps` products). One step
     takes the worst joint-frame of those 16 clips from 1.18 to 0.028 mm of the float64 optimum,
-    at 0.82× the warm `refine_batch` throughput (benchmarks/results/newton_finish.md). Arguments as `optx.LBFGS`'s, plus `resolution` (the
-    search's, in ulps of the energy) and the three `newton_*` (`newton_steps=0`: plain L-BFGS)."""
+    at 0.82× the warm `refine_batch` throughput (benchmarks/results/newton_finish.md).
+
+    Arguments as `optx.LBFGS`'s, plus `resolution` (the search's, in ulps of the energy) and the
+    three `newton_*` (`newton_steps=0`: plain L-BFGS, as up to 0.5.8)."""
 
     rtol: float
     atol: float
