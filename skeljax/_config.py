@@ -136,8 +136,8 @@ class RefineConfig(eqx.Module):
     - `weighting`: an `AbstractWeighting` (default `TrustedWeighting()`; `PaperWeighting()`).
     - `reference`: `ReferenceLengthOptions` (eq. 1–5); `trust`: `TrustOptions` (Sec. 4.3).
     - `solver`: an optimistix minimiser (default `ResolvedLBFGS(rtol=1e-6, atol=1e-6)`, `optx.LBFGS`
-      with a line search that stops at the energy's rounding; tolerances on the preconditioned
-      problem, `solve`).
+      with a line search that stops at the energy's rounding, finished by a truncated Newton step;
+      tolerances on the preconditioned problem, `solve`).
     - `max_steps`: the solver's step cap (never raises: `Refined.converged` says).
     - `time_grid`: place frames with timestamps on their regular time grid before refining
       (`to_time_grid`: dropped frames become not-tracked slots; results are returned at the
