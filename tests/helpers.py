@@ -1,5 +1,7 @@
 """Small deterministic test clips: a symmetric skeleton with constant bone lengths in smooth motion."""
 
+import os
+
 import numpy as np
 
 import skeljax
@@ -45,3 +47,11 @@ def noisy_clip(n_frames=60, sigma=0.01, seed=0, topology=KINECT_V2_21):
     rng = np.random.default_rng(seed + 1)
     noisy = clean + rng.normal(scale=sigma, size=clean.shape)
     return clean, skeljax.Clip(noisy, topology=topology)
+
+
+def float32_env(**extra: str) -> dict[str, str]:
+    """This process's environment without `JAX_ENABLE_X64` (the suite runs in float64), plus
+    `extra`: for a subprocess that runs skeljax in float32, as the CLI does by default."""
+    env = {k: v for k, v in os.environ.items() if k != "JAX_ENABLE_X64"}
+    env.update(extra)
+    return env

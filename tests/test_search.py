@@ -6,13 +6,13 @@ are shared between the two files (a 4-lane grid is the 4-lane vmapped batch of t
 
 import dataclasses
 import json
-import os
 import subprocess
 import sys
 
 import equinox as eqx
 import numpy as np
 import pytest
+from helpers import float32_env
 
 import skeljax
 from skeljax import search, synth
@@ -441,7 +441,7 @@ else:
     raise AssertionError("a float32 gcv grid did not refuse")
 skeljax.write({str(tmp_path / 'raw.npz')!r}, clip)
 """
-    env = {k: v for k, v in os.environ.items() if k != "JAX_ENABLE_X64"}
+    env = float32_env()
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=600, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
     proc = subprocess.run([sys.executable, "-m", "skeljax", "search", str(tmp_path / "raw.npz"), "--ratios", "1", "10",

@@ -2,7 +2,6 @@
 dense references; the Gauss–Newton solver against L-BFGS, in float32, for a user's term, through
 derivatives and the configuration."""
 
-import os
 import subprocess
 import sys
 
@@ -12,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 import pytest
-from helpers import noisy_clip
+from helpers import float32_env, noisy_clip
 from test_terms import (
     UserVelocity,  # a user's term: residuals only (no curvature, no springs)
 )
@@ -238,8 +237,7 @@ clip = {clip_code}
 plain = skeljax.RefineConfig(solver=skeljax.ResolvedLBFGS(1e-6, 1e-6, newton_steps=0))
 np.savez({str(tmp_path / "f32.npz")!r}, finished=skeljax.refine(clip).positions, plain=skeljax.refine(clip, plain).positions)
 """
-    env = {k: v for k, v in os.environ.items() if k != "JAX_ENABLE_X64"}
-    env.update(SKELJAX_CACHE_DIR="off", SKELJAX_PROGRAM_CACHE="off")
+    env = float32_env(SKELJAX_CACHE_DIR="off", SKELJAX_PROGRAM_CACHE="off")
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=600, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
     from skeljax import synth
