@@ -336,7 +336,10 @@ class ResolvedLBFGS(optx.AbstractLBFGS):
         self.search = ResolvedArmijo(resolution=resolution)
         self.verbose = verbose if callable(verbose) else (_print_progress if verbose else _quiet)
         if int(newton_steps) < 0 or int(newton_cg_max_steps) < 1 or not 0.0 < float(newton_cg_rtol) < 1.0:
-            raise ValueError("ResolvedLBFGS needs newton_steps >= 0, newton_cg_max_steps >= 1 and 0 < newton_cg_rtol < 1")
+            raise ValueError(
+                f"ResolvedLBFGS needs newton_steps >= 0, newton_cg_max_steps >= 1 and 0 < newton_cg_rtol < 1; got "
+                f"newton_steps={newton_steps}, newton_cg_max_steps={newton_cg_max_steps}, newton_cg_rtol={newton_cg_rtol}"
+            )
         self.newton_steps, self.newton_cg_rtol = int(newton_steps), float(newton_cg_rtol)
         self.newton_cg_max_steps = int(newton_cg_max_steps)
 
