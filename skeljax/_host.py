@@ -99,7 +99,7 @@ class Refined:
       mirror partner by the swap repair (all False without it); `swap_counts`: frames repaired
       per group (`"arms"`, `"legs"`, …, and `"body"` for whole-body flips).
     - `linear_steps`: CG iterations, each one Hessian(-model)–vector product: `GaussNewtonCG`'s, or
-      the Newton finish of `ResolvedLBFGS` (0 for the other solvers).
+      the Newton finish of `ResolvedLBFGS` where it was taken (0 for the other solvers).
     """
 
     clip: Clip

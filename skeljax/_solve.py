@@ -472,6 +472,7 @@ def solve(
             converged = sol.result == optx.RESULTS.successful
             w = w + jax.lax.stop_gradient(jnp.where(converged, finished - w, 0.0))
             steps = steps + jnp.where(converged, taken, 0)
+            products = jnp.where(converged, products, 0)  # a discarded finish's work is not reported
         joints = y0[0] + pargs[3](w)
     y = (joints, _lengths(owner, joints, data, y0[1]))
     bone_lengths = _mean_bone_lengths(joints, data) if owner is None else owner.bone_lengths(y[1], data)

@@ -214,7 +214,7 @@ def test_the_newton_finish_is_taken_only_after_a_converged_lbfgs_and_is_configur
     # for a saddle (measured: 266 mm off after 30 L-BFGS steps on a 300-frame clip).
     capped = eqx.filter_jit(solve)(terms, p.y0, p.data, solver=skeljax.ResolvedLBFGS(rtol=1e-6, atol=1e-6), max_steps=5)
     capped_plain = eqx.filter_jit(solve)(terms, p.y0, p.data, solver=plain, max_steps=5)
-    assert not bool(capped.converged) and int(capped.steps) == 5
+    assert not bool(capped.converged) and int(capped.steps) == 5 and int(capped.linear_steps) == 0
     np.testing.assert_array_equal(np.asarray(capped.y[0]), np.asarray(capped_plain.y[0]))
     solver = RefineConfig.from_dict(RefineConfig(
         solver=skeljax.ResolvedLBFGS(1e-6, 1e-6, newton_steps=2, newton_cg_rtol=0.01, newton_cg_max_steps=40)).to_dict()).solver
