@@ -47,7 +47,6 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
-import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
@@ -56,24 +55,13 @@ sys.path.insert(0, str(HERE))
 import accuracy  # clip generation shared with the accuracy benchmark
 
 import skeljax
-from skeljax import synth
+from skeljax import search, synth
 from skeljax._host import refine_length
 from skeljax._refine import pad_clips, refine_arrays
+from skeljax.search import _probed  # the library's probe through the solve, with a direction Σz
 
 FACTORS = (0.25, 0.5, 1.0, 2.0, 4.0)
 PROBES = 4
-
-
-@eqx.filter_jit
-def _probed(arrays, config, topology, z, u):
-    """The refinement and `mean_probes Σ_xyz z ⊙ (∂x̂/∂y) u`, `[frames, joints]`."""
-
-    def refined(p):
-        out = refine_arrays(eqx.tree_at(lambda a: a.positions, arrays, p), config, topology)
-        return out.solution.y[0], out
-
-    _, lin, out = jax.linearize(refined, jnp.asarray(arrays.positions), has_aux=True)
-    return out, jnp.mean(jnp.sum(z * jax.vmap(lin)(u), axis=-1), axis=0)
 
 
 def ar1_covariance_apply(v: np.ndarray, rho: np.ndarray, s2: np.ndarray) -> np.ndarray:
@@ -119,10 +107,9 @@ def run(noise: str, rho_fixed: float, which: str, stride: int, offset: int, log=
             elif noise == "residual":
                 rho, s2 = noise_model(np.where(trusted[..., None], np.nan_to_num(obs) - np.asarray(fit.solution.y[0])[:n], np.nan))
             else:
-                y = np.where(trusted[..., None], np.nan_to_num(obs), np.nan)
-                d2 = y[2:] - 2.0 * y[1:-1] + y[:-2]
+                per_joint = np.nan_to_num(obs).transpose(1, 0, 2)[:, :, None, :]  # [joints, frames, 1, 3]
                 rho = np.full(topo.n_joints, rho_fixed)
-                s2 = np.nanmedian(d2**2, axis=(0, 2)) / (0.4549 * 2.0 * (1.0 - rho_fixed) * (3.0 - rho_fixed))
+                s2 = search.noise_variance(per_joint, trusted.T[:, :, None], rho_fixed)
             z = np.random.default_rng(7919 * i + 1).choice([-1.0, 1.0], size=(PROBES, *arrays.positions.shape))
             z = z * np.asarray(arrays.valid)[None, :, :, None]
             for k, factor in enumerate(FACTORS):

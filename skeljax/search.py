@@ -203,13 +203,15 @@ def hide_blocks(clip: Clip, fraction: float = DEFAULT_HOLDOUT_FRACTION, block: i
     return clip.replace(positions=positions, states=states), mask
 
 
-def noise_variance(observed: np.ndarray, mask: np.ndarray) -> np.ndarray:
+def noise_variance(observed: np.ndarray, mask: np.ndarray, rho: float = 0.0) -> np.ndarray:
     """Robust estimate of the observation noise variance per coordinate (m²) of each lane, from the
     second differences over time of the masked observations: for white noise of variance σ²,
-    `y(t+1) − 2y(t) + y(t−1)` has variance 6σ², and the median of its square is 0.455 of that
-    (χ² with one degree of freedom); the median ignores motion bursts and outliers.
+    `y(t+1) − 2y(t) + y(t−1)` has variance 6σ² (for AR(1) noise of lag-one correlation `rho`,
+    `2(1 − ρ)(3 − ρ)σ²`), and the median of its square is 0.455 of that (χ² with one degree of
+    freedom); the median ignores motion bursts and outliers.
 
-    **Arguments:** `observed` `[lanes, frames, joints, 3]` (m), `mask` bool `[lanes, frames, joints]`.
+    **Arguments:** `observed` `[lanes, frames, joints, 3]` (m), `mask` bool `[lanes, frames, joints]`,
+    `rho` in [0, 1) (0: white noise).
 
     **Returns:** `[lanes]` σ² (m²); NaN where fewer than three consecutive masked frames exist.
     """
@@ -219,7 +221,7 @@ def noise_variance(observed: np.ndarray, mask: np.ndarray) -> np.ndarray:
     for k in range(observed.shape[0]):
         v = d2[k][ok[k]]
         if v.size:
-            out[k] = float(np.median(v**2)) / (0.4549 * 6.0)
+            out[k] = float(np.median(v**2)) / (0.4549 * 2.0 * (1.0 - rho) * (3.0 - rho))
     return out
 
 
@@ -888,17 +890,19 @@ def as_criterion(criterion: AbstractCriterion | str, holdout_fraction: float = D
 
 
 @eqx.filter_jit
-def _probed(arrays: ClipArrays, config: RefineConfig, topology: Topology, probes):
+def _probed(arrays: ClipArrays, config: RefineConfig, topology: Topology, probes, directions=None):
     """`refine_arrays` and the influence of the observations on the refined joints along `probes`
-    `[P, frames, joints, 3]`: `Σ_xyz z ⊙ (∂x̂/∂y) z` averaged over the probes, `[frames, joints]`
-    (forward mode through the solve: optimistix's implicit function theorem)."""
+    `z` `[P, frames, joints, 3]`: `Σ_xyz z ⊙ (∂x̂/∂y) u` averaged over the probes, `[frames, joints]`,
+    with `u = directions` (same shape; default `z`: the diagonal blocks of `∂x̂/∂y`; `u = Σz` those
+    of `(∂x̂/∂y) Σ`, for correlated noise of covariance `Σ`). Forward mode through the solve:
+    optimistix's implicit function theorem."""
 
     def refined(p):
         out = refine_arrays(eqx.tree_at(lambda a: a.positions, arrays, p), config, topology)
         return out.solution.y[0], out
 
     _, lin, out = jax.linearize(refined, jnp.asarray(arrays.positions), has_aux=True)
-    div = jnp.mean(jnp.sum(probes * jax.vmap(lin)(probes), axis=-1), axis=0)
+    div = jnp.mean(jnp.sum(probes * jax.vmap(lin)(probes if directions is None else directions), axis=-1), axis=0)
     return out, div
 
 

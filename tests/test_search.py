@@ -232,6 +232,17 @@ def test_gcv_and_sure_formulas_on_known_statistics():
     noisy = motion + 0.004 * rng.normal(size=motion.shape)
     est = search.noise_variance(noisy, np.ones((1, 200, 21), bool))
     assert np.sqrt(est[0]) == pytest.approx(0.004, rel=0.1)
+    # AR(1) noise of lag-one correlation 0.6: the white-noise rule underestimates it, `rho` recovers it.
+    white = rng.normal(size=motion.shape)
+    ar = np.empty_like(white)
+    ar[:, 0] = white[:, 0]
+    for k in range(1, 200):
+        ar[:, k] = 0.6 * ar[:, k - 1] + np.sqrt(1 - 0.6**2) * white[:, k]
+    noisy = motion + 0.004 * ar
+    white_rule = search.noise_variance(noisy, np.ones((1, 200, 21), bool))
+    assert np.sqrt(white_rule[0]) < 0.8 * 0.004
+    est = search.noise_variance(noisy, np.ones((1, 200, 21), bool), rho=0.6)
+    assert np.sqrt(est[0]) == pytest.approx(0.004, rel=0.1)
 
 
 def test_per_joint_sure_and_discrepancy_on_known_statistics():
@@ -290,6 +301,12 @@ def test_influence_trace_through_the_solve_matches_finite_differences(pair):
     d = np.asarray(div)[reliable].sum()
     assert 0 < d < 3 * reliable.sum()  # a smoother: 0 < tr A < n
     assert d == pytest.approx(fd[reliable].sum(), rel=1e-3)
+    # Along a direction u apart from the dotted probe z: Σ z ⊙ (∂x̂/∂y) u (coloured noise's u = Σz).
+    u = np.roll(z, 1, axis=1) * np.asarray(arrays.valid)[None, :, :, None]
+    _, div_u = search._probed(arrays, GRAD, clip.topology, z, u)
+    up, down = at(arrays.positions + eps * u[0]), at(arrays.positions - eps * u[0])
+    fd_u = (z[0] * (np.asarray(up.solution.y[0]) - np.asarray(down.solution.y[0])) / (2 * eps)).sum(-1)
+    assert np.asarray(div_u)[reliable].sum() == pytest.approx(fd_u[reliable].sum(), rel=1e-3, abs=1e-6)
 
 
 def test_search_without_reference_picks_and_writes_a_config(tmp_path, pair):
