@@ -27,7 +27,7 @@ every candidate criterion in one pass (`search.weight_grid(..., report=...)`):
 `--stride N [--offset K]` keeps every N-th segment from the K-th (a shorter run; the result file
 says so in its command); `--which mocap_extra` takes the clips of `../shared/data/mocap_extra`
 instead (clips no benchmark was tuned on: a held-out set), `--head N` cuts every segment to its
-first N frames (one padded length, one compilation).
+first N frames (one padded length, one compilation; `--start S`: frames S to S + N).
 
 **Reported** per severity and criterion: the pick, its ground-truth MPJPE, and its ratio to the
 ground-truth best of the grid and to the default configuration (the goal: within 2 % of the best,
@@ -131,21 +131,22 @@ def candidates(names, probes: int, block: int) -> list:
 
 
 def load(data: Path, quick: bool, which: str = "mocap", stride: int = 1, head: int | None = None,
-         offset: int = 0) -> list:
+         offset: int = 0, start: int = 0) -> list:
     """The benchmark's segments: every `stride`-th from `offset` of `accuracy.load_segments`, with
-    `head` each cut to its first `head` frames (shorter ones dropped: one padded length)."""
+    `head` each cut to its `head` frames from frame `start` (shorter ones dropped: one padded length)."""
     segments = accuracy.load_segments(data, quick, which)[offset::stride]
     if head:
-        segments = [accuracy.Segment(f"{s.name}[:{head}]", s.clean.frames(slice(0, head)))
-                    for s in segments if s.clean.n_frames >= head]
+        segments = [accuracy.Segment(f"{s.name}[{start or ''}:{start + head}]",
+                                     s.clean.frames(slice(start, start + head)))
+                    for s in segments if s.clean.n_frames >= start + head]
     return segments
 
 
 def run(data: Path, quick: bool, ratios, accel_ratios, probes: int, blocks, strategy: str,
         names=CANDIDATES, alphas=ALPHAS, severities=None, log=print, partial=None, stride: int = 1,
-        which: str = "mocap", head: int | None = None, offset: int = 0) -> dict:
+        which: str = "mocap", head: int | None = None, offset: int = 0, start: int = 0) -> dict:
     t0 = time.perf_counter()
-    segments = load(data, quick, which, stride, head, offset)
+    segments = load(data, quick, which, stride, head, offset, start)
     config = RefineConfig()
     l1 = float(config.lambda1)
     axes = {"lambda2": [r * l1 for r in ratios], "lambda_accel": [a * l1 for a in accel_ratios]}
@@ -159,6 +160,7 @@ def run(data: Path, quick: bool, ratios, accel_ratios, probes: int, blocks, stra
         "stride": stride,
         "which": which,
         "head": head,
+        "start": start,
         "offset": offset,
         "segments": [{"name": s.name, "frames": s.clean.n_frames} for s in segments],
         "ratios": list(ratios),
@@ -224,12 +226,13 @@ def run(data: Path, quick: bool, ratios, accel_ratios, probes: int, blocks, stra
 
 
 def run_tune(data: Path, quick: bool, against: dict, probes: int, block: int, steps: int, severities=None,
-             stride: int = 1, which: str = "mocap", head: int | None = None, offset: int = 0, log=print) -> dict:
+             stride: int = 1, which: str = "mocap", head: int | None = None, offset: int = 0, start: int = 0,
+             log=print) -> dict:
     """`search.tune` with the bracket (its λ_accel level on the coarse grid, λ2 by gradient steps on
     block holdout, the significance guard) on the clips of a grid run (`against`: its result
     JSON, the same clips and seeds), against that run's grid pick of the bracket."""
     t0 = time.perf_counter()
-    segments = load(data, quick, which, stride, head, offset)
+    segments = load(data, quick, which, stride, head, offset, start)
     config = RefineConfig()
     l1 = float(config.lambda1)
     crit = search.Bracket(under=search.GCV(probes_=probes), over=search.BlockHoldout(block=block))
@@ -466,7 +469,9 @@ def main(argv=None) -> int:
                    help="the data folder of the clips (mocap_extra: clips no benchmark tuned on, a held-out set)")
     p.add_argument("--offset", type=int, default=0, help="with --stride: start at this segment")
     p.add_argument("--head", type=int, default=None,
-                   help="cut every segment to its first N frames (shorter ones dropped)")
+                   help="cut every segment to N frames (shorter ones dropped)")
+    p.add_argument("--start", type=int, default=0,
+                   help="with --head: the cut's first frame (e.g. 112: the frames after the held-out sets' heads)")
     p.add_argument("--severities", nargs="+", choices=synth.SEVERITIES, default=None)
     p.add_argument("--probes", type=int, default=1)
     p.add_argument("--block", type=int, nargs="+", default=[10],
@@ -492,7 +497,7 @@ def main(argv=None) -> int:
         against = json.loads((args.out / f"{args.tune}.json").read_text())
         result = run_tune(args.data, against.get("quick", args.quick), against, args.probes, args.block[0],
                           args.tune_steps, args.severities, against.get("stride", 1), against.get("which", "mocap"),
-                          against.get("head"), against.get("offset", 0))
+                          against.get("head"), against.get("offset", 0), against.get("start", 0))
         if not args.no_write:
             args.out.mkdir(parents=True, exist_ok=True)
             (args.out / f"{stem}.json").write_text(json.dumps(result, indent=1))
@@ -515,7 +520,8 @@ def main(argv=None) -> int:
         stem_out = stem
         result, units = run(args.data, args.quick, args.ratios, args.accel_ratios, args.probes, args.block,
                             args.strategy, args.criteria, args.alphas, args.severities, partial=write,
-                            stride=args.stride, which=args.which, head=args.head, offset=args.offset)
+                            stride=args.stride, which=args.which, head=args.head, offset=args.offset,
+                            start=args.start)
     write(result, units, stem_out)
     if not args.no_write:
         print(f"wrote {args.out / (stem_out + '.md')}, .json ({result['wall_seconds']:.0f} s)")
