@@ -397,9 +397,14 @@ def _truncated_cg(matvec, b, rtol, max_steps):
     return x, k
 
 
-def implicit_adjoint(rtol: float = 1e-8, atol: float = 1e-8, max_steps: int = 2000) -> optx.ImplicitAdjoint:
+def implicit_adjoint(rtol: float = 1e-8, atol: float = 1e-8, max_steps: int = 20_000) -> optx.ImplicitAdjoint:
     """Implicit-function-theorem adjoint with matrix-free CG (the default dense solve of
-    optimistix materialises the n×n Hessian: out of memory beyond a few hundred frames)."""
+    optimistix materialises the n×n Hessian: out of memory beyond a few hundred frames).
+
+    CG stops at its tolerance; `max_steps` only bounds a solve that does not get there. Up to
+    0.5.9 it was 2 000, and at λ2/λ1 = 1 000 (the edge of `skeljax search`'s default grid) the
+    probes of an 82-frame NTU body ran to it in float64 and stopped the whole search; with
+    10 000 they converged, at 1.3× the time of a 2 000-step failure."""
     return optx.ImplicitAdjoint(linear_solver=lx.CG(rtol=rtol, atol=atol, max_steps=max_steps))
 
 

@@ -55,6 +55,7 @@ import dataclasses
 import functools
 import math
 import time
+import warnings
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, ClassVar
@@ -1108,7 +1109,9 @@ def _criteria(criterion, references, holdout_fraction, report=()) -> list[Abstra
 
 
 def _solve_chunk(lane_arrays, configs, lane_probes, sl: slice, topology, devices, strategy):
-    """Solve lanes `sl`: `(RefinedArrays, divergence or None)`, numpy, leading lane axis."""
+    """Solve lanes `sl`: `(RefinedArrays, divergence or None)`, numpy, leading lane axis. A lane
+    whose influence probes fail (a linear solve of the implicit adjoint ran to its step cap)
+    keeps its refinement and gets a NaN divergence: the influence criteria leave it out."""
     if strategy == "vmap":
         def cut(x):
             return x[sl] if eqx.is_array(x) else x
@@ -1116,13 +1119,19 @@ def _solve_chunk(lane_arrays, configs, lane_probes, sl: slice, topology, devices
         a, c = jax.tree.map(cut, lane_arrays), jax.tree.map(cut, configs)
         if lane_probes is None:
             return solve_lanes(a, c, topology, devices), None
-        return jax.device_get(jax.block_until_ready(_probed_lanes(a, c, topology, lane_probes[sl])))
+        try:
+            return jax.device_get(jax.block_until_ready(_probed_lanes(a, c, topology, lane_probes[sl])))
+        except eqx.EquinoxRuntimeError:
+            strategy = "loop"  # some lane's probes failed: lane by lane, to keep the others
 
     def solve(k):  # one compiled solve per lane, the program `refine` uses
         a, c = take_lane((lane_arrays, configs), k)
         if lane_probes is None:
             return jax.device_get(refine_arrays(a, c, topology)), None
-        return jax.device_get(_probed(a, c, topology, lane_probes[k]))
+        try:
+            return jax.device_get(_probed(a, c, topology, lane_probes[k]))
+        except eqx.EquinoxRuntimeError:
+            return jax.device_get(refine_arrays(a, c, topology)), np.full(a.positions.shape[:2], np.nan)
 
     ks = range(sl.start, sl.stop)
     if strategy == "threads" and len(ks) > 1:
@@ -1248,6 +1257,13 @@ def block_statistics(
             divergence=None if div is None else np.asarray(div, dtype=np.float64),
             target=np.zeros(()), mask=np.zeros((), bool), topology=topology,
         )
+        if div is not None and not np.isfinite(div).all():
+            failed = ~np.isfinite(div).reshape(len(idx), -1).all(axis=1)
+            at = ", ".join(sorted({" ".join(f"{n}={float(v[p]):.4g}" for n, v in weights.items())
+                                   for p in point[failed]}))
+            warnings.warn(f"the influence probes did not converge for {int(failed.sum())} (point, clip) pair(s) "
+                          f"at {at}: the influence criteria ({', '.join(c.name for c in criteria if influence_probes(c))}) "
+                          "leave those clips out there (NaN)", RuntimeWarning, stacklevel=2)
         for c in criteria:
             t, m = targets[c.name]
             st = c.statistics(dataclasses.replace(base, target=t[member], mask=m[member]))

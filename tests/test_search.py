@@ -376,6 +376,36 @@ def test_search_with_the_bracket_criterion(tmp_path, pair):
     assert float(picked.lambda_accel) == pytest.approx(data["best"]["weights"]["lambda_accel"])
 
 
+@pytest.mark.parametrize("strategy", ["loop", "vmap"])
+def test_a_lane_whose_probes_fail_is_left_out_with_a_warning(pair, monkeypatch, strategy):
+    # Up to 0.5.9 one lane whose implicit-adjoint CG ran to its cap (λ2/λ1 = 1000 on a real NTU
+    # body) raised out of the whole search. Here the probes fail, as optimistix raises, at the
+    # stiffer of two points.
+    _, clip = pair
+    probed = search._probed
+
+    def failing(arrays, config, topology, probes, directions=None):
+        if float(config.lambda2) > 10.0 * float(TIGHT.lambda1):
+            raise eqx.EquinoxRuntimeError("The maximum number of solver steps was reached.")
+        return probed(arrays, config, topology, probes, directions)
+
+    def failing_lanes(*args):
+        raise eqx.EquinoxRuntimeError("The maximum number of solver steps was reached.")
+
+    monkeypatch.setattr(search, "_probed", failing)
+    monkeypatch.setattr(search, "_probed_lanes", failing_lanes)  # vmap: some lane failed, so go lane by lane
+    l1 = float(TIGHT.lambda1)
+    with pytest.warns(RuntimeWarning, match=r"did not converge for 1 \(point, clip\) pair\(s\) at lambda2="
+                      + f"{100.0 * l1:.4g}:"):
+        g = search.weight_grid([clip], {"lambda2": [2.0 * l1, 100.0 * l1]}, search.GCV(probes_=1), config=TIGHT,
+                               strategy=strategy)
+    assert np.isfinite(g.values[0]) and np.isnan(g.values[1])  # the failed point is undefined, not fatal
+    assert g.best_index == (0,)
+    assert g.converged.tolist() == [1.0, 1.0]  # the refinement itself stands
+    plain = search.weight_grid([clip], {"lambda2": [100.0 * l1]}, "energy", config=TIGHT, strategy="loop")
+    assert g.all_values["energy"][1] == pytest.approx(plain.values[0], rel=1e-9)
+
+
 def test_pairing_by_stem(tmp_path):
     from skeljax._cli.search import pair_key, pair_references
 
