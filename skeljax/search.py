@@ -54,9 +54,10 @@ import abc
 import dataclasses
 import functools
 import math
+import threading
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any, ClassVar
 
@@ -1108,30 +1109,39 @@ def _criteria(criterion, references, holdout_fraction, report=()) -> list[Abstra
     return out
 
 
-def _solve_chunk(lane_arrays, configs, lane_probes, sl: slice, topology, devices, strategy):
+def _solve_chunk(lane_arrays, configs, lane_probes, sl: slice, topology, devices, strategy, solved=None):
     """Solve lanes `sl`: `(RefinedArrays, divergence or None)`, numpy, leading lane axis. A lane
     whose influence probes fail (a linear solve of the implicit adjoint ran to its step cap)
-    keeps its refinement and gets a NaN divergence: the influence criteria leave it out."""
+    keeps its refinement and gets a NaN divergence: the influence criteria leave it out.
+    `solved(n)`, where given, is called (from any thread) as lanes finish."""
+    solved = solved or (lambda n: None)
     if strategy == "vmap":
         def cut(x):
             return x[sl] if eqx.is_array(x) else x
 
         a, c = jax.tree.map(cut, lane_arrays), jax.tree.map(cut, configs)
         if lane_probes is None:
-            return solve_lanes(a, c, topology, devices), None
+            out = solve_lanes(a, c, topology, devices), None
+            solved(sl.stop - sl.start)
+            return out
         try:
-            return jax.device_get(jax.block_until_ready(_probed_lanes(a, c, topology, lane_probes[sl])))
+            out = jax.device_get(jax.block_until_ready(_probed_lanes(a, c, topology, lane_probes[sl])))
+            solved(sl.stop - sl.start)
+            return out
         except eqx.EquinoxRuntimeError:
             strategy = "loop"  # some lane's probes failed: lane by lane, to keep the others
 
     def solve(k):  # one compiled solve per lane, the program `refine` uses
         a, c = take_lane((lane_arrays, configs), k)
         if lane_probes is None:
-            return jax.device_get(refine_arrays(a, c, topology)), None
-        try:
-            return jax.device_get(_probed(a, c, topology, lane_probes[k]))
-        except eqx.EquinoxRuntimeError:
-            return jax.device_get(refine_arrays(a, c, topology)), np.full(a.positions.shape[:2], np.nan)
+            out = jax.device_get(refine_arrays(a, c, topology)), None
+        else:
+            try:
+                out = jax.device_get(_probed(a, c, topology, lane_probes[k]))
+            except eqx.EquinoxRuntimeError:
+                out = jax.device_get(refine_arrays(a, c, topology)), np.full(a.positions.shape[:2], np.nan)
+        solved(1)
+        return out
 
     ks = range(sl.start, sl.stop)
     if strategy == "threads" and len(ks) > 1:
@@ -1210,6 +1220,7 @@ def block_statistics(
     chunk: int | None = None,
     devices=None,
     strategy: str = "vmap",
+    solved: Callable[[int], None] | None = None,
 ) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """Solve and score one block of a grid search: every (grid point, clip) pair of `b` padded
     clips of one length bucket at `p` points (what one Dask task runs, or one bucket in-process).
@@ -1218,7 +1229,7 @@ def block_statistics(
     `([b, length, joints, 3]` m, `[b, length, joints]` bool)), `probes` (`[b, probes, length,
     joints, 3]` or None), `weights` (name → `[p]`, as `RefineConfig.with_weight` takes them),
     `criteria` (scored on these solves), `config`, `topology`, `chunk` / `devices` / `strategy` as
-    in `grid`.
+    in `grid`; `solved(n)`: called (from any thread) as `n` more lanes are solved.
 
     **Returns:** `(statistics, converged)`: name → `[p, b, k]` each criterion's per-lane
     statistics (`AbstractCriterion.statistics`), and bool `[p, b]`.
@@ -1244,7 +1255,7 @@ def block_statistics(
     step = lanes if chunk is None else max(int(chunk), 1)
     for lo in range(0, lanes, step):
         sl = slice(lo, min(lo + step, lanes))
-        out, div = _solve_chunk(lane_arrays, configs, lane_probes, sl, topology, devices, strategy)
+        out, div = _solve_chunk(lane_arrays, configs, lane_probes, sl, topology, devices, strategy, solved)
         idx = np.arange(lanes)[sl]
         point, member = idx // b, idx % b
         base = Lanes(
@@ -1274,6 +1285,26 @@ def block_statistics(
     return stats, ok
 
 
+class _SolveCounter:
+    """Counts solved lanes (from any thread) and reports `{"event": "solved", "done", "total",
+    "seconds"}` to `progress`; `{"event": "start", "total"}` when made."""
+
+    def __init__(self, total: int, progress: Callable[[dict], None] | None):
+        self.total, self.progress, self.done = int(total), progress, 0
+        self.start, self.lock = time.perf_counter(), threading.Lock()
+        if progress is not None:
+            progress({"event": "start", "total": self.total})
+
+    def __call__(self, n: int) -> None:
+        if self.progress is None:
+            return
+        with self.lock:
+            self.done += int(n)
+            event = {"event": "solved", "done": self.done, "total": self.total,
+                     "seconds": time.perf_counter() - self.start}
+        self.progress(event)
+
+
 def _evaluate(
     clips: Sequence[Clip],
     weights: dict[str, np.ndarray],
@@ -1287,6 +1318,7 @@ def _evaluate(
     devices,
     strategy: str = "vmap",
     dask=None,
+    progress: Callable[[dict], None] | None = None,
 ) -> dict:
     """Every criterion at the points `{name: values[p]}` (weights by name, as `with_weight` takes
     them): `{"values": {name: [points]}, "per_clip": {name: [points, clips]}, "baseline": {name:
@@ -1339,13 +1371,16 @@ def _evaluate(
                     for k, i in enumerate(members)
                 ]).astype(arrays.positions.dtype)
             buckets.append(_Bucket(g, tuple(members_c), topology, length, np.asarray(members), arrays, padded, probes))
+    counter = _SolveCounter(n_points * sum(len(bk.columns) for bk in buckets), progress)
     if dask is None:
         solved = [block_statistics(*bk.part(slice(None)), weights, bk.criteria, config, bk.topology,
-                                   chunk=chunk, devices=devices, strategy=strategy) for bk in buckets]
+                                   chunk=chunk, devices=devices, strategy=strategy, solved=counter)
+                  for bk in buckets]
     else:
         from ._dask import search_on_cluster
 
         solved = search_on_cluster(dask, buckets, weights, config, chunk=chunk, strategy=strategy)
+        counter(counter.total)
     stats: dict[str, np.ndarray] = {}
     converged = np.zeros((n_points, n_clips), bool)
     width: dict[str, int] = {}  # per-joint statistics differ in width between topologies: zero-padded
@@ -1570,6 +1605,7 @@ def weight_grid(
     report: Sequence[AbstractCriterion | str] = (),
     dask=None,
     pick: AbstractPickRule | None = None,
+    progress: Callable[[dict], None] | None = None,
 ) -> GridResult:
     """A grid over any weights by name (the Cartesian product of `axes`), e.g.
     `{"lambda2": [0.5, 1, 2], "lambda_accel": [0.1, 0.2, 0.4]}` or a user term's own name.
@@ -1578,7 +1614,9 @@ def weight_grid(
     the others where they refine the same inputs; `pick`: the rule that chooses `best` (default
     the criterion's `default_pick`: `SignificancePick()` for the ground-truth-free criteria, which
     leaves the config's own weights only for a significantly better point; `MinimumPick()` for
-    `"mpjpe"`).
+    `"mpjpe"`); `progress`: called with `{"event": "start", "total"}` (the (point, clip) solves to
+    run) and then, from any thread, `{"event": "solved", "done", "total", "seconds"}` as they
+    finish (on Dask: once, at the end).
 
     **Returns:** a `GridResult` with `values` of shape `[len(v) for v in axes.values()]` and the
     points in `weights`; `lambda1`, `lambda2` hold the config's values at each point.
@@ -1601,7 +1639,7 @@ def weight_grid(
     if dask is None:
         evaluated = _evaluate(
             clips, points, crit, references, config, seed=seed, bucket_sizes=bucket_sizes, chunk=chunk,
-            devices=devices, strategy=strategy,
+            devices=devices, strategy=strategy, progress=progress,
         )
     else:
         from ._dask import connected
@@ -1609,7 +1647,7 @@ def weight_grid(
         with connected(dask) as client:
             evaluated = _evaluate(
                 clips, points, crit, references, config, seed=seed, bucket_sizes=bucket_sizes, chunk=chunk,
-                devices=devices, strategy=strategy, dask=client,
+                devices=devices, strategy=strategy, dask=client, progress=progress,
             )
     for c in crit:
         if isinstance(c, Bracket):

@@ -98,6 +98,14 @@ def test_grid_2d_and_loop_strategy_agree(pair):
     assert g.values[g.best_index] == g.values.min()
     loop = search.grid([clip], [0.1, 0.4], [2.0, 8.25], "mpjpe", [clean], TIGHT, strategy="loop")
     np.testing.assert_allclose(loop.values, g.values, rtol=0, atol=TOL)
+    for strategy in ("vmap", "loop"):  # progress: the solves to run, then the count as they finish
+        events = []
+        search.weight_grid([clip], {"lambda1": [0.1, 0.4], "lambda2": [2.0, 8.25]}, "mpjpe", [clean], TIGHT,
+                           strategy=strategy, progress=events.append)
+        assert events[0] == {"event": "start", "total": 5}  # 4 points and the config's own, 1 clip
+        done = [e["done"] for e in events[1:]]
+        assert all(e["event"] == "solved" and e["total"] == 5 for e in events[1:])
+        assert done == sorted(done) and done[-1] == 5 and len(done) == (1 if strategy == "vmap" else 5)
     with pytest.raises(ValueError, match="needs references"):
         search.grid([clip], [0.2], [8.25], "mpjpe")
     with pytest.raises(ValueError, match="positive"):
@@ -150,7 +158,7 @@ def test_tune_reaches_the_grid_optimum_in_fewer_solves(pair):
     assert mpjpe(s.positions, clean.positions) == pytest.approx(t.value, abs=TOL)
 
 
-def test_search_command(tmp_path, pair):
+def test_search_command(tmp_path, pair, capsys):
     clean, clip = pair
     skeljax.write(tmp_path / "take.npz", clip)
     skeljax.write(tmp_path / "truth.npz", clean)
@@ -160,6 +168,8 @@ def test_search_command(tmp_path, pair):
                         accel_ratios=[1.0], widen=0, pair_by_position=True, output=tmp_path / "res" / "search.json",
                         config=TIGHT, out=fh)
     assert rc == 0
+    err = capsys.readouterr().err  # progress on stderr: 4 points and the config's own
+    assert "round 1: 5 solves" in err and "round 1: 5/5 solved" in err
     text = log.read_text().splitlines()
     rows = [line for line in text if line[:1] in ("*", "~", " ") and line.endswith("%")]
     assert len(rows) == 4 and sum(r.startswith("*") for r in rows) == 1

@@ -6,6 +6,8 @@ from __future__ import annotations
 import contextlib
 import re
 import sys
+import threading
+import time
 from pathlib import Path
 
 from ._common import (
@@ -373,6 +375,27 @@ def run_search(
     return EXIT_OK
 
 
+class _Progress:
+    """`weight_grid`'s progress on stderr: the solves a round runs, then how many are done, at
+    most every `every` seconds and when the last one is (a search of real files takes minutes)."""
+
+    def __init__(self, label: str, every: float = 15.0, stream=None):
+        self.label, self.every, self.stream = label, every, stream or sys.stderr
+        self.last, self.lock = time.perf_counter(), threading.Lock()
+
+    def __call__(self, event: dict) -> None:
+        with self.lock:
+            now = time.perf_counter()
+            if event["event"] == "start":
+                line = f"{self.label}: {event['total']} solves (the first of each length bucket compiles)…"
+            elif event["done"] >= event["total"] or now - self.last >= self.every:
+                line = f"{self.label}: {event['done']}/{event['total']} solved, {event['seconds']:.0f} s"
+            else:
+                return
+            self.last = now
+            print(line, file=self.stream, flush=True)
+
+
 def _rounds(clips, refs, crit, config, l1, r2, ra, widen, seed, strategy, dask, out, pick=None):
     """The grid search, widened where the best sits on the edge: `(result, rounds, config)`."""
     from ..search import weight_grid, widened
@@ -385,7 +408,7 @@ def _rounds(clips, refs, crit, config, l1, r2, ra, widen, seed, strategy, dask, 
         elif ra:
             config = config.replace(lambda_accel=ra[0] * l1)
         result = weight_grid(clips, axes, crit, refs or None, config, seed=seed, strategy=strategy,
-                             dask=dask, pick=pick)
+                             dask=dask, pick=pick, progress=_Progress(f"round {len(rounds) + 1}"))
         rounds.append({"axes": {k: list(map(float, v)) for k, v in axes.items()}, "edges": result.edges(),
                        "solves": result.solves, "seconds": result.seconds})
         more = widened(result, axes) if result.selects and len(rounds) <= widen else None
