@@ -675,6 +675,10 @@ class Bracket(AbstractCriterion):
     def share_key(self):
         return None
 
+    def probes(self) -> int:
+        """Its components' (it is solved as them)."""
+        return max(c.probes() for c in self.components())
+
     def statistics(self, lanes):
         raise TypeError("Bracket has no statistics of its own: weight_grid combines its components' values")
 
@@ -875,8 +879,7 @@ def influence_probes(criterion: AbstractCriterion) -> int:
     (on the demo clip CG, GMRES and BiCGStab all ran to their caps, whatever the tolerance down
     to 1e-4): such criteria need 64-bit JAX (`jax_enable_x64`), which `skeljax search` turns on
     for them."""
-    parts = criterion.components() if isinstance(criterion, Bracket) else ()
-    return max([criterion.probes(), *(influence_probes(c) for c in parts)])
+    return criterion.probes()
 
 
 def as_criterion(criterion: AbstractCriterion | str, holdout_fraction: float = DEFAULT_HOLDOUT_FRACTION) -> AbstractCriterion:
