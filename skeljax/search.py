@@ -1271,13 +1271,6 @@ def block_statistics(
             divergence=None if div is None else np.asarray(div, dtype=np.float64),
             target=np.zeros(()), mask=np.zeros((), bool), topology=topology,
         )
-        if div is not None and not np.isfinite(div).all():
-            failed = ~np.isfinite(div).reshape(len(idx), -1).all(axis=1)
-            at = ", ".join(sorted({" ".join(f"{n}={float(v[p]):.4g}" for n, v in weights.items())
-                                   for p in point[failed]}))
-            warnings.warn(f"the influence probes did not converge for {int(failed.sum())} (point, clip) pair(s) "
-                          f"at {at}: the influence criteria ({', '.join(c.name for c in criteria if influence_probes(c))}) "
-                          "leave those clips out there (NaN)", RuntimeWarning, stacklevel=2)
         for c in criteria:
             t, m = targets[c.name]
             st = c.statistics(dataclasses.replace(base, target=t[member], mask=m[member]))
@@ -1306,6 +1299,24 @@ class _SolveCounter:
             event = {"event": "solved", "done": self.done, "total": self.total,
                      "seconds": time.perf_counter() - self.start}
         self.progress(event)
+
+
+def _warn_failed_probes(stats: dict, criteria, weights: dict[str, np.ndarray], clips: Sequence[Clip]) -> None:
+    """Warn where a lane's influence probes failed (`_solve_chunk` left its trace NaN), naming
+    the points' weights and the clips; here, not per block, so that Dask workers' failures are
+    reported too."""
+    influence = [c for c in criteria if isinstance(c, AbstractInfluenceCriterion) and c.name in stats]
+    if not influence:
+        return
+    failed = np.any([~np.isfinite(stats[c.name][..., 2]) for c in influence], axis=0)  # [points, clips]: the trace
+    if not failed.any():
+        return
+    points, members = np.nonzero(failed)
+    at = ", ".join(sorted({" ".join(f"{n}={float(v[p]):.4g}" for n, v in weights.items()) for p in points}))
+    which = ", ".join(f"{i} ({clips[i].source})" if clips[i].source else str(i) for i in sorted(set(members)))
+    warnings.warn(f"the influence probes did not converge for {int(failed.sum())} (point, clip) pair(s) at {at}: "
+                  f"the influence criteria ({', '.join(c.name for c in influence)}) leave those clips out there "
+                  f"(NaN); clips {which}", RuntimeWarning, stacklevel=4)
 
 
 def _evaluate(
@@ -1397,6 +1408,7 @@ def _evaluate(
             stats[name][:, bk.columns, : s.shape[-1]] = s
         if bk.group == 0:
             converged[:, bk.columns] = ok
+    _warn_failed_probes(stats, criteria, weights, clips)
     by_name = {c.name: c for c in criteria}
     return {
         "values": {k: by_name[k].value(s.sum(axis=1)) for k, s in stats.items()},
