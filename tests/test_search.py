@@ -392,6 +392,7 @@ def test_a_lane_whose_probes_fail_is_left_out_with_a_warning(pair, monkeypatch, 
     # body) raised out of the whole search. Here the probes fail, as optimistix raises, at the
     # stiffer of two points.
     _, clip = pair
+    clip = clip.replace(source="take.npz")  # the warning names the clip by its file
     probed = search._probed
 
     def failing(arrays, config, topology, probes, directions=None):
@@ -406,9 +407,10 @@ def test_a_lane_whose_probes_fail_is_left_out_with_a_warning(pair, monkeypatch, 
     monkeypatch.setattr(search, "_probed_lanes", failing_lanes)  # vmap: some lane failed, so go lane by lane
     l1 = float(TIGHT.lambda1)
     with pytest.warns(RuntimeWarning, match=r"did not converge for 1 \(point, clip\) pair\(s\) at lambda2="
-                      + f"{100.0 * l1:.4g}:"):
+                      + f"{100.0 * l1:.4g}:") as caught:
         g = search.weight_grid([clip], {"lambda2": [2.0 * l1, 100.0 * l1]}, search.GCV(probes_=1), config=TIGHT,
                                strategy=strategy)
+    assert any("clips 0 (take.npz)" in str(w.message) for w in caught)
     assert np.isfinite(g.values[0]) and np.isnan(g.values[1])  # the failed point is undefined, not fatal
     assert g.best_index == (0,)
     assert g.converged.tolist() == [1.0, 1.0]  # the refinement itself stands
