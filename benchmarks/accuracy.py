@@ -462,6 +462,15 @@ def write_markdown(result: dict, path: Path, command: str) -> None:
     path.write_text("\n".join(lines) + "\n")
 
 
+def write_results(out: Path, stem: str, text: str, payload: dict) -> None:
+    """Print a benchmark's Markdown table and write it as `out/stem.md`, beside `out/stem.json`
+    (the payload, non-finite floats as null)."""
+    print(text)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"{stem}.md").write_text(text)
+    (out / f"{stem}.json").write_text(json.dumps(_json_safe(payload), indent=1))
+
+
 def _json_safe(x):
     if isinstance(x, dict):
         return {str(k): _json_safe(v) for k, v in x.items()}

@@ -38,7 +38,6 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -166,12 +165,8 @@ def main(argv=None) -> int:
         c, w = row["coloured"], row["white"]
         md.append(f"| {severity} | {', '.join(f'{v:.2f}' for v in row['mpjpe_mm'])} | {c['pick']} | {c['over_best']:.3f} | "
                   f"{c['over_default']:.3f} | {w['pick']} | {w['over_best']:.3f} | {w['over_default']:.3f} |")
-    text = "\n".join(md) + "\n"
-    print(text)
-    stem = args.stem or f"coloured_sure_{args.noise}"
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / f"{stem}.md").write_text(text)
-    (args.out / f"{stem}.json").write_text(json.dumps({"command": command, **result}, indent=1))
+    accuracy.write_results(args.out, args.stem or f"coloured_sure_{args.noise}", "\n".join(md) + "\n",
+                           {"command": command, **result})
     return 0
 
 

@@ -39,7 +39,6 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -221,11 +220,7 @@ def main(argv=None) -> int:
     result["wall_seconds"] = time.perf_counter() - start
     result["versions"] = accuracy.versions()
     command = "python benchmarks/selection_floor.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    text = markdown(result, command)
-    print(text)
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / f"{args.stem}.md").write_text(text)
-    (args.out / f"{args.stem}.json").write_text(json.dumps({"command": command, **result}, indent=1))
+    accuracy.write_results(args.out, args.stem, markdown(result, command), {"command": command, **result})
     return 0
 
 
