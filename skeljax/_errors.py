@@ -53,3 +53,25 @@ class InputError(SkeljaxError, ValueError):
 
 class FormatError(InputError):
     """A file is not of the format it claims to be, or is malformed."""
+
+
+def caller_stacklevel() -> int:
+    """`warnings.warn`'s `stacklevel` from the calling function that names the first frame
+    outside skeljax: the user's call, however deep in the package the warning is raised
+    (Python 3.11 has no `skip_file_prefixes`). The runtime type checks' wrappers (jaxtyping,
+    beartype; on in the tests) are skipped with it."""
+    import sys
+
+    def package(frame) -> str:
+        return (frame.f_globals.get("__name__") or "").split(".")[0]
+
+    frame = sys._getframe(1)
+    while frame is not None and package(frame) in _CHECKERS:  # this function's own wrappers
+        frame = frame.f_back
+    level = 1  # `frame` calls `warnings.warn`
+    while frame is not None and package(frame) in ("skeljax", *_CHECKERS):
+        frame, level = frame.f_back, level + 1
+    return level - 1 if frame is None else level
+
+
+_CHECKERS = ("jaxtyping", "beartype")

@@ -70,7 +70,7 @@ from ._batch import bucket_length, config_lanes, cpu_workers, solve_lanes, take_
 from ._cache import enable_compilation_cache
 from ._clip import NOT_TRACKED, TRACKED, Clip
 from ._config import WEIGHT_ALIASES, RefineConfig
-from ._errors import InputError
+from ._errors import InputError, caller_stacklevel
 from ._refine import ClipArrays, pad_clips, refine_arrays
 from ._timegrid import to_time_grid
 from ._topology import Topology
@@ -213,10 +213,12 @@ def noise_variance(observed: np.ndarray, mask: np.ndarray, rho: float = 0.0) -> 
     freedom); the median ignores motion bursts and outliers.
 
     **Arguments:** `observed` `[lanes, frames, joints, 3]` (m), `mask` bool `[lanes, frames, joints]`,
-    `rho` in [0, 1) (0: white noise).
+    `rho` in (−1, 1) (0: white noise).
 
     **Returns:** `[lanes]` σ² (m²); NaN where fewer than three consecutive masked frames exist.
     """
+    if not -1.0 < rho < 1.0:
+        raise ValueError(f"rho is a lag-one correlation in (-1, 1), got {rho}")
     d2 = observed[:, 2:] - 2.0 * observed[:, 1:-1] + observed[:, :-2]
     ok = mask[:, 2:] & mask[:, 1:-1] & mask[:, :-2]
     out = np.full(observed.shape[0], np.nan)
@@ -1115,7 +1117,7 @@ def _criteria(criterion, references, holdout_fraction, report=()) -> list[Abstra
 def _solve_chunk(lane_arrays, configs, lane_probes, sl: slice, topology, devices, strategy, solved=None):
     """Solve lanes `sl`: `(RefinedArrays, divergence or None)`, numpy, leading lane axis. A lane
     whose influence probes fail (a linear solve of the implicit adjoint ran to its step cap)
-    keeps its refinement and gets a NaN divergence: the influence criteria leave it out.
+    keeps its refinement and gets a NaN divergence: its point's influence values are then NaN.
     `solved(n)`, where given, is called (from any thread) as lanes finish."""
     solved = solved or (lambda n: None)
     if strategy == "vmap":
@@ -1294,29 +1296,39 @@ class _SolveCounter:
     def __call__(self, n: int) -> None:
         if self.progress is None:
             return
-        with self.lock:
+        with self.lock:  # reported under the lock: `done` only grows, whichever thread reports
             self.done += int(n)
-            event = {"event": "solved", "done": self.done, "total": self.total,
-                     "seconds": time.perf_counter() - self.start}
-        self.progress(event)
+            self.progress({"event": "solved", "done": self.done, "total": self.total,
+                           "seconds": time.perf_counter() - self.start})
 
 
-def _warn_failed_probes(stats: dict, criteria, weights: dict[str, np.ndarray], clips: Sequence[Clip]) -> None:
+def _warn_failed_probes(stats: dict, criteria, weights: dict[str, np.ndarray], clips: Sequence[Clip],
+                        converged: np.ndarray) -> None:
     """Warn where a lane's influence probes failed (`_solve_chunk` left its trace NaN), naming
-    the points' weights and the clips; here, not per block, so that Dask workers' failures are
-    reported too."""
+    each point's weights and its clips (file, body; whether the refinement itself converged
+    there, the likely cause); here, not per block, so that Dask workers' failures are reported
+    too. One clip's NaN trace makes the point's pooled influence values NaN: points stay
+    comparable, on the same clips, and that point cannot be picked."""
     influence = [c for c in criteria if isinstance(c, AbstractInfluenceCriterion) and c.name in stats]
     if not influence:
         return
     failed = np.any([~np.isfinite(stats[c.name][..., 2]) for c in influence], axis=0)  # [points, clips]: the trace
     if not failed.any():
         return
-    points, members = np.nonzero(failed)
-    at = ", ".join(sorted({" ".join(f"{n}={float(v[p]):.4g}" for n, v in weights.items()) for p in points}))
-    which = ", ".join(f"{i} ({clips[i].source})" if clips[i].source else str(i) for i in sorted(set(members)))
-    warnings.warn(f"the influence probes did not converge for {int(failed.sum())} (point, clip) pair(s) at {at}: "
-                  f"the influence criteria ({', '.join(c.name for c in influence)}) leave those clips out there "
-                  f"(NaN); clips {which}", RuntimeWarning, stacklevel=4)
+
+    def clip_name(i: int) -> str:
+        where = [x for x in (clips[i].source, None if clips[i].body_id is None else f"body {clips[i].body_id}") if x]
+        return f"{i} ({', '.join(where)})" if where else str(i)
+
+    pairs = []
+    for p in np.flatnonzero(failed.any(axis=1)):
+        at = " ".join(f"{n}={float(v[p]):.4g}" for n, v in weights.items())
+        members = [clip_name(int(i)) + ("" if converged[p, i] else " [refinement not converged]")
+                   for i in np.flatnonzero(failed[p])]
+        pairs.append(f"{at}: clips {', '.join(members)}")
+    warnings.warn(f"the influence probes did not converge for {int(failed.sum())} (point, clip) pair(s), so the "
+                  f"influence criteria ({', '.join(c.name for c in influence)}) have no value at those points (NaN, "
+                  f"not selectable): " + "; ".join(pairs), RuntimeWarning, stacklevel=caller_stacklevel())
 
 
 def _evaluate(
@@ -1408,7 +1420,7 @@ def _evaluate(
             stats[name][:, bk.columns, : s.shape[-1]] = s
         if bk.group == 0:
             converged[:, bk.columns] = ok
-    _warn_failed_probes(stats, criteria, weights, clips)
+    _warn_failed_probes(stats, criteria, weights, clips, converged)
     by_name = {c.name: c for c in criteria}
     return {
         "values": {k: by_name[k].value(s.sum(axis=1)) for k, s in stats.items()},

@@ -253,6 +253,9 @@ def test_gcv_and_sure_formulas_on_known_statistics():
     assert np.sqrt(white_rule[0]) < 0.8 * 0.004
     est = search.noise_variance(noisy, np.ones((1, 200, 21), bool), rho=0.6)
     assert np.sqrt(est[0]) == pytest.approx(0.004, rel=0.1)
+    for rho in (1.0, 2.0, -1.0):  # not a correlation: the AR(1) divisor would be zero or negative
+        with pytest.raises(ValueError, match="lag-one correlation"):
+            search.noise_variance(noisy, np.ones((1, 200, 21), bool), rho=rho)
 
 
 def test_per_joint_sure_and_discrepancy_on_known_statistics():
@@ -389,14 +392,17 @@ def test_search_with_the_bracket_criterion(tmp_path, pair):
 @pytest.mark.parametrize("strategy", ["loop", "vmap"])
 def test_a_lane_whose_probes_fail_is_left_out_with_a_warning(pair, monkeypatch, strategy):
     # Up to 0.5.9 one lane whose implicit-adjoint CG ran to its cap (λ2/λ1 = 1000 on a real NTU
-    # body) raised out of the whole search. Here the probes fail, as optimistix raises, at the
-    # stiffer of two points.
+    # body) raised out of the whole search. Here the probes fail, as optimistix raises, for the
+    # first of two clips solved at the stiffer of two points: that point's pooled value is
+    # undefined, the other clip's own value there stands, the warning names the one pair.
     _, clip = pair
-    clip = clip.replace(source="take.npz")  # the warning names the clip by its file
+    clips = [clip.replace(source="take.npz", body_id=3), clip.replace(source="other.npz")]
     probed = search._probed
+    failures = []
 
     def failing(arrays, config, topology, probes, directions=None):
-        if float(config.lambda2) > 10.0 * float(TIGHT.lambda1):
+        if float(config.lambda2) > 10.0 * float(TIGHT.lambda1) and not failures:
+            failures.append(np.asarray(arrays.positions).copy())
             raise eqx.EquinoxRuntimeError("The maximum number of solver steps was reached.")
         return probed(arrays, config, topology, probes, directions)
 
@@ -406,15 +412,20 @@ def test_a_lane_whose_probes_fail_is_left_out_with_a_warning(pair, monkeypatch, 
     monkeypatch.setattr(search, "_probed", failing)
     monkeypatch.setattr(search, "_probed_lanes", failing_lanes)  # vmap: some lane failed, so go lane by lane
     l1 = float(TIGHT.lambda1)
-    with pytest.warns(RuntimeWarning, match=r"did not converge for 1 \(point, clip\) pair\(s\) at lambda2="
-                      + f"{100.0 * l1:.4g}:") as caught:
-        g = search.weight_grid([clip], {"lambda2": [2.0 * l1, 100.0 * l1]}, search.GCV(probes_=1), config=TIGHT,
+    with pytest.warns(RuntimeWarning, match=r"did not converge for 1 \(point, clip\) pair\(s\).*not selectable\): "
+                      + f"lambda2={100.0 * l1:.4g}: clips [01] " + r"\(") as caught:
+        g = search.weight_grid(clips, {"lambda2": [2.0 * l1, 100.0 * l1]}, search.GCV(probes_=1), config=TIGHT,
                                strategy=strategy)
-    assert any("clips 0 (take.npz)" in str(w.message) for w in caught)
+    warned = next(w for w in caught if "did not converge" in str(w.message))
+    message = str(warned.message)
+    assert warned.filename == __file__  # points at this call, not into skeljax
     assert np.isfinite(g.values[0]) and np.isnan(g.values[1])  # the failed point is undefined, not fatal
     assert g.best_index == (0,)
-    assert g.converged.tolist() == [1.0, 1.0]  # the refinement itself stands
-    plain = search.weight_grid([clip], {"lambda2": [100.0 * l1]}, "energy", config=TIGHT, strategy="loop")
+    assert np.isfinite(g.per_clip[0]).all() and np.isnan(g.per_clip[1]).sum() == 1
+    failed = int(np.flatnonzero(np.isnan(g.per_clip[1]))[0])
+    assert message.endswith(["clips 0 (take.npz, body 3)", "clips 1 (other.npz)"][failed])
+    assert np.all(np.asarray(g.converged) == 1.0)  # the refinements stand
+    plain = search.weight_grid(clips, {"lambda2": [100.0 * l1]}, "energy", config=TIGHT, strategy="loop")
     assert g.all_values["energy"][1] == pytest.approx(plain.values[0], rel=1e-9)
 
 
