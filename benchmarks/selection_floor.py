@@ -12,6 +12,8 @@ default configuration; goal ≤ 1.02 and ≤ 1):
 - `trusted_mse`: the mean squared error against the clean motion on the trusted, observed
   joint-frames (what an exact SURE with the true noise level estimates, without its variance);
 - `trusted_mpjpe`: the mean distance to the clean motion on those joint-frames;
+- `trusted_joint_rms`: the mean over joints of each joint's root-mean-square error on those
+  joint-frames (per-joint SUREs, exact, then their roots: squared within a joint, linear across);
 - `mse`: the mean squared error on all joint-frames (the goal's set, squared instead of distances);
 - `mpjpe` with the significance rule: the goal's own metric, known exactly, behind the guard
   (what the guard alone costs);
@@ -121,7 +123,26 @@ class UntrustedMPJPE(_Oracle):
         return ~(lanes.reliable & lanes.valid)
 
 
-ORACLES = (TrustedMSE(), TrustedMPJPE(), MSE(), UntrustedMPJPE())
+class TrustedJointRMS(_Oracle):
+    """The mean over joints of each joint's root-mean-square error on its trusted joint-frames
+    (pooled over the clips): what per-joint SUREs with exact noise levels would give, their
+    roots taken, which weighs a joint's error as MPJPE does (linearly), not squared."""
+
+    name: ClassVar[str] = "trusted_joint_rms"
+
+    def statistics(self, lanes):
+        m = lanes.mask & lanes.reliable & lanes.valid
+        d2 = np.where(m, np.sum((lanes.positions - lanes.target) ** 2, axis=-1), 0.0)
+        return np.stack([d2.sum(axis=1), m.sum(axis=1)], axis=-1).reshape(d2.shape[0], -1)  # [L, 2·joints]
+
+    def value(self, stats):
+        sq, n = stats[..., 0::2], stats[..., 1::2]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            rms = np.sqrt(sq / n)
+        return np.nanmean(np.where(n > 0, rms, np.nan), axis=-1)
+
+
+ORACLES = (TrustedMSE(), TrustedMPJPE(), TrustedJointRMS(), MSE(), UntrustedMPJPE())
 
 
 def run_set(label: str, log=print) -> dict:
