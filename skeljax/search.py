@@ -126,8 +126,10 @@ __all__ = [
 # Default λ2/λ1 ratios of `ratio_grid`: 13 log-spaced values from 1 to 1000 (the paper's 8.25/0.2 = 41.25
 # lies inside).
 DEFAULT_RATIOS = tuple(float(r) for r in np.geomspace(1.0, 1000.0, 13))
-# Default λ2/λ1 ratios of `skeljax search` (with the λ_accel axis): 7 log-spaced values from 1 to 1000.
-DEFAULT_SEARCH_RATIOS = tuple(float(r) for r in np.geomspace(1.0, 1000.0, 7))
+# Default λ2/λ1 ratios of `skeljax search` (with the λ_accel axis): 7 log-spaced values from 0.5 to 50,
+# the default config's 5 in the middle. Up to 0.5.9 1 … 1000: its stiff points (λ2/λ1 ≥ 100, never a
+# best on the benchmark sets) took about half the search's time; a best on the edge widens the grid.
+DEFAULT_SEARCH_RATIOS = tuple(float(r) for r in np.geomspace(0.5, 50.0, 7))
 # Default λ_accel/λ1 ratios of `skeljax search` (the default config has 1).
 DEFAULT_ACCEL_RATIOS = tuple(float(r) for r in np.geomspace(0.25, 4.0, 5))
 DEFAULT_HOLDOUT_FRACTION = 0.1

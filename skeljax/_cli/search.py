@@ -578,7 +578,7 @@ def register_parser(subparsers) -> None:
     p.add_argument("--pair-by-position", action="store_true",
                    help="pair --reference files with the inputs by position instead of by stem")
     p.add_argument("--ratios", nargs="+", metavar="R",
-                   help="λ2/λ1 values, or LO:HI:N for N log-spaced ones (default 1:1000:7)")
+                   help="λ2/λ1 values, or LO:HI:N for N log-spaced ones (default 0.5:50:7)")
     p.add_argument("--accel-ratios", nargs="+", metavar="R",
                    help="λ_accel/λ1 values or LO:HI:N (default 0.25:4:5; one value fixes it)")
     p.add_argument("--criterion", choices=CRITERION_NAMES,
