@@ -123,7 +123,7 @@ class UntrustedMPJPE(_Oracle):
         return ~(lanes.reliable & lanes.valid)
 
 
-class TrustedJointRMS(_Oracle):
+class TrustedJointRMS(TrustedMSE):
     """The mean over joints of each joint's root-mean-square error on its trusted joint-frames
     (pooled over the clips): what per-joint SUREs with exact noise levels would give, their
     roots taken, which weighs a joint's error as MPJPE does (linearly), not squared."""
@@ -131,7 +131,7 @@ class TrustedJointRMS(_Oracle):
     name: ClassVar[str] = "trusted_joint_rms"
 
     def statistics(self, lanes):
-        m = lanes.mask & lanes.reliable & lanes.valid
+        m = lanes.mask & self._subset(lanes)
         d2 = np.where(m, np.sum((lanes.positions - lanes.target) ** 2, axis=-1), 0.0)
         return np.stack([d2.sum(axis=1), m.sum(axis=1)], axis=-1).reshape(d2.shape[0], -1)  # [L, 2·joints]
 

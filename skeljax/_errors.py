@@ -1,8 +1,10 @@
-"""One exception root for everything skeljax raises at its boundary (I/O, CLI)."""
+"""One exception root for everything skeljax raises at its boundary (I/O, CLI); where its
+warnings point (`caller_stacklevel`)."""
 
 from __future__ import annotations
 
 import os
+import sys
 
 
 class SkeljaxError(Exception):
@@ -60,7 +62,6 @@ def caller_stacklevel() -> int:
     outside skeljax: the user's call, however deep in the package the warning is raised
     (Python 3.11 has no `skip_file_prefixes`). The runtime type checks' wrappers (jaxtyping,
     beartype; on in the tests) are skipped with it."""
-    import sys
 
     def package(frame) -> str:
         return (frame.f_globals.get("__name__") or "").split(".")[0]

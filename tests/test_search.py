@@ -398,11 +398,11 @@ def test_a_lane_whose_probes_fail_is_left_out_with_a_warning(pair, monkeypatch, 
     _, clip = pair
     clips = [clip.replace(source="take.npz", body_id=3), clip.replace(source="other.npz")]
     probed = search._probed
-    failures = []
+    failures = []  # only the first probe at the stiff point fails
 
     def failing(arrays, config, topology, probes, directions=None):
         if float(config.lambda2) > 10.0 * float(TIGHT.lambda1) and not failures:
-            failures.append(np.asarray(arrays.positions).copy())
+            failures.append(1)
             raise eqx.EquinoxRuntimeError("The maximum number of solver steps was reached.")
         return probed(arrays, config, topology, probes, directions)
 
