@@ -17,11 +17,15 @@ The clip's state is the product over groups, one per frame.
 
 - continuity: between consecutive frames, every group joint's displacement under the two
   frames' states, `min(|Δ|², cap²) / σ_v²` (a swap's onset is a jump to the mirror partner);
-- bone geometry: each bone's length under the state against its median over the clip,
-  `min(((l − l_med) / σ_l)², bone_cap)` with `σ_l = max(bone_scale · l_med, bone_floor)` (a cut below
-  the top of a limb breaks the bone above it). The cap is low (3σ) because an outlier at one
-  joint breaks its bones in the observed reading, and a swapped reading can mend one of them by
-  chance: a higher cap turned such outliers near a clip's edge into false swaps;
+- bone geometry (off by default, `bone_cap = 0`): each bone's length under the state against its
+  median over the clip, `min(((l − l_med) / σ_l)², bone_cap)` with `σ_l = max(bone_scale · l_med,
+  bone_floor)` (a cut below the top of a limb breaks the bone above it). On real Kinect v1
+  recordings with marker ground truth (`benchmarks/real_gt.py`, lifting: mistracked legs whose
+  bones stretch for seconds) this term made the swapped reading look better frame after frame:
+  with it (cap 9, the default up to 0.5.10) 5.6 % of the scored joint-frames were swapped, 27 % of
+  them really swapped, adding 260 mm each on subject 3; without it 0.97 %, 68 % really swapped,
+  and the synthetic swap recall unchanged (0.989). Continuity alone carries a swap's evidence: the
+  jumps at its onset and end;
 - chirality: the left-to-right directions of the groups' top pairs (shoulders, hips) point the
   same way in a real body; per pair of groups `κ (1 − σ_g σ_h cos)/2`, σ = −1 where a group's
   top pair is exchanged;
@@ -263,7 +267,8 @@ class ViterbiSwaps(AbstractSwapRepair):
     docstring: continuity, bone geometry, chirality, per-frame and per-switch costs).
 
     **Fields:** `continuity_scale` σ_v (m, 0.05) and `continuity_cap` (m, 0.3) of the continuity
-    cost; `bone_scale` (0.1, of the median length) and `bone_floor` (m, 0.02) and `bone_cap` (9, in σ²) of the geometry cost;
+    cost; `bone_scale` (0.1, of the median length) and `bone_floor` (m, 0.02) and `bone_cap` (in σ²; 0, the geometry
+    cost off: module docstring; 9 up to 0.5.10) of the geometry cost;
     `chirality_weight` κ (1); `swap_cost` (per cut and frame, 0.5); `switch_cost` (per cut
     starting or ending, 10); `max_depth` (static, 3): cuts at the top three levels of a group
     (shoulder, elbow, wrist; hip, knee, ankle); `online_return_cost` (× `switch_cost` per cut, 1):
@@ -277,7 +282,7 @@ class ViterbiSwaps(AbstractSwapRepair):
     continuity_cap: Float[Array, ""] = eqx.field(default=0.3, converter=_scalar)
     bone_scale: Float[Array, ""] = eqx.field(default=0.1, converter=_scalar)
     bone_floor: Float[Array, ""] = eqx.field(default=0.02, converter=_scalar)
-    bone_cap: Float[Array, ""] = eqx.field(default=9.0, converter=_scalar)
+    bone_cap: Float[Array, ""] = eqx.field(default=0.0, converter=_scalar)
     chirality_weight: Float[Array, ""] = eqx.field(default=1.0, converter=_scalar)
     swap_cost: Float[Array, ""] = eqx.field(default=0.5, converter=_scalar)
     switch_cost: Float[Array, ""] = eqx.field(default=10.0, converter=_scalar)

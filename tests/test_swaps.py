@@ -131,7 +131,7 @@ def test_costs_are_each_state_read_through_its_permutation(name):
     x = _motion(topology, 6) + 0.03 * rng.normal(size=(6, topology.n_joints, 3))
     valid = rng.random(x.shape[:2]) > 0.15
     lengths = np.linalg.norm(x[0, [c for _, c in topology.bones]] - x[0, [p for p, _ in topology.bones]], axis=-1)
-    det = ViterbiSwaps(chirality_weight=0.0, swap_cost=0.0)
+    det = ViterbiSwaps(chirality_weight=0.0, swap_cost=0.0, bone_cap=9.0)  # the geometry cost on (off by default)
     costs = det.costs(jnp.asarray(x), jnp.asarray(valid), jnp.ones(6, bool), topology, jnp.asarray(lengths))
     tab = _tables(topology, det.max_depth)
     mirror = np.arange(topology.n_joints)
