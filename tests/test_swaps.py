@@ -287,3 +287,18 @@ def test_online_form_is_the_exact_viterbi_path_of_the_prefix(return_cost):
             offline = np.asarray(prefix_path(jnp.arange(len(y)) <= t, t))[: t + 1]
             np.testing.assert_array_equal(np.asarray(online.state)[mask], offline[-mask.sum():])
     assert np.asarray(online.swapped)[-10:].any()  # the leg swap at the end is being repaired
+
+
+def test_real_squats_are_not_swapped(shared_data):
+    """On a real Kinect v1 lifting trial (squats, legs close together and mistracked, no swap
+    against the markers: `benchmarks/real_gt.py`) the default repair leaves the legs alone; the
+    bone-geometry cost it had up to 0.5.10 (`bone_cap = 9`) swapped them for seconds."""
+    path = shared_data / "real_gt" / "lifting_kinect_v1" / "kinect" / "3w.csv"
+    if not path.exists():
+        pytest.skip(f"{path} not found")
+    clip = skeljax.read(path)[0]
+    x = np.asarray(clip.positions, float)
+    default = _detect(x, clip.topology)
+    geometry = _detect(x, clip.topology, det=ViterbiSwaps(bone_cap=9.0))
+    assert default.mean() < 0.002
+    assert geometry.mean() > 0.02  # (8.7 %) the test tells the two apart
