@@ -55,7 +55,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import skeljax
-from skeljax import RefineConfig, baselines
+from skeljax import RefineConfig, ViterbiSwaps, baselines
 
 from accuracy import DEFAULT_DATA, versions, write_results  # noqa: E402
 
@@ -79,7 +79,10 @@ CONFIGS = {
     "no-fill": lambda: RefineConfig(fill=False),
     "no-swaps-no-fill": lambda: RefineConfig(swaps=False, fill=False),
     "paper": lambda: RefineConfig.paper(),
+    # The swap repair's bone-geometry cost as in 0.5.10 (it made real squats read as leg swaps).
+    "swap-geometry": lambda: RefineConfig(swaps=ViterbiSwaps(bone_cap=9.0)),
 }
+WELL_ALIGNED = 0.9  # lag correlation at or above which a trial counts as well aligned
 FILTERS = {
     "Butterworth 6 Hz": lambda x, fps: baselines.butterworth(x, fps, cutoff=6.0),
     "Savitzky–Golay 9/2": lambda x, fps: baselines.savitzky_golay(x, fps),
@@ -395,6 +398,8 @@ def score(trials: list[Trial], results: list[dict], configs: list[str]) -> dict:
             "per_subject_mm": {s: _mean_mm(np.concatenate([e.ravel() for t, e in zip(trials, errs) if t.subject == s]))
                                for s in table["subjects"]},
             "per_trial_mm": {t.name: _mean_mm(e) for t, e in zip(trials, errs)},
+            "well_aligned_mm": _mean_mm(np.concatenate(
+                [e.ravel() for t, e in zip(trials, errs) if t.lag_corr >= WELL_ALIGNED] or [np.full(1, np.nan)])),
             "per_joint_mm": {n: _mean_mm(np.concatenate([e[:, j] for e in errs])) for j, n in enumerate(names)},
         }
         table["methods"][m] = row
@@ -434,13 +439,14 @@ def format_tables(table: dict, configs: list[str]) -> str:
     best_filter = min(methods[f]["mpjpe_mm"] for f in FILTERS)
     lines = ["## Real Kinect v1 vs marker joint centres (lifting, shared subjects)", "",
              "| method | MPJPE mm | × raw | × best filter | raw > 100 mm: mm (× raw) | others mm | "
-             + " | ".join(f"subject {s}" for s in table["subjects"]) + " |",
-             "|---|---:|---:|---:|---:|---:|" + "---:|" * len(table["subjects"])]
+             f"lag r ≥ {WELL_ALIGNED}: mm (× raw) | " + " | ".join(f"subject {s}" for s in table["subjects"]) + " |",
+             "|---|---:|---:|---:|---:|---:|---:|" + "---:|" * len(table["subjects"])]
     raw_gross = methods["raw"]["gross_mm"]
     for m, row in methods.items():
         lines.append(
             f"| {m} | {row['mpjpe_mm']:.1f} | {row['mpjpe_mm'] / raw:.3f} | {row['mpjpe_mm'] / best_filter:.3f} | "
             f"{row['gross_mm']:.1f} ({row['gross_mm'] / raw_gross:.2f}) | {row['clean_mm']:.1f} | "
+            f"{row['well_aligned_mm']:.1f} ({row['well_aligned_mm'] / methods['raw']['well_aligned_mm']:.3f}) | "
             + " | ".join(f"{row['per_subject_mm'][s]:.1f}" for s in table["subjects"]) + " |")
     lines += ["", "Per joint (mm):", "",
               "| method | " + " | ".join(table["joints"]) + " |", "|---|" + "---:|" * len(table["joints"])]
@@ -490,7 +496,7 @@ def run(data: Path = DEFAULT_DATA, configs: list[str] = ("default",), quick: boo
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--data", type=Path, default=DEFAULT_DATA)
-    p.add_argument("--configs", nargs="+", default=["default", "no-swaps", "paper"],
+    p.add_argument("--configs", nargs="+", default=["default", "swap-geometry", "no-swaps-no-fill", "paper"],
                    help=f"presets ({', '.join(CONFIGS)}), TOML/JSON files or JSON objects of fields")
     p.add_argument("--quick", action="store_true", help="one trial per subject")
     p.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results")
