@@ -12,7 +12,9 @@ clean motion:
   front of a virtual Kinect, in the camera's coordinates.
 - `NoiseModel` / `corrupt`: seeded, documented corruption (depth-dependent coloured jitter, bone
   "breathing" along the optical axis, tracked outlier bursts, occlusion episodes with inferred and
-  not-tracked joints, left/right limb swaps), with masks saying which mechanism hit which joint.
+  not-tracked joints, left/right limb swaps, misplaced and rotated limbs), with masks saying which
+  mechanism hit which joint; presets `SEVERITIES`, `FAILURES` and `KINECT_V1_REAL` (fitted to real
+  Kinect v1 residuals against marker joint centres).
 - `kinect_like_demo`: both together.
 
 Everything here is numpy; randomness comes from `numpy.random.Generator`s seeded by `seed`.
@@ -31,6 +33,7 @@ from ._topology import Topology, _role, get_topology
 __all__ = [
     "FAILURES",
     "FAILURE_KINDS",
+    "KINECT_V1_REAL",
     "SEVERITIES",
     "SWAP_KINDS",
     "Corrupted",
@@ -359,9 +362,18 @@ class NoiseModel:
 
     **Jitter** (every joint, every frame): a displacement whose standard deviation along the optical
     axis is `jitter_sigma · (z / 1 m)² · factor(role)` at depth `z` (the joint's clean depth, at
-    least 0.5 m); across it (x and y) `jitter_lateral` times that. Temporally coloured: the fraction
+    least 0.5 m); across it `jitter_lateral` times that along x and `jitter_vertical` times that along
+    y (`None`: `jitter_lateral`, the same for both). Temporally coloured: the fraction
     `1 − jitter_white` of its variance is an AR(1) process with correlation time `jitter_tau`
-    (lag-one correlation `exp(−1 / (fps · jitter_tau))`), the rest white.
+    (lag-one correlation `exp(−1 / (fps · jitter_tau))`), the rest white. Spatially correlated along
+    the skeleton when `jitter_parent_corr` = b > 0: each joint's unit-variance process is
+    `√(1 − b²) · own + b · parent's` (parents first), so adjacent joints' jitter correlates by b
+    and a bone's length varies less than two independent ends would make it (Kinect v1 fits a
+    skeleton: its residuals at the two ends of a bone correlate by ≈ 0.3, `KINECT_V1_REAL`). With
+    `jitter_length_factor` = κ < 1 the jitter mostly turns bones instead of stretching them: for
+    each bone (parents first) the component along the clean bone of the child's jitter relative
+    to its parent's is scaled by κ (the Kinect v1's bone lengths vary by ≈ 20–30 mm while its joints
+    wander by ≈ 35 mm rms; `Corrupted.jitter` holds the result).
 
     **Breathing** (every non-root joint): the distal joint of each bone moves along the bone by
     `L · |cos θ| · (breathing_mean + breathing_sigma · s(t))`, where `L` is the bone's length, θ
@@ -409,11 +421,21 @@ class NoiseModel:
     - *mirror* (`mirror_rate`): one limb chain (an elbow or a knee and the joints below it, as
       for occlusions) placed at its mirror image across the body's sagittal plane (through the
       midpoint of the limb group's top pair, normal to the left-minus-right direction of that
-      pair), while the other limb stays.
+      pair), while the other limb stays;
+    - *rotate* (`rotate_arm_rate` per second for the arms, `rotate_leg_rate` for the legs; each
+      event lasts a log-uniform integer number of frames in `rotate_arm_frames` or
+      `rotate_leg_frames`): one limb (side equally likely) turned about its top joint (shoulder
+      or hip; for Azure Kinect the clavicle) or its middle joint (elbow or knee), equally likely,
+      by an angle uniform in `rotate_angle` degrees, every joint below the pivot rigidly (bone
+      lengths kept), in every frame towards `cos β · outward + sin β · towards the camera`
+      (outward: from the partner's top joint to the limb's; β uniform in 0–90° per event), so
+      the limb swings out or forwards and never onto the other limb (the Kinect v1 failure that
+      dominates the real lifting recordings, legs swung out or folded up while a box hides
+      them; `KINECT_V1_REAL`).
 
-    Order: breathing and jitter, then swaps, then outliers, then misplaced limbs; occlusions
-    replace the result of all four on the joint-frames they hit (those are then only in the
-    occlusion masks).
+    Order: breathing and jitter, then swaps, then outliers, then misplaced limbs (collapse, snap,
+    mirror, then rotate); occlusions replace the result of all of these on the joint-frames they
+    hit (those are then only in the occlusion masks).
     """
 
     jitter_sigma: float = 0.0006
@@ -445,21 +467,32 @@ class NoiseModel:
     failure_frames: tuple[int, int] = (1, 60)
     collapse_offset: tuple[float, float] = (0.02, 0.08)
     snap_offset: tuple[float, float] = (0.02, 0.10)
+    jitter_vertical: float | None = None
+    jitter_parent_corr: float = 0.0
+    jitter_length_factor: float = 1.0
+    rotate_arm_rate: float = 0.0
+    rotate_leg_rate: float = 0.0
+    rotate_angle: tuple[float, float] = (10.0, 80.0)
+    rotate_arm_frames: tuple[int, int] = (1, 60)
+    rotate_leg_frames: tuple[int, int] = (1, 60)
 
     def __post_init__(self):
+        if self.jitter_vertical is not None and not self.jitter_vertical >= 0:
+            raise ValueError(f"NoiseModel.jitter_vertical must be ≥ 0 or None, got {self.jitter_vertical}")
         for name in ("jitter_sigma", "jitter_lateral", "breathing_sigma", "outlier_rate", "swap_rate",
                      "limb_swap_rate", "body_swap_rate", "occlusion_rate", "inferred_drift",
-                     "collapse_rate", "snap_rate", "mirror_rate"):
+                     "collapse_rate", "snap_rate", "mirror_rate", "rotate_arm_rate", "rotate_leg_rate"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"NoiseModel.{name} must be ≥ 0, got {getattr(self, name)}")
         for name in ("jitter_tau", "breathing_tau"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"NoiseModel.{name} must be > 0, got {getattr(self, name)}")
-        for name in ("jitter_white", "untracked_prob", "nan_prob"):
+        for name in ("jitter_white", "untracked_prob", "nan_prob", "jitter_parent_corr", "jitter_length_factor"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"NoiseModel.{name} must be in [0, 1], got {getattr(self, name)}")
         for name in ("outlier_frames", "swap_frames", "limb_swap_frames", "body_swap_frames", "outlier_magnitude", "occlusion_seconds", "untracked_error",
-                     "failure_frames", "collapse_offset", "snap_offset"):
+                     "failure_frames", "collapse_offset", "snap_offset", "rotate_angle", "rotate_arm_frames",
+                     "rotate_leg_frames"):
             lo, hi = getattr(self, name)
             if not 0 < lo <= hi:
                 raise ValueError(f"NoiseModel.{name} must be (low, high) with 0 < low ≤ high, got {(lo, hi)}")
@@ -498,17 +531,64 @@ FAILURES = NoiseModel(
 )
 
 
+# Real Kinect v1 (issue #34): fitted to the residuals of the Kinect v1 SDK skeletons of the lifting
+# pairs in ../shared/data/real_gt against marker joint centres (+ cross-fitted offsets), on the
+# five trials aligned with lag correlation ≥ 0.8; `benchmarks/kinect_error_model.py` measures every
+# number below and prints the same statistics of this preset's corruption of `demo_motion` (6 × 60 s,
+# seeds 0–5, at the real mean depth, 2.66 m) beside the real ones (results/kinect_error_model.md). Not in
+# SEVERITIES. The Kinect v1 recordings carry no tracking states: every failure is reported tracked.
+KINECT_V1_REAL = NoiseModel(
+    # Jitter = the whole non-gross residual (after the constant and body-frame offsets): per-axis std
+    # x 15.6, y 27.5, z 20.0 mm (synthetic 16.0, 27.8, 21.1); lateral 0.78 = 15.6 / 20.0; vertical
+    # 1.5 (direct ratio 1.38, raised so that y comes out at 27.5 once the length factor removes
+    # part of it); σ_z = 0.0027 · z² (direct estimate 0.0024 at the hips' level, raised likewise).
+    # Slow: autocorrelation 0.90, 0.85, 0.71, 0.50 at lags 1, 2, 5, 10 frames; AR(1) fit τ = 0.50 s
+    # with no white part (synthetic 0.93, 0.86, 0.70, 0.49); 7-frame high-pass std 4.1, 6.7, 5.5 mm
+    # (synthetic 4.5, 7.7, 5.8).
+    jitter_sigma=0.0027, jitter_lateral=0.78, jitter_vertical=1.5, jitter_tau=0.5, jitter_white=0.0,
+    # The two ends of a limb bone correlate by 0.26, 0.33, 0.21 (x, y, z; synthetic 0.19, 0.52, 0.18);
+    # Kinect bone lengths vary by 20–33 mm (std, non-gross frames; synthetic 20–25 mm) while joints
+    # wander by 37 mm rms: the jitter along the bone is scaled by 0.6.
+    jitter_parent_corr=0.2, jitter_length_factor=0.6,
+    # 3-D rms of the non-gross residual per role, relative to the hips (32–34 mm): shoulders 1.26,
+    # elbows 0.99, wrists 1.27, knees 1.09, ankles 1.01; torso, head, hands and feet (no ground
+    # truth) set to the hips' and the wrists' and ankles' levels.
+    jitter_role_factor=(("torso", 1.0), ("head", 1.0), ("shoulder", 1.25), ("hip", 1.0), ("elbow", 1.0),
+                        ("knee", 1.1), ("wrist", 1.25), ("ankle", 1.0), ("hand", 1.25), ("foot", 1.0)),
+    # Bone-length error against the target's bone: std 25–26 mm at |cos θ| < 0.4, 30–33 mm at > 0.6
+    # (√(32.6² − 25.9²) / 0.19 m ≈ 0.10 per unit L·|cos θ|; 0.08 with the length factor), no mean
+    # shortening (slope +0.009).
+    breathing_sigma=0.08, breathing_mean=0.0,
+    # No 1–4-frame outliers, no occlusions with states (the real failures are long and tracked).
+    outlier_rate=0.0, swap_rate=0.0, occlusion_rate=0.0,
+    # Gross (> 100 mm) joint-frames: arms 3.0 %, legs 16.2 % (synthetic 3.0 %, 16.2 %). Of those, 75 %
+    # (arms) and 58 % (legs) keep the bone to the Kinect parent within 50 mm of its length (rotated
+    # limbs), 6 % / 9 % read closer to the partner's target, ≈ 1 % collapsed, none frozen; gross bones
+    # are off by a median 20–47° (90th percentile 55–87°). Failure runs (gaps ≤ 2 merged): arms median
+    # 3 frames, frame-weighted median 21, max 94; legs 8, 120, 855 (synthetic 3, 26, 58; 17, 144, 323).
+    # Rates calibrated on demo_motion (0.183, 0.497 per second), rounded.
+    rotate_arm_rate=0.18, rotate_leg_rate=0.5, rotate_angle=(10.0, 80.0), rotate_arm_frames=(2, 60),
+    rotate_leg_frames=(3, 240),
+    # True swaps (> 50 mm closer to the partner's target): arms 0.2 %, legs 1.6 % of joint-frames, 0.8 %
+    # pooled (synthetic 0.3 %, 0.8 %; a leg's rotation makes some too).
+    limb_swap_rate=0.01, limb_swap_frames=(3, 30),
+)
+
+
 def noise_model(severity: str | NoiseModel) -> NoiseModel:
     """The preset `SEVERITIES[severity]` ("mild", "moderate", "severe"), `FAILURES` ("failures"),
-    or `severity` itself."""
+    `KINECT_V1_REAL` ("kinect_v1_real"), or `severity` itself."""
     if isinstance(severity, NoiseModel):
         return severity
     if severity == "failures":
         return FAILURES
+    if severity == "kinect_v1_real":
+        return KINECT_V1_REAL
     try:
         return SEVERITIES[severity]
     except KeyError:
-        raise ValueError(f"unknown severity {severity!r}; expected one of {', '.join(SEVERITIES)}, failures") from None
+        raise ValueError(f"unknown severity {severity!r}; expected one of {', '.join(SEVERITIES)}, failures, "
+                         "kinect_v1_real") from None
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -525,7 +605,8 @@ class Corrupted:
     - `inferred`: bool `[frames, joints]`, occluded joint-frames reported inferred (state 1).
     - `not_tracked`: bool `[frames, joints]`, occluded joint-frames reported not tracked (state 0).
     - `failure_kind`: int8 `[frames, joints]`, misplaced-limb failures reported tracked
-      (`FAILURE_KINDS`: 0 none, 1 collapse onto the other hand, 2 snap onto the body, 3 mirrored;
+      (`FAILURE_KINDS`: 0 none, 1 collapse onto the other hand, 2 snap onto the body, 3 mirrored,
+      4 limb rotated;
       the last event wins where events overlap); `misplaced` is `failure_kind > 0`.
     - `jitter`: float `[frames, joints, 3]`, the jitter displacement, metres.
     - `breathing`: float `[frames, joints, 3]`, the breathing displacement, metres.
@@ -610,7 +691,7 @@ def _limbs(topology: Topology) -> list[list[tuple[int, int]]]:
 # Codes of `Corrupted.swap_kind`.
 SWAP_KINDS: dict[int, str] = {0: "none", 1: "arm", 2: "leg", 3: "body"}
 # Codes of `Corrupted.failure_kind` (misplaced limbs reported tracked).
-FAILURE_KINDS: dict[int, str] = {0: "none", 1: "collapse", 2: "snap", 3: "mirror"}
+FAILURE_KINDS: dict[int, str] = {0: "none", 1: "collapse", 2: "snap", 3: "mirror", 4: "rotate"}
 
 
 def run_lengths(mask: np.ndarray) -> np.ndarray:
@@ -676,7 +757,8 @@ def corrupt(clip: Clip, model: NoiseModel | str = "moderate", seed: int = 0) -> 
 
     - `clip`: clean positions in camera coordinates (metres, +z the optical axis, e.g. from
       `place_in_camera`), every joint present.
-    - `model`: a `NoiseModel` or a severity name ("mild", "moderate", "severe").
+    - `model`: a `NoiseModel` or a preset name ("mild", "moderate", "severe", "failures",
+      "kinect_v1_real"; see `noise_model`).
     - `seed`: seeds a `numpy.random.Generator`; each mechanism draws from its own child stream,
       so the same seed gives the same output, and switching one mechanism off leaves the others'
       draws unchanged.
@@ -692,8 +774,8 @@ def corrupt(clip: Clip, model: NoiseModel | str = "moderate", seed: int = 0) -> 
     fps = clip.fps
     seconds = n_frames / fps
     # Spawned children depend only on their index: streams added later leave the first ones alone.
-    rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(10)]
-    r_breath, r_jitter, r_swap, r_outlier, r_occl, r_limb, r_body, r_collapse, r_snap, r_mirror = rngs
+    rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(11)]
+    r_breath, r_jitter, r_swap, r_outlier, r_occl, r_limb, r_body, r_collapse, r_snap, r_mirror, r_rotate = rngs
 
     # Breathing: distal joint of each bone displaced along the bone, ∝ |cos θ| to the optical axis.
     breathing = np.zeros_like(x)
@@ -710,9 +792,23 @@ def corrupt(clip: Clip, model: NoiseModel | str = "moderate", seed: int = 0) -> 
     phi = math.exp(-1.0 / (fps * model.jitter_tau))
     e = math.sqrt(1 - model.jitter_white) * _ar1(r_jitter, (n_frames, n_joints, 3), phi)
     e += math.sqrt(model.jitter_white) * r_jitter.standard_normal((n_frames, n_joints, 3))
+    if model.jitter_parent_corr > 0:
+        b = model.jitter_parent_corr
+        for j in sorted(range(n_joints), key=lambda k: _chain_depth(topo, k)):
+            if topo.parents[j] >= 0:
+                e[:, j] = math.sqrt(1 - b * b) * e[:, j] + b * e[:, topo.parents[j]]
     factor = np.array([model.role_factor(_role(name)) for name in topo.joints])
     sigma_z = model.jitter_sigma * np.maximum(x[..., 2], 0.5) ** 2 * factor
-    jitter = e * sigma_z[..., None] * np.array([model.jitter_lateral, model.jitter_lateral, 1.0])
+    vertical = model.jitter_lateral if model.jitter_vertical is None else model.jitter_vertical
+    jitter = e * sigma_z[..., None] * np.array([model.jitter_lateral, vertical, 1.0])
+    if model.jitter_length_factor < 1:
+        for j in sorted(range(n_joints), key=lambda k: _chain_depth(topo, k)):
+            p = topo.parents[j]
+            if p >= 0:
+                u = x[:, j] - x[:, p]
+                u = u / np.maximum(np.linalg.norm(u, axis=-1, keepdims=True), 1e-12)
+                d = jitter[:, j] - jitter[:, p]
+                jitter[:, j] = jitter[:, p] + d - (1 - model.jitter_length_factor) * np.sum(d * u, -1, keepdims=True) * u
 
     base = x + breathing + jitter
     noisy = base.copy()
@@ -780,6 +876,9 @@ def corrupt(clip: Clip, model: NoiseModel | str = "moderate", seed: int = 0) -> 
     failure = np.zeros((n_frames, n_joints), dtype=np.int8)
     if n_frames and (model.collapse_rate > 0 or model.snap_rate > 0 or model.mirror_rate > 0):
         failure = _misplace(noisy, base, topo, model, seconds, chains, (r_collapse, r_snap, r_mirror))
+    if n_frames and (model.rotate_arm_rate > 0 or model.rotate_leg_rate > 0):
+        rotated = _rotate_limbs(noisy, topo, model, seconds, r_rotate)
+        failure = np.where(rotated > 0, rotated, failure).astype(np.int8)
 
     # Occlusion episodes: a limb chain inferred (frozen or drifting), its distal joints maybe lost.
     if chains and n_frames:
@@ -875,6 +974,47 @@ def _misplace(noisy: np.ndarray, base: np.ndarray, topo: Topology, model: NoiseM
         h = np.sum((p - ((a + b) / 2)[:, None]) * normal[:, None], axis=-1, keepdims=True)
         noisy[sl, chain] = p - 2 * h * normal[:, None]
         failure[sl, chain] = 3
+    return failure
+
+
+def _rotate_limbs(noisy: np.ndarray, topo: Topology, model: NoiseModel, seconds: float,
+                  rng: np.random.Generator) -> np.ndarray:
+    """Apply the limb-rotation events of `model` to `noisy` `[frames, joints, 3]` in place (see
+    `NoiseModel`); returns their `failure_kind` codes (4) `[frames, joints]`."""
+    n_frames = noisy.shape[0]
+    failure = np.zeros(noisy.shape[:2], dtype=np.int8)
+    whole = _whole_limbs(topo)
+    mirror = _mirror_of(topo)
+    for kind, rate, frames in ((1, model.rotate_arm_rate, model.rotate_arm_frames),
+                               (2, model.rotate_leg_rate, model.rotate_leg_frames)):
+        limbs = [pairs for k, pairs in whole if k == kind]
+        if not limbs or rate <= 0:
+            continue
+        for _ in range(rng.poisson(rate * seconds)):
+            pairs = limbs[int(rng.integers(len(limbs)))]
+            side = int(rng.integers(2))
+            chain = sorted((p[side] for p in pairs), key=lambda j: _chain_depth(topo, j))
+            pivot = chain[int(rng.integers(min(2, len(chain) - 1)))]
+            moved = _descendants(topo, pivot)[1:]
+            start = int(rng.integers(n_frames))
+            sl = slice(start, min(start + _log_uniform_frames(rng, *frames), n_frames))
+            beta = rng.uniform(0.0, math.pi / 2)
+            angle = math.radians(rng.uniform(*model.rotate_angle))
+            x = noisy[sl]
+            centre = x[:, pivot]
+            bone = x[:, moved[0]] - centre
+            out = x[:, chain[0]] - x[:, mirror[chain[0]]]
+            out /= np.maximum(np.linalg.norm(out, axis=-1, keepdims=True), 1e-12)
+            toward = -centre / np.maximum(np.linalg.norm(centre, axis=-1, keepdims=True), 1e-12)
+            axis = np.cross(bone, math.cos(beta) * out + math.sin(beta) * toward)
+            norm = np.linalg.norm(axis, axis=-1, keepdims=True)
+            axis = np.where(norm > 1e-9, axis / np.maximum(norm, 1e-12), 0.0)
+            k = np.zeros(axis.shape[:1] + (3, 3))
+            k[:, 0, 1], k[:, 0, 2], k[:, 1, 2] = -axis[:, 2], axis[:, 1], -axis[:, 0]
+            k[:, 1, 0], k[:, 2, 0], k[:, 2, 1] = axis[:, 2], -axis[:, 1], axis[:, 0]
+            rot = np.eye(3) + math.sin(angle) * k + (1 - math.cos(angle)) * (k @ k)
+            noisy[sl, moved] = centre[:, None] + np.einsum("fab,fjb->fja", rot, x[:, moved] - centre[:, None])
+            failure[sl, moved] = 4
     return failure
 
 

@@ -275,3 +275,65 @@ def test_bvh_clip_through_the_pipeline(shared_data):
     assert 2.0 < np.median(clip.positions[..., 2]) < 3.0
     noisy = synth.corrupt(clip, "moderate", seed=0)
     assert noisy.clip.positions.shape == clip.positions.shape
+
+
+def _kinect_v1_real_statistics(clean, cor):
+    """Gross rates (> 100 mm) of arms and legs and the per-axis std of the non-gross residual
+    (de-meaned per joint) at the 12 joints of `benchmarks/kinect_error_model.py`."""
+    idx = clean.topology.index
+    arms = [idx[f"{j}{s}"] for j in ("Shoulder", "Elbow", "Wrist") for s in ("Left", "Right")]
+    legs = [idx[f"{j}{s}"] for j in ("Hip", "Knee", "Ankle") for s in ("Left", "Right")]
+    res = cor.clip.positions - clean.positions
+    gross = np.linalg.norm(res, axis=-1) > 0.1
+    parts = [res[~gross[:, j], j] - res[~gross[:, j], j].mean(0) for j in arms + legs]
+    return gross[:, arms].mean(), gross[:, legs].mean(), np.concatenate(parts).std(0)
+
+
+def test_kinect_v1_real_reproduces_its_target_statistics():
+    # The preset's documented targets, measured on real Kinect v1 residuals (kinect_error_model.py):
+    # gross rate arms 3.0 %, legs 16.2 %; non-gross residual std x 15.6, y 27.5, z 20.0 mm. Failures
+    # are rare, long events: pooled over six 60 s clips (the script's calibration set).
+    assert synth.noise_model("kinect_v1_real") is synth.KINECT_V1_REAL
+    stats = []
+    for seed in range(6):
+        clean = synth.place_in_camera(synth.demo_motion(seconds=60.0, fps=30.0, seed=seed), distance=2.66)
+        cor = synth.corrupt(clean, "kinect_v1_real", seed=seed)
+        stats.append(_kinect_v1_real_statistics(clean, cor))
+        # Every failure is reported tracked (the real recordings have no states): rotated limbs
+        # (kind 4) and whole-limb swaps; no outliers, occlusions or NaN.
+        assert (cor.clip.states == skeljax.TRACKED).all() and np.isfinite(cor.clip.positions).all()
+        assert set(np.unique(cor.failure_kind)) <= {0, 4} and not cor.outlier.any()
+    again = synth.corrupt(clean, "kinect_v1_real", seed=5)
+    np.testing.assert_array_equal(cor.clip.positions, again.clip.positions)
+    np.testing.assert_array_equal(cor.failure_kind, again.failure_kind)
+    assert not np.array_equal(synth.corrupt(clean, "kinect_v1_real", seed=6).clip.positions, cor.clip.positions)
+    arms = np.mean([a for a, _, _ in stats])
+    legs = np.mean([b for _, b, _ in stats])
+    std = np.mean([c for _, _, c in stats], axis=0)
+    assert arms == pytest.approx(0.030, abs=0.01)
+    assert legs == pytest.approx(0.162, abs=0.04)
+    np.testing.assert_allclose(std, [0.0156, 0.0275, 0.0200], rtol=0.1)
+    assert std[1] > std[2] > std[0]  # Kinect v1: vertical > depth > lateral
+
+
+def test_rotated_limbs_keep_bone_lengths_and_new_fields_default_off(clean):
+    clip = clean.frames(slice(0, 900))
+    model = dataclasses.replace(QUIET, rotate_leg_rate=0.5, rotate_leg_frames=(5, 40))
+    cor = synth.corrupt(clip, model, seed=3)
+    hit = cor.failure_kind == 4
+    assert hit.any() and (cor.gross >= hit).all() and (cor.clip.states == skeljax.TRACKED).all()
+    idx = clip.topology.index
+    legs = {idx[f"{j}{s}"] for j in ("Knee", "Ankle", "Foot") for s in ("Left", "Right")}
+    assert set(np.nonzero(hit.any(0))[0]) <= legs  # hips are pivots, never moved
+    np.testing.assert_allclose(cor.clip.bone_length_series(), clip.bone_length_series(), atol=1e-9)
+    moved = np.linalg.norm(cor.clip.positions - clip.positions, axis=-1)
+    assert (moved[~hit] == 0).all() and moved[hit].max() > 0.1
+    # The new fields at their defaults leave a preset's output unchanged.
+    base = synth.corrupt(clip, "moderate", seed=4)
+    same = synth.corrupt(clip, dataclasses.replace(synth.SEVERITIES["moderate"], jitter_vertical=0.35,
+                                                   jitter_parent_corr=0.0, jitter_length_factor=1.0), seed=4)
+    np.testing.assert_array_equal(base.clip.positions, same.clip.positions)
+    # Spatially correlated jitter: the bone's two ends move together, each with the same variance.
+    corr = synth.corrupt(clip, dataclasses.replace(QUIET, jitter_sigma=0.001, jitter_parent_corr=0.8), seed=5).jitter
+    e, w = idx["ElbowLeft"], idx["WristLeft"]
+    assert np.corrcoef(corr[:, e, 2], corr[:, w, 2])[0, 1] > 0.6
