@@ -5,13 +5,14 @@ centres of the same lifting trials, three subjects; its README says what is know
 For each trial with both files:
 
 1. **Ground truth cleaned.** The marker export has glitches (joint-frames metres away, a thigh
-   segment that flies off, a 63 mm hip width): a joint-frame is kept where it lies within 1.2 m
-   of the shoulders' midpoint, moves < 8 m/s, and its segments (upper arm, forearm, thigh,
-   shank: exactly constant in the export) are within 15 mm of their median length; hips whose
-   median width is outside 0.15–0.45 m are dropped for the trial.
-2. **Time lag** from frame-invariant distances (wrist–wrist, wrist–shoulder, wrist–ankle, …):
-   the pooled correlation of the de-meaned distance signals (so each weighs by how much it moves)
-   over lags of ±20 s at 1/60 s, refined to 1/600 s around the peak.
+   segment that flies off, a 63 mm hip width): a joint-frame is kept where it lies within 1.8 m
+   of the shoulders' midpoint, moves < 8 m/s, its upper arm and thigh (rigid in the export) are
+   within 15 mm of their median length and its forearm and shank within 20 %; hips whose width
+   is outside 0.12–0.45 m or varies by > 5 cm (5th–95th percentile) are dropped for the trial.
+2. **Time lag** from frame-invariant distances of the arms (wrist–wrist, each wrist to both
+   shoulders, elbow–elbow: the legs fail most while lifting): the pooled correlation of the
+   de-meaned distance signals (so each weighs by how much it moves) over lags of ±20 s at
+   1/60 s, refined to 1/600 s around the peak.
 3. **One robust rigid transform** per trial (scale 1; Kabsch, iteratively re-weighted: residuals
    beyond 2.5 × their median get weight 0), marker frame → Kinect camera frame, fitted on the
    raw Kinect and the ground truth at the Kinect frames.
@@ -32,8 +33,9 @@ reading is closer to the mirror partner's target than to its own by > 50 mm).
 The alignment's own uncertainty: the lag's correlation; the offsets' fold-to-fold difference;
 the raw error with offsets fitted in-fold against cross-fitted.
 
-Run: `python benchmarks/real_gt.py [--configs default no-swaps paper FILE.toml '{"swaps": false}']
-[--quick]`; writes `benchmarks/results/real_gt.md` and `.json`.
+Run: `python benchmarks/real_gt.py [--configs default swap-geometry no-swaps-no-fill paper FILE.toml '{"swaps": false}']
+[--quick] [--stem NAME]`; presets: default, no-swaps, no-fill, no-swaps-no-fill, paper, swap-geometry (0.5.10's swap
+repair). Writes `benchmarks/results/real_gt.md` and `.json` (stage ablations: `--stem real_gt_stages`).
 """
 
 from __future__ import annotations
