@@ -214,7 +214,9 @@ def refine_files_task(
     topology: str | None, jax_flags: dict, batch_args: dict | None = None,
 ) -> dict[str, Any]:
     """Run on a worker: read, refine and write `files` (to `targets`) as `skeljax batch` does
-    in-process; returns the partial report (see `BatchReport.partial`)."""
+    in-process (the same `_refine_files`, so each output carries the same provenance: `config`,
+    `skeljax_version`, `solver`; `skeljax._provenance`); returns the partial report (see
+    `BatchReport.partial`)."""
     _apply_jax_flags(jax_flags)
     from ._cache import enable_compilation_cache
     from ._cli.batch import BatchReport, _refine_files, read_input

@@ -95,6 +95,10 @@ def test_demo_runs_end_to_end(tmp_path):
     assert "mean joint error" in proc.stdout
     for name in ("demo.npz", "demo_raw.npz", "demo_clean.npz", "demo.mcap"):
         assert (out / name).stat().st_size > 0
+    from skeljax._provenance import read_metadata
+
+    for name in ("demo.npz", "demo.mcap"):  # refined: with the provenance `skeljax refine` writes
+        assert set(read_metadata(out / name)) == {"config", "skeljax_version", "solver"}
     raw = float(proc.stdout.split("raw input")[1].split("mm")[0])
     default = float(proc.stdout.split("skeljax default")[1].split("mm")[0])
     assert default < raw

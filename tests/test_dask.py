@@ -17,6 +17,7 @@ from skeljax._cli import main
 from skeljax._cli.batch import run_batch
 from skeljax._cli.search import run_search
 from skeljax._dask import CRASH_ENV, INSTALL_HINT
+from skeljax._provenance import read_metadata
 
 pytest.importorskip("distributed")
 
@@ -53,6 +54,11 @@ def test_dask_batch_equals_in_process_and_resumes(tmp_path, client):
         (a,), (b,) = skeljax.read(here / f"c{k}.npz"), skeljax.read(there / f"c{k}.npz")
         np.testing.assert_allclose(b.positions, a.positions, rtol=0, atol=1e-5)
         np.testing.assert_allclose(b.bone_lengths, a.bone_lengths, rtol=0, atol=1e-5)
+        # The provenance `skeljax refine` writes (issue 36): the same keys, config and version.
+        meta_here, meta_there = read_metadata(here / f"c{k}.npz"), read_metadata(there / f"c{k}.npz")
+        assert set(meta_there) == set(meta_here) == {"config", "skeljax_version", "solver"}
+        assert meta_there["config"] == meta_here["config"] and meta_there["skeljax_version"] == skeljax.__version__
+        assert [sorted(s) for s in json.loads(meta_there["solver"])] == [["converged", "steps", "swaps", "terms"]]
     r_here, r_there = _report(here), _report(there)
     assert r_there["files"] == r_here["files"] == {"total": 5, "done": 4, "skipped": 0, "failed": 1}
     assert r_there["clips"] == r_here["clips"] and r_there["frames"] == r_here["frames"]

@@ -215,6 +215,14 @@ def test_cli_stream_replays_a_recording(clips, tmp_path, capsys):
     assert out.n_frames == noisy.n_frames and np.isfinite(out.positions).all()
     _, direct = run_stream(noisy)
     np.testing.assert_allclose(out.positions[: len(direct)], np.stack([f.positions for f in direct]))
+    # Its provenance (config, version, stream options) in the NPZ keys and the CSV comment lines alike.
+    from skeljax._provenance import read_metadata
+
+    assert main(["stream", str(src), "-o", str(tmp_path / "out.csv"), "--delay", "3"]) == 0
+    meta = read_metadata(dst)
+    assert set(meta) == {"config", "skeljax_version", "stream"} and meta["skeljax_version"] == skeljax.__version__
+    assert read_metadata(tmp_path / "out.csv").keys() == meta.keys()
+    assert skeljax.read(tmp_path / "out.csv")[0].n_frames == noisy.n_frames
     assert main(["stream", str(src), "-o", str(tmp_path / "x.parquet")]) == 2
     assert "x.parquet" in capsys.readouterr().err
 

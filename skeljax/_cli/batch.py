@@ -204,6 +204,10 @@ def run_batch(
       a `distributed.Client`; see `skeljax._dask`): same outputs, report and exit status; the output folder must be on a
       file system every worker sees.
 
+    Each output holds the provenance `skeljax refine` writes, in the same keys and forms
+    (`skeljax._provenance`): `config`, `skeljax_version` and `solver` (NPZ keys, skeljax CSV
+    header comment lines, an MCAP metadata record; formats of other tools have no place for it).
+
     **Returns:** 0 when every file has its output (written now or skipped), 1 when any failed;
     failures (file, stage, reason, per-body codes) are in `OUTPUT_DIR/batch_report.json` and the
     run goes on. A file fails when it cannot be read, holds no body, or a body cannot be refined
@@ -331,7 +335,7 @@ class BatchReport:
     `done_earlier` (with when), and every run appends one line to `runs`.
     """
 
-    path: Path
+    path: Path | None  # None: a Dask worker's scratch report, never written
     output_dir: str
     format: str
     strategy: str
@@ -529,9 +533,11 @@ def batch_arguments(buckets, reuse: float) -> dict:
 def _refine_files(pending, targets, fmt, config, strategy, report: BatchReport, progress=None,
                   batch_args: dict | None = None) -> None:
     """Refine the clips of `pending` files in one `refine_batch` call (`batch_args`: its
-    `bucket_sizes` or `plan`); write each file's output."""
-    from .. import write
+    `bucket_sizes` or `plan`); write each file's output, with the provenance `skeljax refine`
+    writes (`skeljax._provenance.write_refined`: `config`, `skeljax_version`, `solver` in NPZ,
+    CSV and MCAP outputs). Also what a Dask worker runs (`_dask.refine_files_task`)."""
     from .._batch import BatchFailure, refine_batch
+    from .._provenance import write_refined
 
     if not pending:
         return
@@ -543,6 +549,7 @@ def _refine_files(pending, targets, fmt, config, strategy, report: BatchReport, 
         if progress is not None:
             progress(ev)
 
+    config_json = config.to_json()
     t = time.perf_counter()
     try:
         results = refine_batch(clips, config, strategy=strategy, progress=on_event, **(batch_args or {}))
@@ -565,7 +572,7 @@ def _refine_files(pending, targets, fmt, config, strategy, report: BatchReport, 
                         bodies=[{"body": i, "code": r.code, "reason": r.reason} for i, r in bad])
             continue
         try:
-            write(targets[f], [r.clip for r in res], format=fmt.name)
+            write_refined(targets[f], res, config_json, format=fmt.name)
         except Exception as e:
             report.fail(f, "write", f"{type(e).__name__}: {e}")
             continue

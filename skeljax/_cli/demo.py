@@ -14,6 +14,7 @@ def run(args) -> int:
     from .. import synth, write
     from .._config import RefineConfig
     from .._metrics import bone_length_cv, mean_joint_error
+    from .._provenance import write_refined
     from .._refine import refine
 
     out = Path(args.output)
@@ -34,11 +35,11 @@ def run(args) -> int:
         e = mean_joint_error(r.positions, clean.positions) * 1000
         cv = np.nanmean(bone_length_cv(r.positions, noisy.topology))
         print(f"{name:<22} {e:>14.1f} mm {cv:>15.2%} {r.steps:>6} {r.seconds:>6.2f}s")
-    refined = rows[0][1]
-    write(out / "demo.npz", refined.clip)
+    refined = rows[0][1]  # the default configuration's; written with its provenance, as `refine`
+    write_refined(out / "demo.npz", [refined], RefineConfig())
     write(out / "demo_raw.npz", noisy)
     write(out / "demo_clean.npz", clean)  # the ground truth: `skeljax search demo_raw.npz --reference demo_clean.npz`
-    write(out / "demo.mcap", refined.clip, raw=[noisy])
+    write_refined(out / "demo.mcap", [refined], RefineConfig(), raw=[noisy])
     try:
         from .. import plot
 

@@ -8,23 +8,14 @@ from pathlib import Path
 from ._common import EXIT_OK, add_io_args, read_clips
 
 
-def provenance(path: Path) -> dict | None:
-    """What a refined skeljax NPZ says of its making (`skeljax_version`, `config`, `solver`), or
-    None for any other file."""
-    import numpy as np
+def provenance(path: Path, format: str | None = None) -> dict | None:
+    """What a refined output says of its making (`skeljax_version`, `config`, `solver`): from
+    the NPZ keys, the skeljax CSV header comment lines or the MCAP metadata record that
+    `skeljax refine` and `skeljax batch` (in-process or on Dask) write; None for any other file
+    (`skeljax._provenance.read_provenance`)."""
+    from .._provenance import read_provenance
 
-    if path.suffix.lower() != ".npz":
-        return None
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            if "config" not in f.files:
-                return None
-            out = {"skeljax_version": str(f["skeljax_version"]) if "skeljax_version" in f.files else None,
-                   "config": json.loads(str(f["config"]))}
-            out["solver"] = json.loads(str(f["solver"])) if "solver" in f.files else None
-            return out
-    except (OSError, ValueError):
-        return None
+    return read_provenance(path, format)
 
 
 def _config_line(config: dict) -> str:
@@ -43,7 +34,7 @@ def run(args) -> int:
     for c, summary in zip(clips, summaries):
         if c.swapped is not None:  # a refined file: frames with a repaired swap, per group
             summary["swaps_repaired"] = swap_counts(c.swapped, c.topology)
-    made = provenance(Path(args.input))
+    made = provenance(Path(args.input), args.format)
     if args.json:
         print(json.dumps({"file": str(args.input), "bodies": summaries, "refined": made}, indent=2))
         return EXIT_OK

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from ._common import (
@@ -35,9 +34,9 @@ def refine_summary_rows(raw, refined) -> list[tuple[str, str, str]]:
 def run(args) -> int:
     import numpy as np
 
-    from .. import write
     from .._errors import InputError
     from .._io._registry import check_writable
+    from .._provenance import write_refined
     from . import _lean
 
     request = config_request(args)
@@ -67,17 +66,9 @@ def run(args) -> int:
         for clip, r in zip(clips, results, strict=True):
             _report(clip, r, swaps)
     failed = sum(not r.converged for r in results)
-    out = [r.clip for r in results]
     options = {"raw": clips} if fmt.name == "mcap" else {}
-    if fmt.name == "npz":  # provenance (the NPZ contract only grows)
-        from .. import __version__
-
-        options["metadata"] = {
-            "config": config_json, "skeljax_version": __version__,
-            "solver": json.dumps([{"steps": r.steps, "converged": r.converged, "terms": r.term_values,
-                                   "swaps": r.swap_counts} for r in results]),
-        }
-    write(args.output, out, format=fmt.name, **options)
+    # With the provenance (config, skeljax_version, solver) in NPZ, CSV and MCAP, as `batch`.
+    write_refined(args.output, results, config_json, format=fmt.name, **options)
     print(f"wrote {args.output}")
     return EXIT_FAILED if failed else EXIT_OK
 

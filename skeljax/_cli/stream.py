@@ -109,7 +109,7 @@ def run(args) -> int:
         refined.append(clip.replace(positions=out[k], reliable=reliable[k], bone_lengths=lengths))
     options_out = {"raw": clips} if fmt.name == "mcap" else {}
     line = latency_line(latencies, len(timeline), len(clips), warmup=min(options.frames, len(latencies) - 1))
-    if fmt.name == "npz":
+    if fmt.read_metadata is not None:  # NPZ keys, skeljax CSV comment lines, an MCAP record
         from .. import __version__
         from .._config import to_dict
 

@@ -24,9 +24,18 @@ Writer = Callable[..., None]
 Sniffer = Callable[[Path, bytes], bool]
 
 
+# read_metadata(path) -> the `metadata=` strings a writer stored (empty when none)
+MetadataReader = Callable[[Path], dict[str, str]]
+
+
 @dataclasses.dataclass(frozen=True)
 class Format:
-    """One file format: its name (as given to `--format`), extensions, and functions."""
+    """One file format: its name (as given to `--format`), extensions, and functions.
+
+    `read_metadata` is set for the formats that store string metadata beside the clips (a
+    refined output's provenance, `skeljax._provenance`): their writer takes `metadata=` (a dict
+    of str to str) and `read_metadata(path)` gives it back.
+    """
 
     name: str
     extensions: tuple[str, ...]
@@ -34,6 +43,7 @@ class Format:
     write: Writer | None = None
     sniff: Sniffer | None = None
     description: str = ""
+    read_metadata: MetadataReader | None = None
 
 
 # Modules that each define `FORMAT` (or `FORMATS`) at import time.

@@ -3,6 +3,9 @@
 Layout::
 
     # skeljax csv fps=30.0 topology=kinect_v2
+    # config={"atol": 1e-06, ...}
+    # skeljax_version=0.5.11
+    # solver=[{"steps": 12, "converged": true, "terms": {...}, "swaps": {...}}]
     frame,time,body,SpineBase.x,SpineBase.y,SpineBase.z,SpineBase.state,SpineMid.x,...
     0,0.000000,72057594037931648,0.205810,0.192052,3.810989,2,...
 
@@ -10,7 +13,13 @@ Layout::
   `pandas.read_csv(path, comment="#")` skips it): `fps` (shared by all bodies of a file) and
   `topology`, a preset name or the topology's compact JSON. `topology=` comes last and runs to
   the end of the line, so JSON with spaces in joint names needs no quoting.
-- Line 2 names the columns; then one row per (body, frame), all rows of one body together.
+- Then optional metadata comment lines `# KEY=VALUE` (`write_csv(metadata=)`, VALUE to the end
+  of the line; `read_csv_metadata` reads them back). A refined output (`skeljax refine`,
+  `skeljax batch`) carries its provenance there, the same texts as the NPZ keys of those names
+  (`skeljax._provenance`): `config` (the `RefineConfig` as JSON, the form `--config` reads),
+  `skeljax_version`, and `solver` (JSON list, per body in file order: steps, converged, term
+  values, swaps repaired). Other comment lines there are allowed and ignored.
+- Then a line names the columns; then one row per (body, frame), all rows of one body together.
   `frame` counts from 0 within a body's clip; `time` is seconds (`Clip.times`); `body` is the
   clip's `body_id` (the clip's index when it has none); per joint `x, y, z` in metres with six
   decimals (micrometres; an empty field is a missing joint) and the `state` 0/1/2; a refined
@@ -60,10 +69,32 @@ def _fmt(values: np.ndarray) -> np.ndarray:
     return out
 
 
-def write_csv(path: Path, clips: list[Clip]) -> None:
-    """Write `clips` (same topology and fps) as skeljax's wide CSV (see the module docstring)."""
+# Every line break `str.splitlines` (hence `read_csv`) knows.
+_LINE_BREAKS = ("\n", "\r", "\x0b", "\x0c", "\x1c", "\x1d", "\x1e", "\x85", "\u2028", "\u2029")
+
+
+def _metadata_lines(metadata: dict[str, str] | None, path: Path) -> list[str]:
+    lines = []
+    for key, value in (metadata or {}).items():
+        key, value = str(key), str(value)
+        if not key or any(ch.isspace() or ch in "=#" for ch in key):
+            raise InputError(f"metadata key {key!r} cannot be a CSV comment key (empty, space, '=' or '#')", path=path)
+        if any(ch in value for ch in _LINE_BREAKS):
+            raise InputError(f"metadata {key!r}: a value with a line break cannot be a CSV comment line", path=path)
+        lines.append(f"# {key}={value}\n")
+    return lines
+
+
+def write_csv(path: Path, clips: list[Clip], *, metadata: dict[str, str] | None = None) -> None:
+    """Write `clips` (same topology and fps) as skeljax's wide CSV (see the module docstring).
+
+    `metadata`: text written as `# KEY=VALUE` comment lines after the first line (refined
+    outputs: the provenance, `config`, `skeljax_version` and `solver`, as in the NPZ keys; see
+    `skeljax._provenance`); keys without spaces, `=` or `#`, values without line breaks.
+    """
     if not clips:
         raise InputError("nothing to write: no clips", path=path)
+    comments = _metadata_lines(metadata, path)
     topology, fps = clips[0].topology, clips[0].fps
     for k, c in enumerate(clips[1:], start=1):
         if c.topology != topology:
@@ -87,6 +118,7 @@ def write_csv(path: Path, clips: list[Clip]) -> None:
     columns = _columns(topology, fields)
     with open(path, "w", newline="") as fh:
         fh.write(f"{MAGIC} fps={fps!r} topology={text}\n")
+        fh.writelines(comments)
         fh.write(",".join(columns) + "\n")
         for clip, body in zip(clips, bodies, strict=True):
             n, nj, nf = clip.n_frames, clip.n_joints, len(fields)
@@ -124,7 +156,10 @@ def read_csv(path: Path, topology: Topology | None = None) -> list[Clip]:
         topo = get_topology(topo_text.strip())
     except InputError as e:
         raise FormatError(f"header line: topology: {e.message}", path=path, line=1) from None
-    header = [c.strip() for c in lines[1].split(",")] if len(lines) > 1 else []
+    h = 1  # the column line: after line 1 and its metadata comment lines
+    while h < len(lines) and lines[h].startswith("#"):
+        h += 1
+    header = [c.strip() for c in lines[h].split(",")] if len(lines) > h else []
     first = f"{topo.joints[0]}."
     fields = tuple(c[len(first):] for c in header[3:] if c.startswith(first))
     flags = fields[len(_JOINT_FIELDS):]
@@ -132,13 +167,13 @@ def read_csv(path: Path, topology: Topology | None = None) -> list[Clip]:
     if (fields[: len(_JOINT_FIELDS)] != _JOINT_FIELDS or any(f not in _OPTIONAL_FIELDS for f in flags)
             or len(set(flags)) != len(flags) or header != columns):
         raise FormatError(
-            f"line 2: expected the columns frame,time,body then <joint>.x,.y,.z,.state (optionally "
+            f"line {h + 1}: expected the columns frame,time,body then <joint>.x,.y,.z,.state (optionally "
             f"{', '.join('.' + f for f in _OPTIONAL_FIELDS)}) for the {topo.n_joints} joints of {topo.name!r}",
-            path=path, line=2,
+            path=path, line=h + 1,
         )
     nf = len(fields)
     rows, numbers, bodies = [], [], []
-    for i, line in enumerate(lines[2:], start=3):
+    for i, line in enumerate(lines[h + 1:], start=h + 2):
         if not line.strip():
             continue
         if line.count(",") != len(columns) - 1:
@@ -196,6 +231,29 @@ def read_csv(path: Path, topology: Topology | None = None) -> list[Clip]:
     return clips
 
 
+def read_csv_metadata(path: Path) -> dict[str, str]:
+    """The `# KEY=VALUE` metadata comment lines of a skeljax CSV (`write_csv(metadata=)`: a
+    refined output's `config`, `skeljax_version`, `solver`), as text; `{}` where there are
+    none. Reads only the comment lines at the top of the file."""
+    out: dict[str, str] = {}
+    try:
+        with open(path, encoding="utf-8-sig", newline="") as fh:
+            first = fh.readline()
+            if not first.startswith(MAGIC):
+                raise FormatError(f"expected the first line to start with {MAGIC!r}", path=path, line=1)
+            for line in fh:
+                if not line.startswith("#"):
+                    break
+                key, sep, value = line[1:].rstrip("\r\n").lstrip().partition("=")
+                if sep and key and not any(ch.isspace() or ch == "#" for ch in key):
+                    out[key] = value
+    except OSError as e:
+        raise InputError(f"cannot read: {e.strerror}", path=path) from None
+    except UnicodeDecodeError:
+        raise FormatError("not a text file (invalid UTF-8)", path=path) from None
+    return out
+
+
 def _sniff(path: Path, head: bytes) -> bool:
     return head.lstrip(b"\xef\xbb\xbf").startswith(MAGIC.encode())
 
@@ -207,6 +265,7 @@ FORMAT = Format(
     write=write_csv,
     sniff=_sniff,
     description="skeljax wide CSV: '# skeljax csv fps=… topology=…', frame,time,body,<joint>.x/.y/.z/.state",
+    read_metadata=read_csv_metadata,
 )
 
-__all__ = ["FORMAT", "read_csv", "write_csv"]
+__all__ = ["FORMAT", "read_csv", "read_csv_metadata", "write_csv"]

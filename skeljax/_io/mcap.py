@@ -15,6 +15,12 @@
   The message log time is the capture time in nanoseconds (`round(t * 1e9)`).
 - the topology (`topology_to_string`), fps, body order and bone lengths in the channel
   metadata, and the topology and fps again in a metadata record `skeljax.topology`;
+- with `metadata=`, a metadata record `skeljax.provenance` (`PROVENANCE_RECORD`) holding those
+  strings: a refined output (`skeljax refine`, `skeljax batch`) carries its provenance there,
+  the same texts as the NPZ keys of those names (`skeljax._provenance`): `config` (the
+  `RefineConfig` as JSON, the form `--config` reads), `skeljax_version`, and `solver` (JSON
+  list, per body in the order of the channel's `bodies`: steps, converged, term values, swaps
+  repaired). `read_mcap_metadata` reads it back;
 - with `scene=True`, a `<channel>/scene` channel of `foxglove.SceneUpdate` JSON messages (frame
   `camera`): per body, one sphere per finite joint coloured by state (tracked green, inferred
   yellow, not tracked red; a joint whose swap was repaired magenta, `SWAPPED_COLOR`) and one `LINE_LIST` primitive with the bones whose two joints are
@@ -59,6 +65,7 @@ MAGIC = b"\x89MCAP0\r\n"
 SCHEMA_NAME = "skeljax.SkeletonFrame"
 SCENE_SCHEMA_NAME = "foxglove.SceneUpdate"
 TOPOLOGY_RECORD = "skeljax.topology"
+PROVENANCE_RECORD = "skeljax.provenance"
 DEFAULT_CHANNEL = "/skeleton"
 MARKER_ARRAY = "visualization_msgs/msg/MarkerArray"
 FRAME_ID = "camera"
@@ -433,6 +440,7 @@ def write_mcap(
     scene: bool = True,
     channel: str = DEFAULT_CHANNEL,
     chunk_size: int = 256 * 1024,
+    metadata: dict[str, str] | None = None,
 ) -> None:
     """Write `clips` (the bodies of one recording) to an MCAP file for Foxglove and `read_mcap`.
 
@@ -447,9 +455,13 @@ def write_mcap(
     - `channel`: topic of the refined skeletons.
     - `chunk_size`: bytes of messages per chunk (before compression); a file cut off loses at
       most its last chunk.
+    - `metadata`: strings written as the metadata record `skeljax.provenance` (refined outputs:
+      the provenance, `config`, `skeljax_version` and `solver`, as in the NPZ keys; see
+      `skeljax._provenance`); `read_mcap_metadata` reads it back.
     """
     _load_mcap()
     path = Path(path)
+    meta = {str(k): str(v) for k, v in (metadata or {}).items()}
     groups = [_group(path, channel, clips, raw=False)]
     if raw:
         groups.append(_group(path, f"{channel}/raw", raw, raw=True))
@@ -457,6 +469,8 @@ def write_mcap(
         w = Writer(f, chunk_size=chunk_size, compression=_COMPRESSION, enable_data_crcs=True)
         w.start(profile="", library=_library())
         # Metadata records go straight after the header, so a cut-off file keeps them.
+        if meta:
+            w.add_metadata(PROVENANCE_RECORD, meta)
         for g in groups:
             if g.clips:
                 w.add_metadata(TOPOLOGY_RECORD, {
@@ -700,6 +714,34 @@ def read_mcap(
     return clips
 
 
+def read_mcap_metadata(path: str | os.PathLike, name: str = PROVENANCE_RECORD) -> dict[str, str]:
+    """The metadata record `name` of an MCAP file (default `skeljax.provenance`, what
+    `write_mcap(metadata=)` wrote: a refined output's `config`, `skeljax_version`, `solver`);
+    `{}` where there is none. Reads only the records before the first chunk or message, where
+    `write_mcap` puts its metadata (so a cut-off file keeps it)."""
+    _load_mcap()
+    path = Path(path)
+    try:
+        f = open(path, "rb")
+    except OSError as e:
+        raise InputError(f"cannot open: {e.strerror}", path=path) from None
+    out: dict[str, str] = {}
+    with f:
+        if f.read(len(MAGIC)) != MAGIC:
+            raise FormatError(f"not an MCAP file: expected the MCAP magic bytes {MAGIC!r}", path=path)
+        f.seek(0)
+        try:
+            for r in StreamReader(f, validate_crcs=True, emit_chunks=True).records:
+                if isinstance(r, Metadata):
+                    if r.name == name:
+                        out.update(r.metadata)
+                elif isinstance(r, (Chunk, Message, DataEnd, Footer)):
+                    break
+        except (CRCValidationError, *_DAMAGE):
+            pass  # a file damaged before its first chunk: what was read (`read_mcap` warns)
+    return out
+
+
 def _record_topology(scan: _Scan, topic: str) -> dict[str, str]:
     for r in scan.metadata:
         if r.name == TOPOLOGY_RECORD and r.metadata.get("channel", DEFAULT_CHANNEL) == topic:
@@ -920,4 +962,5 @@ FORMAT = Format(
     sniff=_sniff,
     description="MCAP: skeljax JSON skeleton channels with a Foxglove 3D scene (write/read); "
     "Azure Kinect ROS 2 body tracking MarkerArray (read)",
+    read_metadata=read_mcap_metadata,
 )

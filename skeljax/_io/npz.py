@@ -15,9 +15,12 @@ Keys of body 0 (every array is a plain numeric, boolean or unicode array):
   `[F, J]` (raw source confidence), `body_id`: unicode scalar, `swapped`: bool `[F, J]` (refined
   outputs: the joint-frame's observation was its left/right mirror partner's, a repaired swap) —
   each written when present.
-- Refined outputs of the CLI also hold unicode scalars `config` (the `RefineConfig` as JSON, the
-  form `--config` reads), `skeljax_version` and `solver` (JSON list, per body: steps, converged,
-  each term's final value).
+- Refined outputs (`skeljax refine`, `skeljax batch` in-process and on Dask) also hold the
+  provenance, unicode scalars written by `skeljax._provenance`: `config` (the `RefineConfig` as
+  JSON, the form `--config` reads), `skeljax_version` and `solver` (a JSON list, per body in file
+  order: `steps`, `converged`, `terms` (each term's final value by name) and `swaps` (frames
+  repaired per swap group)). `skeljax stream` writes `config`, `skeljax_version` and `stream`
+  instead of `solver`. `read_npz_metadata` reads them back; `read_npz` ignores them.
 
 More than one body: body `k >= 1` uses the same keys prefixed `body{k}/` (`body1/positions`,
 `body1/states`, ...), and the int scalar `n_bodies` is written. Readers that only know the plain
@@ -54,9 +57,10 @@ def write_npz(path: Path, clips: list[Clip], *, compress: bool = True, metadata:
     - `path`: the file, written exactly there (no `.npz` is appended).
     - `clips`: one or more clips; body `k` gets the key prefix `body{k}/` for `k >= 1`.
     - `compress`: zip-deflate the arrays (default) or store them.
-    - `metadata`: extra unicode-scalar keys (refined outputs: `config`, the `RefineConfig` as
+    - `metadata`: extra unicode-scalar keys, each written under its own name (refined outputs:
+      the provenance `skeljax._provenance.provenance` builds: `config`, the `RefineConfig` as
       JSON, readable by `--config`; `skeljax_version`; `solver`, JSON per body: steps,
-      converged, term values).
+      converged, term values, swaps repaired). A key that is also a data key is an error.
     """
     if not clips:
         raise InputError("nothing to write: no clips", path=path)
@@ -206,6 +210,31 @@ def read_npz(path: Path, topology: Topology | None = None) -> list[Clip]:
         raise FormatError(f"invalid NPZ content: {e}", path=path) from None
 
 
+# Unicode-scalar data keys of body 0 (not metadata).
+_STRING_DATA_KEYS = ("topology", "body_id")
+
+
+def read_npz_metadata(path: Path) -> dict[str, str]:
+    """The metadata keys of a skeljax NPZ file (`write_npz(metadata=)`: a refined output's
+    `config`, `skeljax_version`, `solver`): every top-level unicode-scalar key that is not a
+    data key, as text; `{}` for a file without any. A file that is not a readable NPZ archive
+    is a `FormatError`."""
+    if not zipfile.is_zipfile(path):
+        raise FormatError("not a readable NPZ archive (not a zip file)", path=path)
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            out = {}
+            for key in data.files:
+                if "/" in key or key in _STRING_DATA_KEYS:
+                    continue
+                value = data[key]
+                if value.dtype.kind == "U" and value.shape == ():
+                    out[key] = str(value[()])
+            return out
+    except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError) as e:
+        raise FormatError(f"not a readable NPZ archive ({e})", path=path) from None
+
+
 def _sniff(path: Path, head: bytes) -> bool:
     return head.startswith(b"PK\x03\x04") and b".npy" in head[:4096]
 
@@ -217,6 +246,7 @@ FORMAT = Format(
     write=write_npz,
     sniff=_sniff,
     description="skeljax NPZ (positions, states, fps, topology, ...; body{k}/ prefixes)",
+    read_metadata=read_npz_metadata,
 )
 
-__all__ = ["FORMAT", "read_npz", "write_npz"]
+__all__ = ["FORMAT", "read_npz", "read_npz_metadata", "write_npz"]
