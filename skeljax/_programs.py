@@ -11,13 +11,28 @@ and dtypes of every array argument. A key that cannot be computed safely (a conf
 class from outside those packages, whose code may change under the same name) is `None`: those
 configurations go through `jax.jit` and the compilation cache as before.
 
-Files are `<cache_dir>/programs/<key>.bin`: a magic line, a SHA-256 of the payload, then the
-payload (a pickle of the executable, its JAX tree definitions and, pickled apart, its output
-template: `load_executable` loads a program without importing the classes of its outputs, as the
-CLI's warm path does, `skeljax._cli._lean`); they are written to a temporary name and renamed (safe with concurrent
-processes). A file that does not verify or does not load is ignored (and replaced after the
-program compiles): a corrupt entry costs a compilation, never an error. The files are executable
-code: the directory is the user's own, like JAX's cache (never load one from elsewhere).
+Files are `<cache_dir>/programs/<key>.bin` (mode 0600, in a folder of mode 0700): a magic line,
+an HMAC-SHA256 of the key and the payload, then the payload (a pickle of the executable, its JAX
+tree definitions and, pickled apart, its output template: `load_executable` loads a program
+without importing the classes of its outputs, as the CLI's warm path does, `skeljax._cli._lean`);
+they are written to a temporary name and renamed (safe with concurrent processes). The files
+are executable code, and a pickle runs code as it loads, so nothing is unpickled before its HMAC
+verifies: the HMAC's key (`program_key_file`: `$SKELJAX_KEY_FILE`, else
+`$XDG_CONFIG_HOME/skeljax/program-key`, else `~/.config/skeljax/program-key`) is 32 random
+bytes made on first use, mode 0600 in a folder of mode 0700, so no one who can write into the
+cache (but cannot read the user's key) can make an entry that loads; the directory itself is
+checked as ssh checks `~/.ssh` before it is used (`_cache.cache_check`; `SKELJAX_CACHE_TRUST`).
+(An HMAC rather than a pickle-free format: what `serialize_executable` makes is itself a
+pickle, loaded by JAX's own unpickler, and the tree definitions and templates hold classes; the
+HMAC covers all those bytes before any of them is read.) A file that does not verify or does
+not load is ignored, with a `CacheTrustWarning`, and replaced after the program compiles: a
+corrupt, foreign or tampered entry costs a compilation, never an error. The format is part of
+every key, so the entries of format 3 (a plain SHA-256, which anyone can recompute) are never
+looked up again (the least recently used, they are pruned first), and one planted under a new
+name is refused for its format before anything of it is read. With `SKELJAX_CACHE_TRUST=shared`
+each key has a folder of its own, `<cache_dir>/programs/<key id>/` (mode 0770, files 0640: users
+sharing the cache but not a key do not replace each other's entries; give them one key, a file
+of the group's mode 0640, through `SKELJAX_KEY_FILE` to share the programs too).
 
 Only a *freshly compiled* executable is saved. On XLA:CPU (jaxlib 0.10.2) serialising an
 executable that was itself deserialised drops kernels: the copy loads, then fails at run time
@@ -34,11 +49,14 @@ import contextlib
 import dataclasses
 import functools
 import hashlib
+import hmac
 import importlib.metadata
 import io
 import os
 import pickle
 import platform
+import secrets
+import stat
 import threading
 import time
 import types
@@ -50,9 +68,12 @@ import jax
 import numpy as np
 
 # 2: entries of format 1 may hold re-serialised (broken) executables; 3: the output template is
-# pickled apart, so that an executable loads without importing the classes of its outputs.
-FORMAT = "skeljax-program-3"
-_MAGIC = b"SKELJAX-PROGRAM 3\n"
+# pickled apart, so that an executable loads without importing the classes of its outputs; 4: an
+# HMAC with the user's key instead of a plain SHA-256 (anyone could recompute that one).
+FORMAT = "skeljax-program-4"
+_MAGIC = b"SKELJAX-PROGRAM 4\n"
+_MAC_LENGTH = 64  # hexadecimal HMAC-SHA256
+KEY_ENV = "SKELJAX_KEY_FILE"
 # Where a configuration's classes and functions may come from (their versions are in the key).
 _KNOWN_PACKAGES = ("skeljax", "optimistix", "equinox", "lineax", "jax", "jaxlib", "numpy", "builtins")
 _OFF = {"", "0", "off", "none", "false", "no"}
@@ -307,6 +328,106 @@ def compile_program(fn: Callable, *args, fresh: bool = False) -> tuple[Program, 
     return program, again
 
 
+# ---------------------------------------------------------------------------------------
+# The key of the store's HMAC
+
+
+def program_key_file() -> Path:
+    """Where the user's key for the store's HMAC is: `$SKELJAX_KEY_FILE`, else
+    `$XDG_CONFIG_HOME/skeljax/program-key`, else `~/.config/skeljax/program-key`."""
+    env = os.environ.get(KEY_ENV, "").strip()
+    if env:
+        return Path(env).expanduser()
+    base = os.environ.get("XDG_CONFIG_HOME") or str(Path.home() / ".config")
+    return Path(base) / "skeljax" / "program-key"
+
+
+class _KeyError(Exception):
+    """The store's key cannot be had safely (the message says why)."""
+
+
+_keys_lock = threading.Lock()
+
+
+def _read_key(path: Path, shared: bool) -> bytes | None:
+    """The key in `path`, or `None` where there is no file; `_KeyError` where it is not the
+    user's alone (the group may read it with `SKELJAX_CACHE_TRUST=shared`) or not a key."""
+    from ._cache import _POSIX, _owner_problem
+
+    try:
+        fd = os.open(path, os.O_RDONLY)  # its owner and mode are checked on what was opened
+    except FileNotFoundError:
+        return None
+    except OSError as e:
+        raise _KeyError(f"its key {path} is not readable ({e.strerror or e})") from None
+    with os.fdopen(fd, "rb") as f:
+        st = os.fstat(f.fileno())
+        if not stat.S_ISREG(st.st_mode):
+            raise _KeyError(f"its key {path} is not a regular file")
+        problem = _owner_problem(st, shared)
+        if problem:
+            raise _KeyError(f"its key {path} is {problem} (delete it: a new key is made)")
+        allowed = 0o640 if shared else 0o600
+        if _POSIX and st.st_mode & 0o777 & ~allowed:
+            raise _KeyError(f"its key {path} has mode {stat.S_IMODE(st.st_mode):04o}: others could read or change "
+                            f"it (`chmod {'640' if shared else '600'} {path}`, or delete it: a new key is made)")
+        text = f.read(4096).strip()
+    try:
+        key = bytes.fromhex(text.decode("ascii"))
+    except (UnicodeDecodeError, ValueError):
+        key = b""
+    if len(key) < 32:
+        raise _KeyError(f"its key {path} holds no key (64 or more hexadecimal digits; delete it: a new key is made)")
+    return key
+
+
+def _folder_problem(folder: Path, problem: str) -> str:
+    what = f"{problem[4:]}" if problem.startswith("its ") else f"it is {problem}"
+    return (f"the folder of its key, {folder}: {what} (`chmod 700 {folder}`, or point {KEY_ENV} at a file in a "
+            "folder of your own)")
+
+
+def program_secret() -> bytes:
+    """The user's key for the store's HMAC (`program_key_file`), made on first use: 32 random
+    bytes, hexadecimal in a file of mode 0600 in a folder of mode 0700. Raises `_KeyError` where
+    it cannot be had safely: a file others may read or change, in a folder others may write."""
+    from ._cache import cache_problem, make_private_dirs, shared_trust, write_private
+
+    path = program_key_file()
+    with _keys_lock:
+        shared = shared_trust()
+        folder = path.parent
+        problem = cache_problem(folder, depth=0)
+        if problem:
+            raise _KeyError(_folder_problem(folder, problem))
+        key = _read_key(path, shared)
+        if key is None:
+            try:
+                make_private_dirs(folder)
+                problem = cache_problem(folder, depth=0)
+                if problem:
+                    raise _KeyError(_folder_problem(folder, problem))
+                write_private(path, secrets.token_bytes(32).hex().encode() + b"\n", replace=False)
+            except OSError as e:
+                raise _KeyError(f"its key {path} cannot be made ({e.strerror or e})") from None
+            key = _read_key(path, shared)  # ours, or another process's made meanwhile
+            if key is None:
+                raise _KeyError(f"its key {path} vanished as it was made")
+        return key
+
+
+def key_message(directory: Path, problem: str) -> str:
+    """The warning where the store's key cannot be had safely."""
+    return (f"skeljax: not using the program store {directory}: {problem}. Without a key only you can read, "
+            "skeljax cannot tell the entries it wrote from planted ones, so it compiles in memory instead "
+            "(slower, same results).")
+
+
+def key_id(secret: bytes) -> str:
+    """A name for a key that tells nothing of it (the folder of its entries in a shared cache)."""
+    return hmac.new(secret, b"skeljax program store key id", hashlib.sha256).hexdigest()[:16]
+
+
 @dataclasses.dataclass
 class StoreStats:
     """What a `ProgramStore` did in this process (for the CLI's messages and the benchmarks)."""
@@ -319,10 +440,19 @@ class StoreStats:
 
 
 class ProgramStore:
-    """Compiled programs by key: in memory for this process, on disk in `directory`."""
+    """Compiled programs by key: in memory for this process, on disk in `directory`.
 
-    def __init__(self, directory: Path, limit_bytes: int | None = None):
+    Before its first read or write the directory is checked (`_cache.cache_check`, from `root`,
+    the cache directory the user chose, by default `directory` itself) and the user's key is
+    read (`program_secret`): where either fails a `CacheTrustWarning` says why, once, and the
+    store keeps programs in memory only. `secret` (tests) is the key to use instead."""
+
+    def __init__(self, directory: Path, limit_bytes: int | None = None, *, root: Path | None = None,
+                 secret: bytes | None = None):
         self.directory = Path(directory)
+        self.root = self.directory if root is None else Path(root)
+        self._secret = secret
+        self._trust: tuple[bool, int] | None = None  # (usable, the write bits no one else can use), once checked
         if limit_bytes is None:
             try:
                 limit_bytes = int(float(os.environ.get("SKELJAX_PROGRAM_CACHE_MB", DEFAULT_LIMIT_MB)) * 2**20)
@@ -343,9 +473,35 @@ class ProgramStore:
     def path(self, key: str) -> Path:
         return self.directory / f"{key}.bin"
 
+    def usable(self) -> bool:
+        """Whether the directory may be read and written: checked once (`_cache.cache_check`,
+        its entries two levels deep) and the user's key at hand (`program_secret`); if not, a
+        `CacheTrustWarning` says why, once, and the store keeps its programs in memory."""
+        if self._trust is not None:
+            return self._trust[0]
+        from ._cache import cache_check, untrusted_message, warn_once
+
+        with self._lock:
+            if self._trust is None:
+                try:
+                    sub = self.directory.relative_to(self.root).parts
+                except ValueError:
+                    self.root, sub = self.directory, ()
+                problem, hidden = cache_check(self.root, sub, depth=2)
+                if problem is not None:
+                    warn_once(untrusted_message(self.root, problem))
+                elif self._secret is None:
+                    try:
+                        self._secret = program_secret()
+                    except _KeyError as e:
+                        problem = str(e)
+                        warn_once(key_message(self.directory, problem))
+                self._trust = (problem is None, hidden)
+        return self._trust[0]
+
     def has(self, key: str) -> bool:
         """Whether `key` is loaded here or has a file (not verified)."""
-        return key in self._memory or self.path(key).is_file()
+        return key in self._memory or (self.usable() and self.path(key).is_file())
 
     def get(self, key: str, fn: Callable, *args) -> Program:
         """The program of `key`: from memory, else from its file, else compiled (and saved)."""
@@ -362,9 +518,10 @@ class ProgramStore:
                     program.recompile = lambda: self._recompile(key, fn, args)
             if program is None:
                 start = time.perf_counter()
-                program, compiled = compile_program(fn, *args, fresh=True)
+                usable = self.usable()
+                program, compiled = compile_program(fn, *args, fresh=usable)
                 self._count(compiled=1, compile_seconds=time.perf_counter() - start)
-                if compiled is not None:
+                if compiled is not None and usable:
                     self._save(key, compiled, program.template)
             self._memory[key] = program
             return program
@@ -385,28 +542,57 @@ class ProgramStore:
         program = self._memory.get(key)
         return None if program is None else program.template
 
+    def _mac(self, key: str, payload: bytes) -> bytes:
+        """The HMAC of an entry: of the format, its key (an entry does not verify under another
+        name) and its payload, with the user's key."""
+        return hmac.new(self._secret, _MAGIC + key.encode() + b"\n" + payload, hashlib.sha256).hexdigest().encode()
+
+    def _reject(self, path: Path, why: str) -> None:
+        from ._cache import warn_once
+
+        self._count(rejected=1)
+        warn_once(f"skeljax: ignored the compiled program {path}: {why}; nothing of it was loaded, the program "
+                  "is compiled afresh and the file replaced")
+
     def load_executable(self, key: str) -> tuple[Any, bytes] | None:
         """The executable of `key` from its file, and its output template still pickled (loading
-        it imports the classes of the outputs), or `None` where there is no file or it does not
-        verify or load (counted as `rejected`). The executable's first call is the caller's to
-        check (see `Program`)."""
+        it imports the classes of the outputs), or `None` where the store is not usable, there is
+        no file, or it does not verify (its HMAC, checked before anything is unpickled) or load
+        (counted as `rejected`, with a `CacheTrustWarning`). The executable's first call is the
+        caller's to check (see `Program`)."""
+        if not self.usable():
+            return None
+        from ._cache import entry_problem
+
         path = self.path(key)
         start = time.perf_counter()
+        if not os.path.lexists(path):
+            return None
+        problem = entry_problem(path, hidden=self._trust[1])
+        if problem is not None:
+            self._reject(path, f"it is {problem}")
+            return None
         try:
             blob = path.read_bytes()
         except OSError:
             return None
+        head = blob[: len(_MAGIC)]
+        mac, payload = blob[len(_MAGIC) : len(_MAGIC) + _MAC_LENGTH], blob[len(_MAGIC) + _MAC_LENGTH + 1 :]
+        if head != _MAGIC or not hmac.compare_digest(mac, self._mac(key, payload)):
+            if head != _MAGIC and head.startswith(b"SKELJAX-PROGRAM "):
+                why = f"it is of another format ({head.decode(errors='replace').strip()!r}, not {FORMAT!r})"
+            else:
+                why = "it failed its authentication check (corrupt, made with another key, or tampered with)"
+            self._reject(path, why)
+            return None
         try:
-            head, digest, payload = blob[: len(_MAGIC)], blob[len(_MAGIC) : len(_MAGIC) + 64], blob[len(_MAGIC) + 65 :]
-            if head != _MAGIC or hashlib.sha256(payload).hexdigest().encode() != digest:
-                raise ValueError("checksum mismatch")
-            entry = pickle.loads(payload)  # plain types and JAX tree definitions only
+            entry = pickle.loads(payload)  # authenticated: written by this user's skeljax
             if entry.get("key") != key:
                 raise ValueError("key mismatch")
             from jax.experimental import serialize_executable
 
             compiled = serialize_executable.deserialize_and_load(entry["executable"], entry["in_tree"], entry["out_tree"])
-        except Exception:  # noqa: BLE001 (a corrupt or foreign entry: compile instead, and overwrite it)
+        except Exception:  # noqa: BLE001 (an entry of an older skeljax or JAX: compile instead, and overwrite it)
             self._count(rejected=1)
             return None
         self._count(loaded=1, load_seconds=time.perf_counter() - start)
@@ -435,16 +621,20 @@ class ProgramStore:
                          "template": pickle.dumps(template, protocol=pickle.HIGHEST_PROTOCOL)},
                         buf, protocol=pickle.HIGHEST_PROTOCOL)
             payload = buf.getvalue()
-            self.directory.mkdir(parents=True, exist_ok=True)
-            tmp = self.directory / f".{key}.{os.getpid()}.{threading.get_ident()}.tmp"
-            tmp.write_bytes(_MAGIC + hashlib.sha256(payload).hexdigest().encode() + b"\n" + payload)
-            os.replace(tmp, self.path(key))
+            from ._cache import make_private_dirs, shared_trust, write_private
+
+            group = shared_trust()  # a cache the group shares: its members may read (not write) entries
+            make_private_dirs(self.directory, group=group)
+            write_private(self.path(key), _MAGIC + self._mac(key, payload) + b"\n" + payload,
+                          mode=0o640 if group else 0o600)
             self.prune()
         except Exception:  # noqa: BLE001 (a backend that cannot serialise, a full disk: the program still runs)
             return
 
     def prune(self) -> None:
         """Delete the least recently used files while the store holds more than `limit_bytes`."""
+        if not self.usable():
+            return
         entries = []
         for p in self.directory.glob("*.bin"):
             with contextlib.suppress(OSError):
@@ -464,16 +654,34 @@ _store: list[ProgramStore | None] = []
 
 
 def program_store() -> ProgramStore | None:
-    """The process's `ProgramStore` in `<cache_dir()>/programs` (on by default), or `None` when
-    switched off: `SKELJAX_PROGRAM_CACHE=off` (or `0`, `no`, empty), `SKELJAX_CACHE_DIR=off` or
-    `skeljax --no-cache`."""
-    from ._cache import cache_dir, cache_disabled
+    """The process's `ProgramStore` in `<cache_dir()>/programs` (on by default; with
+    `SKELJAX_CACHE_TRUST=shared`, `<cache_dir()>/programs/<key id>`), or `None` when switched
+    off: `SKELJAX_PROGRAM_CACHE=off` (or `0`, `no`, empty), `SKELJAX_CACHE_DIR=off` or
+    `skeljax --no-cache`, or where its directory or the user's key cannot be trusted
+    (`ProgramStore.usable`: a `CacheTrustWarning` says why, once; programs go through
+    `jax.jit`, compiled in memory where JAX's cache is refused too)."""
+    from ._cache import cache_dir, cache_disabled, shared_trust, warn_once
 
     with _store_lock:
         if not _store:
             root = cache_dir()
             off = os.environ.get("SKELJAX_PROGRAM_CACHE", "on").strip().lower() in _OFF
-            _store.append(None if root is None or off or cache_disabled() else ProgramStore(root / "programs"))
+            store = None
+            if not (root is None or off or cache_disabled()):
+                directory = root / "programs"
+                secret = None
+                if shared_trust():  # users sharing the cache, each with a key, keep apart
+                    try:
+                        secret = program_secret()
+                        directory = directory / key_id(secret)
+                    except _KeyError as e:
+                        warn_once(key_message(directory, str(e)))
+                        directory = None
+                if directory is not None:
+                    store = ProgramStore(directory, root=root, secret=secret)
+                    if not store.usable():
+                        store = None
+            _store.append(store)
         return _store[0]
 
 

@@ -25,6 +25,12 @@ from skeljax._programs import (
 )
 from skeljax._refine import clip_arrays
 
+@pytest.fixture(autouse=True)
+def _own_key(monkeypatch, tmp_path_factory):
+    """The store's HMAC key of these tests' own, never the user's (`SKELJAX_KEY_FILE`)."""
+    monkeypatch.setenv("SKELJAX_KEY_FILE", str(tmp_path_factory.mktemp("key") / "program-key"))
+
+
 # ---------------------------------------------------------------------------------------
 # Where the caches live
 
