@@ -1,4 +1,5 @@
 import os
+import tempfile
 
 # Deterministic single-threaded BLAS (see ../shared/notes: a first solve took 10x longer without).
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -6,6 +7,8 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 # each program would be compiled afresh (it never saves what JAX's cache served). The suite uses
 # JAX's cache alone; tests/test_programs.py switches the store on where it tests it.
 os.environ.setdefault("SKELJAX_PROGRAM_CACHE", "off")
+# The program store's per-user key: the tests never create the real ~/.config/skeljax/program-key.
+os.environ.setdefault("SKELJAX_KEY_FILE", os.path.join(tempfile.mkdtemp(prefix="skeljax-key-"), "program-key"))
 
 from pathlib import Path
 

@@ -127,15 +127,17 @@ def _regular(clip, time_grid: bool) -> bool:
 
 
 def _write_atomic(path: Path, write) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            write(f)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    """Write `write(file)`'s bytes to `path` atomically, private (0600; 0640 with a trusted
+    group: `skeljax._cache`'s trust model) whatever the umask."""
+    import io
+
+    from .._cache import make_private_dirs, shared_trust, write_private
+
+    buf = io.BytesIO()
+    write(buf)
+    group = shared_trust()
+    make_private_dirs(path.parent, group=group)
+    write_private(path, buf.getvalue(), mode=0o640 if group else 0o600)
 
 
 def _paths(template) -> list[list]:
