@@ -47,7 +47,7 @@ class Format:
 
 
 # Modules that each define `FORMAT` (or `FORMATS`) at import time.
-_MODULES = ("npz", "ntu", "kinect_csv", "kinect_sdk_csv", "azure", "nuitrack", "bvh", "mcap", "csv_out")
+_MODULES = ("npz", "ntu", "kinect_csv", "kinect_sdk_csv", "azure", "nuitrack", "bvh", "mcap", "csv_out", "trc", "c3d")
 
 
 def _load_formats() -> dict[str, Format]:
