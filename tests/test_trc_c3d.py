@@ -252,3 +252,18 @@ def test_trc_opens_in_opensim(clip, tmp_path):
     row = table.getRowAtIndex(7)
     np.testing.assert_allclose([row[4][i] for i in range(3)], 1000 * R @ clip.positions[7, 4], atol=1e-5)
     assert np.isnan(table.getRowAtIndex(3)[2][0]) and np.isnan(table.getRowAtIndex(5)[clip.n_joints - 1][0])
+
+
+def test_cli_refine_to_c3d_keeps_the_raw_skeleton(tmp_path):
+    pytest.importorskip("ezc3d")
+    from skeljax._io.c3d import read_c3d
+
+    src = tmp_path / "in.npz"
+    c = synth.place_in_camera(synth.demo_motion(seconds=1))
+    skeljax.write(src, c)
+    out = tmp_path / "refined.c3d"
+    assert main(["refine", str(src), "-o", str(out)]) == 0
+    refined = read_c3d(out, topology=c.topology)[0]
+    raw = read_c3d(out, topology=c.topology, prefix="raw_")[0]
+    np.testing.assert_allclose(raw.positions, c.positions, atol=1e-6)  # the input, as it came
+    assert np.abs(refined.positions - c.positions).max() > 1e-4  # and the refined one beside it

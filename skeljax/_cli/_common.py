@@ -57,7 +57,7 @@ _FLAGS = ("lambda1", "lambda2", "lambda_accel", "solver", "init_frames", "rtol",
 def add_config_args(p) -> None:
     """`--config`, `--preset` and the flags that override single fields."""
     p.add_argument("--config", help="TOML/JSON file: a RefineConfig (terms, weighting, solver, ...) "
-                                    "or flat fields, optionally with preset = 'paper' (README: Configuration)")
+                                    "or flat fields, optionally with preset = 'paper' (docs/configuration.md)")
     p.add_argument("--preset", choices=("default", "paper"), default=None,
                    help="RefineConfig() (default) or RefineConfig.paper()")
     p.add_argument("--lambda1", type=float, help="weight of the data term E1 (eq. 9)")
