@@ -55,7 +55,12 @@ def main(argv=None) -> int:
     p.add_argument("--rate", type=float, default=3000.0, help="refined frames/s in the projected run")
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--out", type=Path, default=HERE / "results")
+    p.add_argument("--quick", action="store_true", help="reports of 1 000 and 10 000 files, one write each; "
+                   "writes batch_report_quick.{json,md}")
     args = p.parse_args(argv)
+    if args.quick:
+        args.files, args.repeats = [1000, 10000], 1
+    stem = "batch_report_quick" if args.quick else "batch_report"
     from skeljax._cli.batch import BatchReport
 
     timings = []
@@ -101,10 +106,10 @@ def main(argv=None) -> int:
            "| partial report | writes | seconds writing | × the refining time |", "|---|---:|---:|---:|"]
     md += [f"| {name} | {n + 1} | {sec:.0f} | {sec / refining:.3f} |" for name, n, sec in rows]
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "batch_report.json").write_text(json.dumps({
+    (args.out / f"{stem}.json").write_text(json.dumps({
         "command": command.strip(), "timings": timings, "per_file_s": per_file, "run": vars(args) | {"out": None},
         "refining_s": refining, "policies": [{"policy": n, "writes": w + 1, "seconds": s} for n, w, s in rows]}, indent=1))
-    (args.out / "batch_report.md").write_text("\n".join(md) + "\n")
+    (args.out / f"{stem}.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
     return 0
 

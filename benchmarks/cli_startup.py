@@ -13,7 +13,7 @@ launch to exit, in one session side by side:
 - `JAX cache warm, store empty`: the program store emptied, JAX's cache kept (a first run with the
   store after runs without it): JAX's cache serves the compilation, and the store compiles it
   once more with that cache bypassed before saving it (a re-serialised executable would miss
-  kernels: `benchmarks/program_store_repro.py`); then `warm cache, after that` loads it.
+  kernels: `lab/program_store_repro.py`); then `warm cache, after that` loads it.
 
 Then (`--profile`, default on) where the time of one warm run goes, measured in a fresh process
 per mode by timers and `jax.monitoring` events: importing JAX, equinox + optimistix, skeljax and

@@ -54,7 +54,11 @@ def timed(src: Path, out: Path, **kw) -> float:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--files", type=int, default=64)
+    ap.add_argument("--quick", action="store_true", help="8 files; writes dask_batch_quick.{json,md}")
     args = ap.parse_args(argv)
+    if args.quick:
+        args.files = 8
+    stem = "dask_batch_quick" if args.quick else "dask_batch"
     root = Path(tempfile.mkdtemp(prefix="skeljax-dask-bench-"))
     try:
         frames = make_files(root / "in", args.files)
@@ -74,15 +78,15 @@ def main(argv=None) -> int:
     result = {"files": args.files, "frames": frames, "rows": rows,
               "versions": {"skeljax": skeljax.__version__, "python": sys.version.split()[0]}}
     RESULTS.mkdir(exist_ok=True)
-    (RESULTS / "dask_batch.json").write_text(json.dumps(result, indent=1))
+    (RESULTS / f"{stem}.json").write_text(json.dumps(result, indent=1))
     lines = ["# `skeljax batch` in-process vs Dask LocalCluster", "",
-             f"`python benchmarks/dask_batch.py --files {args.files}` — {args.files} files, {frames} frames "
+             f"`python benchmarks/dask_batch.py {'--quick' if args.quick else f'--files {args.files}'}` — {args.files} files, {frames} frames "
              "(120–300 each), warm compilation cache, end to end (cluster start-up included), this 2-core CPU.", "",
              "| engine | wall s | frames/s | speed vs in-process |", "|---|---|---|---|"]
     lines += [f"| {k} | {v['seconds']:.1f} | {v['frames_per_second']:.0f} | {v['ratio_to_in_process']:.2f}× |"
               for k, v in rows.items()]
-    (RESULTS / "dask_batch.md").write_text("\n".join(lines) + "\n")
-    print(f"wrote {RESULTS / 'dask_batch.md'}")
+    (RESULTS / f"{stem}.md").write_text("\n".join(lines) + "\n")
+    print(f"wrote {RESULTS / (stem + '.md')}")
     return 0
 
 

@@ -41,10 +41,14 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--data", type=Path, default=DEFAULT_DATA)
     p.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results")
+    p.add_argument("--quick", action="store_true", help="the first 3 recordings; writes swaps_real_quick.{json,md}")
     args = p.parse_args(argv)
+    stem = "swaps_real_quick" if args.quick else "swaps_real"
     det = skeljax.RefineConfig().swaps
     files = sorted(f for d in ("kinect_v2", "azure_kinect", "kinect_v1") for f in (args.data / d).rglob("*")
                    if f.suffix in (".skeleton", ".csv"))
+    if args.quick:
+        files = files[:3]
     rows = []
     for f in files:
         for clip in skeljax.read(f):
@@ -58,8 +62,8 @@ def main(argv=None):
                          "runs": runs(sw.any(1)), "joints": sorted({clip.topology.joints[j] for j in np.nonzero(sw.any(0))[0]})})
             print(rows[-1])
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "swaps_real.json").write_text(json.dumps(rows, indent=1))
-    intro = ("`python benchmarks/swaps_real.py`: the default `ViterbiSwaps` (before refinement) on every body track "
+    (args.out / f"{stem}.json").write_text(json.dumps(rows, indent=1))
+    intro = (f"`python benchmarks/swaps_real.py{' --quick' if args.quick else ''}`: the default `ViterbiSwaps` (before refinement) on every body track "
              "of every depth-camera recording in `../shared/data`. Frames it would repair per group, and the runs of "
              "flagged frames.")
     lines = ["# The swap detector on the shared real recordings", "", intro, "",
@@ -69,7 +73,7 @@ def main(argv=None):
         counts = ", ".join(f"{g} {n}" for g, n in r["counts"].items() if n) or "none"
         lines.append(f"| {r['file']} | {r['body']} | {r['topology']} | {r['frames']} | {counts} | "
                      f"{r['runs'][:6]}{' …' if len(r['runs']) > 6 else ''} | {', '.join(r['joints'][:8])} |")
-    (args.out / "swaps_real.md").write_text("\n".join(lines) + "\n")
+    (args.out / f"{stem}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
 

@@ -24,8 +24,8 @@ default energy, and the solver's objective (`_reduced_energy`: the energy of `x0
 preconditioner's recurrences included). Clip: `synth.demo_motion` in camera, moderate corruption,
 21 joints, float32 (as the CLI), `--frames` long.
 
-Run: `python benchmarks/energy_speed.py [--frames 300 3000] [--rounds 3]`
-→ `benchmarks/results/energy_speed.md/.json`.
+Run: `python lab/energy_speed.py [--frames 300 3000] [--rounds 3]`
+→ `lab/results/energy_speed.md/.json`.
 """
 
 from __future__ import annotations
@@ -197,7 +197,7 @@ def main(argv=None) -> int:
 
     wall = time.perf_counter() - t_start
     meta = {
-        "command": "python benchmarks/energy_speed.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+        "command": "python lab/energy_speed.py " + " ".join(argv if argv is not None else sys.argv[1:]),
         "wall_s": wall, "jax": jax.__version__, "load_average": os.getloadavg(), "loop": LOOP,
         "repeats": args.repeats, "rounds": args.rounds,
     }

@@ -6,8 +6,8 @@ Each round, for each tree (this checkout's `skeljax`, then `--baseline DIR`'s, p
 of different lengths compile a program each unless they share one (since 0.5.3 `refine` pads a
 clip to its default bucket: 16, 24, 32, 48, 64, 96, … frames).
 
-Run: `python benchmarks/cli_refine_files.py [--baseline DIR] [--rounds 1] [FILES…]` (default:
-the shared NTU recordings) → `benchmarks/results/cli_refine_files.{md,json}`.
+Run: `python lab/cli_refine_files.py [--baseline DIR] [--rounds 1] [FILES…]` (default:
+the shared NTU recordings) → `lab/results/cli_refine_files.{md,json}`.
 """
 
 from __future__ import annotations
@@ -81,7 +81,7 @@ def main(argv=None) -> int:
         text += f"\n\nThis tree / baseline, all files: {sum(med['this tree']) / sum(med['baseline']):.2f}×."
     print(text)
     args.out.mkdir(parents=True, exist_ok=True)
-    command = "python benchmarks/cli_refine_files.py" + (" --baseline DIR" if args.baseline else "") + (
+    command = "python lab/cli_refine_files.py" + (" --baseline DIR" if args.baseline else "") + (
         f" --rounds {args.rounds}" if args.rounds != 1 else "") + "".join(f" {f}" for f in args.files)
     (args.out / "cli_refine_files.json").write_text(json.dumps(
         {"files": [str(f) for f in files], "frames": lengths, "walls": walls, "load_average": load,

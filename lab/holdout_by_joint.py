@@ -15,9 +15,9 @@ observed ends (by `s`), it may sit anywhere on a circle of radius ≈ √(2ab·s
 line (≈ 25 mm for the spine's 253 and 188 mm and s = 3 mm). The data term pins it where it is
 observed; the holdout measures it where it is not.
 
-Run: `python benchmarks/holdout_by_joint.py [FILES…] [--ratios R…] [--stem NAME]` (default: the two
+Run: `python lab/holdout_by_joint.py [FILES…] [--ratios R…] [--stem NAME]` (default: the two
 NTU files of README's real-file search, and the demo clip's synthetic corruption for contrast) →
-`benchmarks/results/NAME.md/.json` (default `holdout_by_joint`).
+`lab/results/NAME.md/.json` (default `holdout_by_joint`).
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
+sys.path.insert(0, str(HERE.parent / "benchmarks"))  # the benchmarks' shared helpers (lab/ sits beside benchmarks/)
 import accuracy  # results writing and versions
 
 import skeljax
@@ -128,7 +128,7 @@ def main(argv=None) -> int:
     if not args.files:
         sets["synthetic (the demo clip)"] = run([demo_clip()], args.ratios)
     result = {"sets": sets, "versions": accuracy.versions()}
-    command = "python benchmarks/holdout_by_joint.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    command = "python lab/holdout_by_joint.py " + " ".join(argv if argv is not None else sys.argv[1:])
     accuracy.write_results(args.out, args.stem, markdown(result, command), {"command": command, **result})
     return 0
 

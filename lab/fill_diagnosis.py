@@ -12,8 +12,8 @@ without the fill (`RefineConfig(fill=None)`) and with the ungated fill. The summ
 stretches, false alarms, the stretches where the ungated fill made the result worse, and those
 the gates accept.
 
-Run: `python benchmarks/fill_diagnosis.py [--quick] [--set mocap|mocap_extra] [--severities ...]
-[--stride N] [--stem NAME]`; writes `benchmarks/results/<stem>.{json,md}`.
+Run: `python lab/fill_diagnosis.py [--quick] [--set mocap|mocap_extra] [--severities ...]
+[--stride N] [--stem NAME]`; writes `lab/results/<stem>.{json,md}`.
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))  # the benchmarks' shared helpers
 import accuracy
 
 from skeljax import ClipArrays, RefineConfig, RepetitionFill, synth
@@ -101,7 +101,7 @@ def summary(rows: list[dict]) -> dict:
 def write_markdown(result: dict, path: Path, command: str) -> None:
     lines = ["# Where the repetition fill fires (ungated), and what its gates keep", "",
              f"Command: `{command}`  ", (f"Wall time: {result['wall_seconds']:.0f} s; {len(result['segments'])} segments "
-             f"from `{result['data_set']}`. See the docstring of `benchmarks/fill_diagnosis.py`."), "",
+             f"from `{result['data_set']}`. See the docstring of `lab/fill_diagnosis.py`."), "",
              "| severity | stretches | false alarms (no gross error) | ungated fill worse than none | gated: accepted | accepted false alarms | accepted and worse | median frames | median cost mm |",
              "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for sev, s in result["summary"].items():
@@ -141,7 +141,7 @@ def main(argv=None) -> None:
               "gated": gated.__class__.__name__ + "()", "wall_seconds": time.perf_counter() - start}
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / f"{args.stem}.json").write_text(json.dumps(result, indent=1))
-    write_markdown(result, args.out / f"{args.stem}.md", "python benchmarks/fill_diagnosis.py " + " ".join(argv or sys.argv[1:]))
+    write_markdown(result, args.out / f"{args.stem}.md", "python lab/fill_diagnosis.py " + " ".join(argv or sys.argv[1:]))
     print(f"wrote {args.out / args.stem}.md and .json ({time.perf_counter() - start:.0f} s)")
 
 

@@ -26,8 +26,8 @@ a refined joint-frame to the optimum (float64 `GaussNewtonCG(rtol=atol=1e-10)`, 
 float64 subprocess of this tree), mm; Hessian–vector products of the Newton finish per clip
 (`Refined.linear_steps`). Steps and distances are deterministic; times are not.
 
-Run: `python benchmarks/line_search.py --baseline DIR [--rounds 2] [--cases …] [--stem NAME]` →
-`benchmarks/results/NAME.md/.json` (`line_search` by default).
+Run: `python lab/line_search.py --baseline DIR [--rounds 2] [--cases …] [--stem NAME]` →
+`lab/results/NAME.md/.json` (`line_search` by default).
 """
 
 from __future__ import annotations
@@ -148,7 +148,7 @@ def main(argv=None) -> int:
                 print(f"round {k} {_label(case):28s} {row['solver']:14s} {row['frames_per_s']:6.0f} frames/s  "
                       f"steps {np.mean(row['steps']):6.1f}  max {max(row['max_mm']):.3f} mm  "
                       f"load {row['load_avg_1min']:.1f}", flush=True)
-    command = "python benchmarks/line_search.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    command = "python lab/line_search.py " + " ".join(argv if argv is not None else sys.argv[1:])
     head = ["case", "solver", "frames/s (median of rounds)", "× first", "mean steps", "× first", "Hessian–vector products",
             "converged", "to optimum: worst clip mm", "median clip mm", "clips > 0.1 mm"]
     md = ["# The default L-BFGS beside a baseline tree (16 clips of 120–300 frames)", "",

@@ -31,7 +31,7 @@ place in that list: one pick for a dataset-sized set), `T` (`--stride 1 --start 
 112…223 of the ten clips that have them, read for λ selection first here); `--all` runs the eight small sets in turn. Grid λ2/λ1 ∈ 1, 5,
 31.25 × λ_accel/λ1 ∈ 0.25…4, float64.
 
-Run: `python benchmarks/selection_floor.py --all` → `benchmarks/results/selection_floor.md/.json`.
+Run: `python lab/selection_floor.py --all` → `lab/results/selection_floor.md/.json`.
 """
 
 from __future__ import annotations
@@ -53,7 +53,7 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
+sys.path.insert(0, str(HERE.parent / "benchmarks"))  # the benchmarks' shared helpers (lab/ sits beside benchmarks/)
 import accuracy  # clip generation shared with the accuracy benchmark
 import lambda_selection  # the sets' segments
 
@@ -240,7 +240,7 @@ def main(argv=None) -> int:
         result["sets"][label] = run_set(label)
     result["wall_seconds"] = time.perf_counter() - start
     result["versions"] = accuracy.versions()
-    command = "python benchmarks/selection_floor.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    command = "python lab/selection_floor.py " + " ".join(argv if argv is not None else sys.argv[1:])
     accuracy.write_results(args.out, args.stem, markdown(result, command), {"command": command, **result})
     return 0
 

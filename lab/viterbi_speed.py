@@ -9,8 +9,8 @@ whole `[states, states]` transition (`viterbi_push(message, costs.transition(t),
 length; float32 (as the CLI), median of `--repeats` calls after a warm-up call. It also checks that
 the two give the same state path.
 
-Run: `python benchmarks/viterbi_speed.py [--frames 300 3000] [--repeats 10]`
-→ `benchmarks/results/viterbi_speed.md/.json`.
+Run: `python lab/viterbi_speed.py [--frames 300 3000] [--repeats 10]`
+→ `lab/results/viterbi_speed.md/.json`.
 """
 
 from __future__ import annotations
@@ -84,7 +84,7 @@ def main(argv=None) -> int:
         print(f"{r['frames']:6d} frames: factored {r['ms']['group-factored step']:8.2f} ms, whole matrix "
               f"{r['ms']['whole-matrix step']:8.2f} ms, ratio {r['ratio']:.2f}, same path {r['same_path']}", flush=True)
 
-    command = "python benchmarks/viterbi_speed.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    command = "python lab/viterbi_speed.py " + " ".join(argv if argv is not None else sys.argv[1:])
     result = {"rows": rows, "command": command, "wall_seconds": time.perf_counter() - t_start,
               "jax": jax.__version__, "skeljax": skeljax.__version__, "load_avg_1min": os.getloadavg()[0]}
     args.out.mkdir(parents=True, exist_ok=True)
@@ -93,7 +93,7 @@ def main(argv=None) -> int:
           f"Command: `{command}`  ",
           f"Wall time {result['wall_seconds']:.0f} s on {os.cpu_count()} shared CPU cores (load {result['load_avg_1min']:.1f}); "
           "float32, jitted, the two forms alternating in one process; median per call (costs included). "
-          "See the docstring of `benchmarks/viterbi_speed.py`.", "",
+          "See the docstring of `lab/viterbi_speed.py`.", "",
           "| frames | states | group-factored ms | whole-matrix ms | ratio | same path |", "|---:|---:|---:|---:|---:|---|"]
     md += [f"| {r['frames']} | {r['states']} | {r['ms']['group-factored step']:.2f} | {r['ms']['whole-matrix step']:.2f} | "
            f"{r['ratio']:.2f} | {'yes' if r['same_path'] else 'NO'} |" for r in rows]

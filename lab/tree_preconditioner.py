@@ -8,8 +8,8 @@ default buckets) and measures, per clip: one application of `TreePreconditioner`
 of 5 calls, ms) and the whole warm `solve` with `GaussNewtonCG()` (best of 3 calls, ms; its LM
 steps and CG iterations).
 
-Run: `python benchmarks/tree_preconditioner.py --baseline DIR [--rounds 2]` (`DIR` holds a
-`skeljax` package) → `benchmarks/results/tree_preconditioner.md/.json`.
+Run: `python lab/tree_preconditioner.py --baseline DIR [--rounds 2]` (`DIR` holds a
+`skeljax` package) → `lab/results/tree_preconditioner.md/.json`.
 """
 
 from __future__ import annotations
@@ -78,7 +78,7 @@ def main(argv=None) -> int:
     runs = alternate(__file__, args.baseline, args.rounds, lambda r: "apply " + " ".join(
         f"{c['apply_ms']:.3f}" for c in r["clips"]) + " ms; solve " + " ".join(f"{c['solve_ms']:.0f}" for c in r["clips"])
         + f" ms; load {r['load_avg_1min']:.1f}")
-    command = "python benchmarks/tree_preconditioner.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    command = "python lab/tree_preconditioner.py " + " ".join(argv if argv is not None else sys.argv[1:])
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "tree_preconditioner.json").write_text(json.dumps({"runs": runs, "command": command}, indent=1))
 
@@ -88,7 +88,7 @@ def main(argv=None) -> int:
     md = ["# Gauss–Newton's tree preconditioner beside a baseline tree", "", f"Command: `{command}`  ",
           f"{os.cpu_count()} shared CPU cores; alternating subprocesses, caches off, float32; medians over rounds (load "
           f"{min(r['load_avg_1min'] for r in runs):.1f}–{max(r['load_avg_1min'] for r in runs):.1f}). "
-          "See the docstring of `benchmarks/tree_preconditioner.py`. Steps and CG iterations differ where rounding "
+          "See the docstring of `lab/tree_preconditioner.py`. Steps and CG iterations differ where rounding "
           "changes the path.", "",
           "| frames (padded) | severity | apply ms baseline | this tree | ratio | GN solve ms baseline | this tree | ratio "
           "| LM steps / CG baseline | this tree |", "|---|---|---:|---:|---:|---:|---:|---:|---|---|"]

@@ -26,9 +26,9 @@ frames of every segment and over the rest.
 
 Per segment, too, the ratio online / offline of each variant (`per-seg`).
 
-Run: `python benchmarks/stream_diagnosis.py [N_SEGMENTS (0: the quick set; 9: nine, evenly spaced)]
+Run: `python lab/stream_diagnosis.py [N_SEGMENTS (0: the quick set; 9: nine, evenly spaced)]
 [SEVERITIES,...] [VARIANTS,...] [DATA (mocap: the benchmark clips; mocap_extra: held out)]`, e.g.
-`python benchmarks/stream_diagnosis.py 9 moderate,severe nofill,d3,ref,d10`.
+`python lab/stream_diagnosis.py 9 moderate,severe nofill,d3,ref,d10`.
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
+sys.path.insert(0, str(HERE.parent / "benchmarks"))  # the benchmarks' shared helpers (lab/ sits beside benchmarks/)
 
 import accuracy as acc  # sets jax_enable_x64
 import jax.numpy as jnp

@@ -6,7 +6,7 @@ side by side in one process, jitted, warm, best of `--repeats` calls, on the sha
 uses: `[385, 767]` (the repetition fill's offset diagonals at 384 frames), `[384, 25]` (per
 joint, a 300-frame clip in its bucket), `[8192, 25]` (the longest padded bucket).
 
-Run: `python benchmarks/cumulative.py` → `benchmarks/results/cumulative.md/.json`.
+Run: `python lab/cumulative.py` → `lab/results/cumulative.md/.json`.
 """
 
 from __future__ import annotations
@@ -67,7 +67,7 @@ def main(argv=None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "cumulative.json").write_text(json.dumps(result, indent=1))
     md = ["# Running sums and extrema along frames", "",
-          f"`python benchmarks/cumulative.py` (jax {jax.__version__}, best of {args.repeats} warm jitted calls, one "
+          f"`python lab/cumulative.py` (jax {jax.__version__}, best of {args.repeats} warm jitted calls, one "
           f"process, load average {load:.1f} on {os.cpu_count()} shared cores). `jax`: `jnp.cumsum` / `lax.cummax` / "
           "`lax.cummin` (a reduce-window); `skeljax`: `skeljax._cumulative` (a sequential `lax.scan`). Integer results "
           "are checked equal.", "",

@@ -8,7 +8,7 @@ The optimum is float64 Gauss–Newton at rtol = atol = 1e-10; float64 L-BFGS is 
 
 Per clip: the largest distance of a refined joint to the optimum (mm), and the final energies.
 
-Run: `python benchmarks/solver_gap.py [--top 2]` → `benchmarks/results/solver_gap.md/.json`.
+Run: `python lab/solver_gap.py [--top 2]` → `lab/results/solver_gap.md/.json`.
 """
 
 from __future__ import annotations
@@ -102,7 +102,7 @@ def main(argv=None) -> int:
     head = ["clip", "frames", "f32 lbfgs↔gn max mm", "lbfgs f32 → opt max / mean mm", "gn f32 → opt max / mean mm",
             "lbfgs f64 → opt max mm", "energy: opt f64", "lbfgs f32", "gn f32", "steps lbfgs / gn f32"]
     lines = ["# Float32 solvers against the float64 optimum (`speed.py`'s batch clips)", "",
-             (f"Command: `python benchmarks/solver_gap.py --top {args.top}`; {time.perf_counter() - start:.0f} s. "
+             (f"Command: `python lab/solver_gap.py --top {args.top}`; {time.perf_counter() - start:.0f} s. "
               "Optimum: float64 `GaussNewtonCG(rtol=1e-10, atol=1e-10)`. See the script's docstring."), "",
              "| " + " | ".join(head) + " |", "|" + "---:|" * len(head)]
     for r in rows:

@@ -7,8 +7,8 @@ default configuration, without the fill, and without fill and swaps, through
 `skeljax._programs.compile_program` (the program store's compiler options), and times each:
 trace + lower + compile (wall s) and the warm run (best of 15 calls, ms).
 
-Run: `python benchmarks/prepare_speed.py --baseline DIR [--rounds 3]` (`DIR` holds a `skeljax`
-package: `git archive <commit> skeljax | tar -x -C DIR`) → `benchmarks/results/prepare_speed.md/.json`.
+Run: `python lab/prepare_speed.py --baseline DIR [--rounds 3]` (`DIR` holds a `skeljax`
+package: `git archive <commit> skeljax | tar -x -C DIR`) → `lab/results/prepare_speed.md/.json`.
 """
 
 from __future__ import annotations
@@ -66,12 +66,12 @@ def main(argv=None) -> int:
         + f"  load {r['load_avg_1min']:.1f}")
     med = {t: {v: {m: float(np.median([r["variants"][v][m] for r in rows if r["tree"] == t])) for m in ("compile_s", "run_ms")}
                for v in VARIANTS} for t in ("baseline", "this tree")}
-    command = "python benchmarks/prepare_speed.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    command = "python lab/prepare_speed.py " + " ".join(argv if argv is not None else sys.argv[1:])
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "prepare_speed.json").write_text(json.dumps({"rows": rows, "medians": med, "command": command}, indent=1))
     md = ["# `prepare` beside a baseline tree", "", f"Command: `{command}`  ",
           f"{os.cpu_count()} shared CPU cores; alternating subprocesses, caches off, float32, 300 frames in the 384-frame "
-          "bucket, 21 joints. Medians over rounds. See the docstring of `benchmarks/prepare_speed.py`.", "",
+          "bucket, 21 joints. Medians over rounds. See the docstring of `lab/prepare_speed.py`.", "",
           "| configuration | baseline compile s | this tree compile s | ratio | baseline run ms | this tree run ms | ratio |",
           "|---|---:|---:|---:|---:|---:|---:|"]
     for v in VARIANTS:

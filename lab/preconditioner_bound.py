@@ -13,8 +13,8 @@ the Hessian's extreme eigenvalues at the start `x0` and at the optimum (float64 
 1e-11 m), the steps of today's L-BFGS, of L-BFGS with the exact-Hessian factor, and of
 Gauss–Newton, and each result's largest joint distance to the optimum (mm).
 
-Run: `python benchmarks/preconditioner_bound.py [--frames 40] [--clips 4]`
-→ `benchmarks/results/preconditioner_bound.md/.json`.
+Run: `python lab/preconditioner_bound.py [--frames 40] [--clips 4]`
+→ `lab/results/preconditioner_bound.md/.json`.
 """
 
 from __future__ import annotations
@@ -93,7 +93,7 @@ def main(argv=None) -> int:
         print(json.dumps(row), flush=True)
 
     wall = time.perf_counter() - t_start
-    meta = {"command": "python benchmarks/preconditioner_bound.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+    meta = {"command": "python lab/preconditioner_bound.py " + " ".join(argv if argv is not None else sys.argv[1:]),
             "wall_s": wall, "jax": jax.__version__, "load_average": os.getloadavg()}
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "preconditioner_bound.json").write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))

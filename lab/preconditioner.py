@@ -8,8 +8,8 @@ precomputed Thomas factors applied as two `lax.scan` recurrences (the current `P
    (best of `--repeats`), with steps and the largest distance (mm) of the refined joints to the
    converged float64 optimum (L-BFGS rtol = atol = 1e-10, computed in a subprocess with x64).
 
-Run: `python benchmarks/preconditioner.py [--clips 8] [--repeats 3] [--quick]`; writes
-benchmarks/results/preconditioner.{json,md}.
+Run: `python lab/preconditioner.py [--clips 8] [--repeats 3] [--quick]`; writes
+lab/results/preconditioner.{json,md}.
 """
 
 from __future__ import annotations
@@ -245,7 +245,7 @@ def main(argv=None) -> int:
         subprocess.run([sys.executable, __file__, "--clips", str(n_clips), "--references", ref], check=True)
         import jax
 
-        report = {"command": "python benchmarks/preconditioner.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+        report = {"command": "python lab/preconditioner.py " + " ".join(argv if argv is not None else sys.argv[1:]),
                   "machine": f"{os.cpu_count()} CPU cores, {platform.platform()}, jax {jax.__version__} ({jax.default_backend()})",
                   "load": load, "micro": micro(sizes, 5), "solves": solves(n_clips, args.repeats, ref)}
     args.out.mkdir(parents=True, exist_ok=True)

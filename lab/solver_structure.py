@@ -12,8 +12,8 @@ are not). The counts say which coupling each solver's preconditioner leaves to t
 L-BFGS's temporal change of variables does not see the bone tree, and Gauss–Newton's per-frame tree
 preconditioner does not see the acceleration term's coupling of neighbouring frames.
 
-Run: `python benchmarks/solver_structure.py [--float64] [--repeats 3]` →
-`benchmarks/results/solver_structure.md/.json` (`solver_structure_float64.*` with `--float64`).
+Run: `python lab/solver_structure.py [--float64] [--repeats 3]` →
+`lab/results/solver_structure.md/.json` (`solver_structure_float64.*` with `--float64`).
 """
 
 from __future__ import annotations
@@ -104,7 +104,7 @@ def main(argv=None) -> int:
     wall = time.perf_counter() - started
     dt = "float64" if args.float64 else "float32"
     stem = "solver_structure" + ("_float64" if args.float64 else "")
-    command = "python benchmarks/solver_structure.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    command = "python lab/solver_structure.py " + " ".join(argv if argv is not None else sys.argv[1:])
     args.out.mkdir(parents=True, exist_ok=True)
     meta = {"command": command.strip(), "dtype": dt, "frames": FRAMES, "padded": int(arrays[0].positions.shape[0]),
             "wall_s": wall, "load_avg": os.getloadavg(), "jax": jax.__version__, "machine": platform.platform()}
@@ -116,7 +116,7 @@ def main(argv=None) -> int:
           f"{meta['padded']}-frame bucket); each row solves them with one variant of the default energy. "
           "`GN`: `GaussNewtonCG()`, outer steps / CG iterations (CG per step). Times: best of "
           f"{args.repeats} warm solves (ms; the counts are deterministic, the times are not). See the docstring of "
-          "`benchmarks/solver_structure.py`.", "",
+          "`lab/solver_structure.py`.", "",
           "| energy | L-BFGS steps | L-BFGS ms | GN steps / CG | GN CG per step | GN ms |", "|---|---|---|---|---|---|"]
     def cells(cs, fmt):
         return ", ".join(fmt(c) for c in cs)

@@ -11,8 +11,8 @@ sharing one cache directory (the first round compiles for both). Inputs:
 - `ntu` (`--ntu`, default on when the shared data is there): the two NTU files of README's
   real-file search, `S001C001P001R001A011` and `S002C001P003R001A003` (no ground truth).
 
-Run: `python benchmarks/search_grid.py [--rounds 2] [--no-ntu]` →
-`benchmarks/results/search_grid.md/.json`.
+Run: `python lab/search_grid.py [--rounds 2] [--no-ntu]` →
+`lab/results/search_grid.md/.json`.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ import tempfile
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
+sys.path.insert(0, str(HERE.parent / "benchmarks"))  # the benchmarks' shared helpers (lab/ sits beside benchmarks/)
 import accuracy  # results writing, versions
 import cli_startup  # the timed CLI subprocess
 
@@ -125,7 +125,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     result = run(args.rounds, not args.no_ntu)
     result["versions"] = accuracy.versions()
-    command = "python benchmarks/search_grid.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    command = "python lab/search_grid.py " + " ".join(argv if argv is not None else sys.argv[1:])
     accuracy.write_results(args.out, "search_grid", markdown(result, command), {"command": command, **result})
     return 0
 

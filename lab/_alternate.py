@@ -21,7 +21,7 @@ def parse(description: str, argv=None, rounds: int = 3) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=description)
     p.add_argument("--baseline", type=Path)
     p.add_argument("--rounds", type=int, default=rounds)
-    p.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results")
+    p.add_argument("--out", type=Path, default=ROOT / "lab" / "results")
     p.add_argument("--case", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if not args.case and (args.baseline is None or not (args.baseline / "skeljax").is_dir()):

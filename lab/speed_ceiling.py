@@ -30,7 +30,7 @@ scaled perfectly, which they do not: compare the measured `refine_batch` row):
 - `oracle start, free L-BFGS, no finish`: its evaluations alone (misses the float32 accuracy goal:
   without the finish the float32 line search stops up to 1.2 mm from the optimum).
 
-Run: `python benchmarks/speed_ceiling.py [--repeats 3]` → `benchmarks/results/speed_ceiling.md/.json`.
+Run: `python lab/speed_ceiling.py [--repeats 3]` → `lab/results/speed_ceiling.md/.json`.
 """
 
 from __future__ import annotations
@@ -218,7 +218,7 @@ def main(argv=None) -> int:
     rows = result["rows"]
     ceilings = _ceilings(rows, result["batch_s"])
     load = os.getloadavg()
-    command = "python benchmarks/speed_ceiling.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    command = "python lab/speed_ceiling.py " + " ".join(argv if argv is not None else sys.argv[1:])
     md = [
         "# Where the default solve's time goes, and what ideal parts would give (float32)", "",
         f"Command: `{command}`  ",

@@ -10,8 +10,8 @@ with the program store and JAX's compilation cache off (so it compiles, as on a 
 - `batch`: warm `refine_batch` of 16 clips of 120–300 frames (after one call that compiles),
   frames per second of wall time.
 
-Run: `python benchmarks/refine_ab.py --baseline DIR [--rounds 3]` (`DIR` holds a `skeljax`
-package, e.g. `git archive <commit> skeljax | tar -x -C DIR`) → `benchmarks/results/refine_ab.md/.json`.
+Run: `python lab/refine_ab.py --baseline DIR [--rounds 3]` (`DIR` holds a `skeljax`
+package, e.g. `git archive <commit> skeljax | tar -x -C DIR`) → `lab/results/refine_ab.md/.json`.
 """
 
 from __future__ import annotations
@@ -72,13 +72,13 @@ def main(argv=None) -> int:
     keys = (("first_s", "first refine (compiles) s"), ("warm_s", "warm refine s"),
             ("batch_frames_per_s", "warm refine_batch frames/s"))
     med = {t: {k: float(np.median([r[k] for r in rows if r["tree"] == t])) for k, _ in keys} for t in ("baseline", "this tree")}
-    command = "python benchmarks/refine_ab.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    command = "python lab/refine_ab.py " + " ".join(argv if argv is not None else sys.argv[1:])
     result = {"rows": rows, "medians": med, "command": command, "wall_seconds": time.perf_counter() - t_start}
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "refine_ab.json").write_text(json.dumps(result, indent=1))
     md = ["# Offline refinement beside a baseline tree", "", f"Command: `{command}`  ",
           f"Wall time {result['wall_seconds']:.0f} s on {os.cpu_count()} shared CPU cores; alternating subprocesses, "
-          "program store and JAX cache off, float32, 25 joints. See the docstring of `benchmarks/refine_ab.py`.", "",
+          "program store and JAX cache off, float32, 25 joints. See the docstring of `lab/refine_ab.py`.", "",
           "| median over rounds | " + " | ".join(h for _, h in keys) + " |", "|---|" + "---:|" * len(keys)]
     for t in ("baseline", "this tree"):
         md.append(f"| {t} | " + " | ".join(f"{med[t][k]:.3f}" if k != "batch_frames_per_s" else f"{med[t][k]:.0f}" for k, _ in keys) + " |")

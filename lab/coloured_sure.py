@@ -27,8 +27,8 @@ each point, the criterion at each point, its pick's MPJPE over the grid's best a
 default (the issue's goal: ≤ 1.02 and ≤ 1), and the same for white-noise SURE with the same `σ_j`
 (`ρ = 0`).
 
-Run: `python benchmarks/coloured_sure.py [--noise oracle|residual|fixed] [--rho 0.5] [--which mocap_extra
---offset 3] [--stem NAME]` → `benchmarks/results/NAME.md/.json` (default `coloured_sure_<noise>`).
+Run: `python lab/coloured_sure.py [--noise oracle|residual|fixed] [--rho 0.5] [--which mocap_extra
+--offset 3] [--stem NAME]` → `lab/results/NAME.md/.json` (default `coloured_sure_<noise>`).
 """
 
 from __future__ import annotations
@@ -50,7 +50,7 @@ import jax.numpy as jnp
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
+sys.path.insert(0, str(HERE.parent / "benchmarks"))  # the benchmarks' shared helpers (lab/ sits beside benchmarks/)
 import accuracy  # clip generation shared with the accuracy benchmark
 
 import skeljax
@@ -153,7 +153,7 @@ def main(argv=None) -> int:
     stride = 1 if args.which == "mocap" else args.stride
     start = time.perf_counter()
     result = run(args.noise, args.rho, args.which, stride, args.offset)
-    command = "python benchmarks/coloured_sure.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    command = "python lab/coloured_sure.py " + " ".join(argv if argv is not None else sys.argv[1:])
     md = [f"# SURE with AR(1) noise, noise model `{args.noise}`" + (f" (ρ = {args.rho})" if args.noise == "fixed" else ""), "",
           f"Command: `{command}`; {time.perf_counter() - start:.0f} s on {os.cpu_count()} shared CPU cores, float64. "
           f"Clips: {', '.join(result['segments'])}. See the script's docstring.", "",
