@@ -4,7 +4,7 @@ JAX lowers `cumsum`, `cummax` and `cummin` to a reduce-window as long as the axi
 (jaxlib 0.10.2) runs far slower than a loop over the frames: over a `[385, 767]` array (the
 repetition fill's offset diagonals at 384 frames) 2.3 ms against 0.22 ms for a running sum and 4.1
 against 0.14 ms for an integer running maximum; 4–6× over `[384, 25]` and 5–10× over `[8192, 25]`
-(`benchmarks/results/cumulative.md`). Maxima and minima are exact either way; a sequential sum
+(`lab/results/cumulative.md`). Maxima and minima are exact either way; a sequential sum
 rounds differently from XLA's (float32: about 3·10⁻⁵ relative after 385 terms against 1·10⁻⁵).
 """
 

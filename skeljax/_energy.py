@@ -92,7 +92,7 @@ class EnergyArgs(eqx.Module):
     def bone_vectors(self, joints: Float[Array, "frames joints 3"]) -> Float[Array, "frames bones 3"]:
         """`v_child − v_parent` for every bone, as a product with the bones' incidence matrix: on
         XLA:CPU that and its transpose (the gradient) run 2–3× faster than indexing and the
-        scatter-add that indexing's gradient is (`benchmarks/energy_speed.py`)."""
+        scatter-add that indexing's gradient is (`lab/energy_speed.py`)."""
         incidence = bone_incidence(self.children, self.parents, joints.shape[-2])
         return jnp.einsum("bj,...jc->...bc", jnp.asarray(incidence, joints.dtype), joints)
 
@@ -377,7 +377,7 @@ def masked_acceleration_energy(x: Float[Array, "frames joints 3"], m3: Float[Arr
 
     Its derivative is given as `⟨2·Dᵀ(m3·Dx), ẋ⟩ + Σ ṁ3·|Dx|²`, with `Dᵀ` by concatenation: through
     the slicing, XLA:CPU's gradient is three pads, which cost about three times as much
-    (`benchmarks/energy_speed.py`). A `custom_jvp`, so reverse mode, Hessian-vector products and
+    (`lab/energy_speed.py`). A `custom_jvp`, so reverse mode, Hessian-vector products and
     higher derivatives all follow from it."""
     acc = _second_difference(x)
     return jnp.sum(m3[:, None, None] * acc * acc)
@@ -504,7 +504,7 @@ class AbstractRobust(AbstractTerm):
 
     def energy(self, y, data):
         # `weight · Σ |residuals|²` without the square root: Huber's value and gradient in 0.38×
-        # the time at 300 frames (benchmarks/results/energy_speed.md).
+        # the time at 300 frames (lab/results/energy_speed.md).
         return self.weight * jnp.sum(self.loss(sum_squares(self.term.residuals(y, data))))
 
     def curvature(self, y, data):

@@ -36,7 +36,7 @@ of the group's mode 0640, through `SKELJAX_KEY_FILE` to share the programs too).
 
 Only a *freshly compiled* executable is saved. On XLA:CPU (jaxlib 0.10.2) serialising an
 executable that was itself deserialised drops kernels: the copy loads, then fails at run time
-with `NOT_FOUND: Function reduce_add_fusion not found` (`benchmarks/program_store_repro.py`). JAX's
+with `NOT_FOUND: Function reduce_add_fusion not found` (`lab/program_store_repro.py`). JAX's
 persistent compilation cache hands back exactly such an executable on a hit, so a program whose
 compilation JAX's cache served (`/jax/compilation_cache/cache_hits`, counted per thread) is
 compiled once more with that cache bypassed before it is saved. A loaded program's first call

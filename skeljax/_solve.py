@@ -69,7 +69,7 @@ class Preconditioner(eqx.Module):
     """`x = x0 + M⁻¹ z`: a tridiagonal temporal factor `M` per joint and coordinate, stored as its
     Thomas-algorithm factors (computed once per solve; each application is then two linear
     recurrences over the frames, `linear_recurrence`, cheaper on a CPU than
-    `lax.linalg.tridiagonal_solve`, which refactors on every call: benchmarks/preconditioner.py).
+    `lax.linalg.tridiagonal_solve`, which refactors on every call: lab/preconditioner.py).
 
     **Fields** (`[frames, joints, 3]`, frames along axis 0): `forward` (`−l_t / d'_t`), `scale`
     (`1 / d'_t`) and `backward` (`−c'_t`), with `l_t = M[t, t−1]` and `c'_t`, `d'_t` the
@@ -214,7 +214,7 @@ def _normalised(pargs):
     machine epsilon in absolute terms, and near the optimum `sᵀy ≈ 2·(the step's decrease)`. An
     energy of ≈ 0.1 (a clip in metres) then stops updating its Hessian model long before float32
     stops resolving the energy: 8.6 mm (worst joint-frame of 16 clips) from the optimum against
-    1.2 mm once scaled (benchmarks/results/line_search.md)."""
+    1.2 mm once scaled (lab/results/line_search.md)."""
     terms, data, y0, precond = pargs
     e0 = jax.lax.stop_gradient(_reduced_energy(jnp.zeros_like(y0[0]), pargs))
     k = jnp.where(jnp.isfinite(e0) & (e0 > 0), NORMALISED_ENERGY / jnp.where(e0 > 0, e0, 1.0), 1.0)
@@ -245,7 +245,7 @@ class ResolvedArmijo(optx.AbstractSearch):
     Near the optimum a float32 energy no longer resolves the decrease that a step predicts. The
     plain search then halves the step until the step vanishes, and only then does the minimiser
     stop, where it stood: ≈ 25 evaluations at the end of every default solve, a quarter of its
-    steps (benchmarks/results/line_search.md). Here the next step is zero as soon as the next
+    steps (lab/results/line_search.md). Here the next step is zero as soon as the next
     trial's predicted decrease, `decrease_factor · |∇f·Δ|`, is below `resolution` units in the last
     place of `f`: the minimiser then takes that zero step (accepted without a test), and its
     Cauchy test ends the solve.
@@ -293,14 +293,14 @@ class ResolvedLBFGS(optx.AbstractLBFGS):
     The same iteration (two-loop recursion, history `history_length`), which no longer spends
     its last ≈ 25 evaluations halving a step that the energy's rounding cannot test: 0.73× the
     steps of `optx.LBFGS` on 16 clips of 120–300 frames in float32, as close to the optimum
-    (benchmarks/results/line_search.md).
+    (lab/results/line_search.md).
 
     Where the energy's rounding stops the line search, in float32 up to ≈ 1 mm from the optimum,
     the gradient still resolves the remaining step: `solve` then takes `newton_steps` Newton steps
     (`finish`), each solving `H δ = −∇f` by conjugate gradients on exact Hessian–vector products
     to a relative residual `newton_cg_rtol` (at most `newton_cg_max_steps` products). One step
     takes the worst joint-frame of those 16 clips from 1.18 to 0.028 mm of the float64 optimum,
-    at 0.82× the warm `refine_batch` throughput (benchmarks/results/newton_finish.md).
+    at 0.82× the warm `refine_batch` throughput (lab/results/newton_finish.md).
 
     Arguments as `optx.LBFGS`'s, plus `resolution` (the search's, in ulps of the energy) and the
     three `newton_*` (`newton_steps=0`: plain L-BFGS, as up to 0.5.8)."""

@@ -84,7 +84,7 @@ class StreamOptions(eqx.Module):
       re-weighting every bin against it on every frame (`length_histogram_update`,
       `histogram_reference_lengths`), so a bad start is outvoted by later frames (online/offline
       error 1.103 / 1.107× at moderate / severe against 1.113 / 1.126×;
-      benchmarks/results/stream_diagnosis.txt). 0: eq. 1–5 over the window during the first
+      lab/results/stream_diagnosis.txt). 0: eq. 1–5 over the window during the first
       `init_frames`, then the eq. 3 weighted running mean of every frame, each weighted against
       the estimate when it arrived (before 2026-12-16).
     - `prediction_scale`: the weight of the configuration's `PredictionTerm` in the window solve,

@@ -22,7 +22,7 @@ def sum_last(p: Float[Array, "... k"], keepdims: bool = False) -> Float[Array, "
     """`Σ_k p_k` over the last axis. A short axis (≤ 4: a 3-vector) is summed as explicit
     additions: XLA:CPU (jaxlib 0.10.2) hands a reduction over a minor axis of 3 to a YNNPACK
     fusion that took 2–3× as long as the whole elementwise remainder of a robust term's value and
-    gradient (`benchmarks/energy_speed.py`)."""
+    gradient (`lab/energy_speed.py`)."""
     if p.shape[-1] > 4:
         return jnp.sum(p, axis=-1, keepdims=keepdims)
     total = p[..., 0]
@@ -39,7 +39,7 @@ def sum_squares(d: Float[Array, "... k"], keepdims: bool = False) -> Float[Array
 def matvec3(a: Float[Array, "*#batch 3 3"], v: Float[Array, "*#batch 3"], transpose: bool = False) -> Float[Array, "... 3"]:
     """`a v` (or `aᵀ v`) for batches of 3×3 blocks (batch axes broadcast), as explicit products
     and additions (see `sum_last`): XLA:CPU runs the equivalent `einsum` as a batched dot of 3×3
-    blocks, several times slower (`benchmarks/results/tree_preconditioner.md`)."""
+    blocks, several times slower (`lab/results/tree_preconditioner.md`)."""
     col = (lambda k: a[..., k, :]) if transpose else (lambda k: a[..., :, k])
     return col(0) * v[..., 0:1] + col(1) * v[..., 1:2] + col(2) * v[..., 2:3]
 

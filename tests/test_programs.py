@@ -237,7 +237,7 @@ def _jax_cache_holding_fn(tmp_path):
 def test_a_compilation_served_by_jax_cache_is_compiled_afresh_before_it_is_saved(tmp_path):
     """XLA:CPU drops kernels when it serialises an executable it deserialised (what JAX's cache
     returns on a hit): the copy loads, then fails with "Function reduce_add_fusion not found"
-    (`benchmarks/program_store_repro.py`). The store must save a fresh compilation instead."""
+    (`lab/program_store_repro.py`). The store must save a fresh compilation instead."""
     if not _in_fresh_process("test_a_compilation_served_by_jax_cache_is_compiled_afresh_before_it_is_saved"):
         return
     x, y, key = _jax_cache_holding_fn(tmp_path)
