@@ -57,6 +57,7 @@ from jaxtyping import Array, Float
 from ._clip import Clip
 from ._energy import AbstractTerm, EnergyArgs, _scalar
 from ._errors import InputError
+from ._tables import build
 from ._topology import Topology, _role, get_topology
 
 _EPS = 1e-4  # metres: the floor of every normalisation (finite gradients at coincident joints)
@@ -396,9 +397,11 @@ def _as_prior(value: Any) -> PosePrior:
     if isinstance(value, (str, os.PathLike)):
         return PosePrior.load(value)
     if isinstance(value, dict):
-        from ._config import from_dict
-
-        return from_dict({"type": "PosePrior", **value}, "prior")
+        fields = dict(value)
+        kind = fields.pop("type", "PosePrior")  # a table `to_dict` wrote names its type
+        if kind != "PosePrior":
+            raise ValueError(f"prior: expected a table of PosePrior's fields, got one of type {kind!r}")
+        return build(PosePrior, fields, "prior")
     raise TypeError(f"prior must be a PosePrior, a path to its .npz or a table of its fields, got {type(value).__name__}")
 
 

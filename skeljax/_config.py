@@ -39,6 +39,7 @@ from ._energy import AbstractTerm, _scalar, length_term
 from ._solve import GaussNewtonCG, ResolvedLBFGS
 from ._repetition import AbstractFill, RepetitionFill
 from ._swaps import AbstractSwapRepair, ViterbiSwaps
+from ._tables import build
 from ._weighting import AbstractWeighting, PaperWeighting, TrustedWeighting
 
 
@@ -570,12 +571,4 @@ def from_dict(data: Any, where: str = "config") -> Any:
         elif isinstance(value, list) and value and all(isinstance(v, Mapping) for v in value):
             value = tuple(from_dict(v, f"{where}.{key}") for v in value)
         kwargs[key] = value
-    params = inspect.signature(cls).parameters
-    accepts_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
-    unknown = [k for k in kwargs if k not in params]
-    if unknown and not accepts_any:
-        raise ValueError(f"{where}: {cls.__name__} has no field(s) {unknown}; its fields: {', '.join(params)}")
-    try:
-        return cls(**kwargs)
-    except TypeError as e:
-        raise ValueError(f"{where}: cannot build {cls.__name__}: {e}") from None
+    return build(cls, kwargs, where)

@@ -1,24 +1,11 @@
-"""`skeljax batch --dask …`: the same batch on a Dask cluster (`distributed`, optional extra).
+"""`--dask`: the Dask cluster (`distributed`, optional extra) under `skeljax batch` and `skeljax search`.
 
-The client finds the inputs and skips finished outputs, exactly as in-process; each task is a
-group of input files of similar size (`by_length`; consecutive groups on the same worker) that
-one worker reads, refines (one compiled program per length bucket per worker process; with a
-shared file system the persistent compilation cache is shared too) and writes atomically into the output folder, which must therefore be reachable by every
-worker under the same path (a shared file system). The worker returns the files' report entries;
-the client merges them into `batch_report.json` after every task, so an interrupted client loses
-nothing finished. A worker that dies mid-task has its task rerun elsewhere by the scheduler; the
-files of a task that keeps killing workers are retried afterwards one at a time, alone on the
-cluster, and a file that kills a worker twice so is reported failed (stage `worker`), never
-retried forever.
-
-`skeljax search --dask` / `search.grid(…, dask=…)` (`search_on_cluster`): the client reads the
-clips and plans the search as in-process (`skeljax.search._Bucket`: one per set of inputs ×
-topology × length bucket); each bucket is cut into blocks of (grid points × clips) of about equal
-cost, about four per worker, submitted bucket after bucket (each worker process compiles a
-bucket once at most; blocks are not pinned to workers: Dask strands a task pinned to a worker
-that dies). A worker returns only the
-criteria's additive statistics; the client assembles them exactly where the in-process loop
-puts them, so the result is the same.
+What both share, and nothing of either: connecting (`connect`, `connected`: an embedded
+`LocalCluster`, a scheduler address or file), the client's JAX settings a worker adopts
+(`_jax_flags`, `_apply_jax_flags`), tasks of files of similar size (`by_length`), and waiting on
+a cluster that may lose its workers (`_completed`, `_NoWorkers`). The tasks themselves live with
+what they run: the batch's in `skeljax._cli.batch` (`run_on_cluster`, `refine_files_task`), the
+search's in `skeljax.search` (`_on_cluster`, `_block_task`).
 
 An embedded LocalCluster whose worker processes die is kept at strength: its nannies restart
 them, and where one gives up (a restart slower than Dask's `lost-worker-timeout` under load)
@@ -29,11 +16,9 @@ from __future__ import annotations
 
 import contextlib
 import os
-from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
-from ._errors import ClusterError, InputError
+from ._errors import InputError
 
 INSTALL_HINT = "--dask needs the optional extra: pip install 'skeljax[dask]' (dask[distributed])"
 # Test-only fault injection: a worker exits hard before reading a file whose name contains
@@ -132,111 +117,6 @@ def worker_count(client) -> int:
     return max(1, len(client.scheduler_info().get("workers", {})))
 
 
-def search_block_task(arrays, targets, probes, weights, criteria, config: dict, topology, chunk, strategy,
-                      jax_flags: dict):
-    """Run on a worker: `skeljax.search.block_statistics` of one block."""
-    _apply_jax_flags(jax_flags)
-    from ._cache import enable_compilation_cache
-    from ._config import RefineConfig
-    from .search import block_statistics
-
-    enable_compilation_cache()
-    return block_statistics(arrays, targets, probes, weights, criteria, RefineConfig.from_dict(config), topology,
-                            chunk=chunk, strategy=strategy)
-
-
-def search_on_cluster(client, buckets, weights: dict, config, *, chunk, strategy: str,
-                      tasks_per_worker: int = 4) -> list[tuple[dict, Any]]:
-    """The search's buckets (`skeljax.search._Bucket`) solved on the cluster: each cut into blocks
-    of grid points × clips (about `tasks_per_worker` blocks per worker in all, by cost = lanes ×
-    frames), submitted bucket after bucket. Returns per bucket `block_statistics`'s `(statistics, converged)`
-    over all its points and clips, as in-process. A block that kills workers repeatedly, or a
-    cluster left without workers, is a `ClusterError`."""
-    import math
-
-    import numpy as np
-
-    distributed = _distributed()
-    flags = _jax_flags()
-    config_dict = config.to_dict()
-    worker_strategy = "vmap" if strategy == "vmap" else "loop"  # one thread per worker
-    n_points = next(iter(weights.values())).size
-    costs = [n_points * len(bk.columns) * bk.length for bk in buckets]
-    share = sum(costs) / (tasks_per_worker * worker_count(client))
-    blocks = []  # (bucket index, point indices, member slice)
-    for k, (bk, cost) in enumerate(zip(buckets, costs)):
-        b = len(bk.columns)
-        parts = max(1, min(n_points * b, round(cost / share)))
-        n_p = min(parts, n_points)
-        n_m = min(b, math.ceil(parts / n_p))
-        for pts in np.array_split(np.arange(n_points), n_p):
-            for mem in np.array_split(np.arange(b), n_m):
-                blocks.append((k, pts, slice(int(mem[0]), int(mem[-1]) + 1)))
-    # Submitted bucket after bucket, without worker restrictions (see `run_on_cluster`).
-    futures = {}
-    for i, (k, pts, mem) in enumerate(blocks):
-        bk = buckets[k]
-        futures[client.submit(
-            search_block_task, *bk.part(mem), {n: np.asarray(v)[pts] for n, v in weights.items()}, bk.criteria,
-            config_dict, bk.topology, chunk, worker_strategy, flags, pure=False,
-        )] = i
-    out: list[tuple[dict, Any]] = []
-    for bk in buckets:
-        out.append(({}, np.zeros((n_points, len(bk.columns)), bool)))
-    try:
-        for fut in _completed(client, list(futures), distributed):
-            k, pts, mem = blocks[futures[fut]]
-            try:
-                stats, ok = fut.result()
-            except distributed.KilledWorker:
-                bk = buckets[k]
-                raise ClusterError(
-                    f"a search block (bucket of {bk.length} frames, {bk.topology.name}, {mem.stop - mem.start} clips "
-                    f"× {len(pts)} grid points) killed Dask workers repeatedly (a crash or out of memory); "
-                    "give each worker more memory, or search fewer clips at a time"
-                ) from None
-            st, full_ok = out[k]
-            for name, s in stats.items():
-                if name not in st:
-                    st[name] = np.zeros((n_points, len(buckets[k].columns), s.shape[-1]))
-                st[name][pts[:, None], np.arange(mem.start, mem.stop)[None, :]] = s
-            full_ok[pts[:, None], np.arange(mem.start, mem.stop)[None, :]] = ok
-    except _NoWorkers as e:
-        raise ClusterError(f"search: {e}") from None
-    finally:
-        for fut in futures:
-            fut.cancel()
-    return out
-
-
-def refine_files_task(
-    files: list[str], targets: list[str], fmt_name: str, config: dict, input_format: str | None,
-    topology: str | None, jax_flags: dict, batch_args: dict | None = None,
-) -> dict[str, Any]:
-    """Run on a worker: read, refine and write `files` (to `targets`) as `skeljax batch` does
-    in-process (the same `_refine_files`, so each output carries the same provenance: `config`,
-    `skeljax_version`, `solver`; `skeljax._provenance`); returns the partial report (see
-    `BatchReport.partial`)."""
-    _apply_jax_flags(jax_flags)
-    from ._cache import enable_compilation_cache
-    from ._cli.batch import BatchReport, _refine_files, read_input
-    from ._config import RefineConfig
-    from ._io import FORMATS
-
-    enable_compilation_cache()
-    report = BatchReport.scratch()
-    pending = []
-    for f in files:
-        _maybe_crash(f)
-        clips = read_input(f, input_format, topology, report)
-        if clips is not None:
-            pending.append((Path(f), clips))
-    target_of = {Path(f): Path(t) for f, t in zip(files, targets, strict=True)}
-    _refine_files(pending, target_of, FORMATS[fmt_name], RefineConfig.from_dict(config), "loop", report,
-                  batch_args=batch_args)
-    return report.partial()
-
-
 def _size(path: Path) -> int:
     try:
         return Path(path).stat().st_size
@@ -250,71 +130,6 @@ def by_length(files: list[Path], per_task: int) -> list[list[Path]]:
     neighbouring buckets, and the buckets come one after another."""
     order = sorted(files, key=lambda f: (_size(f), str(f)))
     return [order[i : i + per_task] for i in range(0, len(order), per_task)]
-
-
-def run_on_cluster(
-    client, todo: list[Path], targets: dict[Path, Path], fmt_name: str, config, *, input_format: str | None,
-    topology: str | None, files_per_task: int, report, on_task: Callable[[int], None],
-    batch_args: dict | None = None,
-) -> None:
-    """Submit `todo` in tasks of `files_per_task` files (`by_length`: similar sizes together, in
-    that order, so the buckets come one after another); merge each finished task's partial report
-    into `report` and call `on_task(files_finished)`."""
-    distributed = _distributed()
-    flags = _jax_flags()
-    config_dict = config.to_dict()
-
-    def submit(group: list[Path]):
-        return client.submit(
-            refine_files_task, [str(f) for f in group], [str(targets[f]) for f in group], fmt_name, config_dict,
-            input_format, topology, flags, batch_args, pure=False,
-        )
-
-    # No worker restrictions: Dask never moves a task restricted to a worker that died, even a
-    # loose restriction, to the worker that replaces it (`no-worker` for ever, seen in the
-    # worker-death test), so tasks are only ordered, not placed.
-    groups = by_length(todo, files_per_task)
-    futures = {submit(g): g for g in groups}
-    finished = 0
-    suspects: list[Path] = []
-
-    def settle(group, fut) -> bool:
-        """Merge one finished task; False when its worker died (the files become suspects)."""
-        try:
-            report.absorb(fut.result())
-        except distributed.KilledWorker:
-            return False
-        except Exception as e:  # the task itself raised: report its files, go on
-            for f in group:
-                report.fail(f, "worker", f"{type(e).__name__}: {e}")
-        return True
-
-    try:
-        for fut in _completed(client, list(futures), distributed):
-            group = futures.pop(fut)
-            if not settle(group, fut):
-                # Every task queued on a dying worker is blamed, not only the one that killed
-                # it: retry these files afterwards, one at a time, so that the blame is exact.
-                suspects.extend(group)
-                continue
-            finished += len(group)
-            report.write_partial()
-            on_task(finished)
-        for f in suspects:
-            fut = submit([f])
-            for _ in _completed(client, [fut], distributed):
-                pass
-            if not settle([f], fut):
-                report.fail(f, "worker", "refining this file killed a Dask worker twice (a crash or out of memory)")
-            finished += 1
-            report.write_partial()
-            on_task(finished)
-    except _NoWorkers as e:
-        done = {d["file"] for d in report.done} | {d["file"] for d in report.failed}
-        for f in todo:
-            if str(f) not in done:
-                report.fail(f, "worker", str(e))
-        report.write()
 
 
 NO_WORKER_GRACE = 180.0  # seconds without any worker before the client gives up

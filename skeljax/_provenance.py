@@ -1,7 +1,7 @@
 """The provenance of a refined output: how it was made, stored beside the clips.
 
 Every refined output written by `skeljax refine`, `skeljax batch` (in-process, `_cli/batch.py`)
-and `skeljax batch --dask` (on the workers, `_dask.refine_files_task`, through the same
+and `skeljax batch --dask` (on the workers, `_cli.batch.refine_files_task`, through the same
 `_refine_files`) goes through `write_refined`, so the three cannot drift. The provenance is three
 strings (`provenance`):
 

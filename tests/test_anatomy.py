@@ -20,6 +20,7 @@ from skeljax import (
     synth,
 )
 from skeljax._anatomy import _layout, body_frame, body_layout, pose_features
+from skeljax._config import to_dict
 from skeljax._refine import clip_arrays, prepare
 from skeljax._topology import KINECT_V2_21, Topology
 
@@ -198,6 +199,19 @@ def test_prior_fit_save_load_round_trip(tmp_path, demo, data, prior):
         PosePrior.load(bad)
     with pytest.raises(skeljax.InputError, match="missing.npz"):
         PosePrior.load(tmp_path / "missing.npz")
+
+
+def test_a_prior_given_as_a_table_of_its_fields(prior):
+    """`PosePriorTerm(prior=…)` also takes a table: its fields, or what `to_dict` wrote (with its `type`)."""
+    fields = {k: v for k, v in to_dict(prior).items() if k != "type"}
+    for table in (fields, to_dict(prior)):
+        back = PosePriorTerm(prior=table).prior
+        assert isinstance(back, PosePrior) and (back.joints, back.frames) == (prior.joints, prior.frames)
+        np.testing.assert_array_equal(np.asarray(back.components), np.asarray(prior.components))
+    with pytest.raises(ValueError, match=r"prior: PosePrior has no field\(s\) \['colour'\]"):
+        PosePriorTerm(prior={**fields, "colour": "red"})
+    with pytest.raises(ValueError, match="prior: cannot build PosePrior"):
+        PosePriorTerm(prior={"mean": fields["mean"]})
 
 
 def test_prior_refuses_another_topology(prior):

@@ -4,7 +4,7 @@ program store loads only what its HMAC authenticates, never unpickling anything 
 
 The store tests use a tiny jitted function; one test refines a 15-frame clip (its program comes
 from the suite's JAX cache, or compiles once); two run a fresh interpreter (JAX's cache is set up
-once per process: as a Dask worker does, `_dask.refine_files_task`)."""
+once per process: as a Dask worker does, `_cli.batch.refine_files_task`)."""
 
 import hashlib
 import hmac
@@ -226,7 +226,7 @@ def test_jax_cache_directories_are_private_under_a_permissive_umask(tmp_path):
 
 
 def test_a_new_process_refuses_an_open_cache_and_says_so(tmp_path):
-    """What each Dask worker does on its own (`_dask.refine_files_task`): JAX's cache and the store
+    """What each Dask worker does on its own (`_cli.batch.refine_files_task`): JAX's cache and the store
     looked up in the worker's environment, and refused there."""
     cache = _dir(tmp_path / "scratch", 0o777)
     out = _process("plain", cache, tmp_path)
@@ -394,7 +394,7 @@ def test_a_tampered_entry_is_rejected_and_recompiled(tmp_path):
 
 def test_a_dask_worker_checks_its_own_cache(tmp_path, monkeypatch):
     """`skeljax batch --dask`: each worker process sets up its caches from its own environment
-    (`_dask.refine_files_task` calls `enable_compilation_cache`, then the store), so each checks
+    (`_cli.batch.refine_files_task` calls `enable_compilation_cache`, then the store), so each checks
     the directory it would use, and refuses an open one on its own."""
     pytest.importorskip("distributed")
     from skeljax._dask import connected

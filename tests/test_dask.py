@@ -175,7 +175,7 @@ def test_no_worker_guard_gives_up_with_a_clear_message(monkeypatch):
 
 
 def test_no_worker_left_fails_the_unfinished_files(tmp_path, monkeypatch):
-    from skeljax._cli.batch import BatchReport
+    from skeljax._cli.batch import BatchReport, run_on_cluster
 
     def stuck(client, futures, distributed, grace=None):
         raise _dask._NoWorkers("no Dask worker has been connected to the scheduler for 180 s")
@@ -186,8 +186,8 @@ def test_no_worker_left_fails_the_unfinished_files(tmp_path, monkeypatch):
     report = BatchReport(path=tmp_path / "batch_report.json", output_dir=str(tmp_path), format="npz",
                          strategy="dask:client", config={}, version="", total_files=2)
     files = [tmp_path / "a.npz", tmp_path / "b.npz"]
-    _dask.run_on_cluster(client, files, {f: f for f in files}, "npz", skeljax.RefineConfig(), input_format=None,
-                         topology=None, files_per_task=1, report=report, on_task=lambda n: None)
+    run_on_cluster(client, files, {f: f for f in files}, "npz", skeljax.RefineConfig(), input_format=None,
+                   topology=None, files_per_task=1, report=report, on_task=lambda n: None)
     assert [d["file"] for d in report.failed] == [str(f) for f in files]
     assert all(d["stage"] == "worker" and "180 s" in d["reason"] for d in report.failed)
 

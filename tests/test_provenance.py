@@ -85,15 +85,16 @@ def test_info_shows_the_provenance_of_a_batch_output(runs, fmt, capsys):
 
 
 def test_a_dask_worker_task_writes_the_same_provenance(runs):
-    """`_dask.refine_files_task` (what a worker runs; called here in-process) writes what the
+    """`skeljax._cli.batch.refine_files_task` (what a worker runs; called here in-process) writes what the
     in-process batch writes. (tests/test_dask.py checks it on a LocalCluster too.)"""
     from skeljax import _dask
+    from skeljax._cli.batch import refine_files_task
 
     out = runs / "worker" / "two.npz"
     out.parent.mkdir()
     config = skeljax.RefineConfig.from_json(read_metadata(runs / "refined.npz")["config"])
-    part = _dask.refine_files_task([str(runs / "in" / "two.npz")], [str(out)], "npz", config.to_dict(), None, None,
-                                   _dask._jax_flags())
+    part = refine_files_task([str(runs / "in" / "two.npz")], [str(out)], "npz", config.to_dict(), None, None,
+                             _dask._jax_flags())
     assert len(part["done"]) == 1 and not part["failed"]
     by_worker, by_batch = read_metadata(out), read_metadata(runs / "batch_npz" / "two.npz")
     assert set(by_worker) == set(KEYS)

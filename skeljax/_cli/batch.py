@@ -12,9 +12,9 @@ import json
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import ClassVar
+from typing import Any, ClassVar
 
 from ._common import (
     EXIT_FAILED,
@@ -293,7 +293,7 @@ def _run_dask(spec, files, targets, fmt, config, overwrite, input_format, topolo
     """The batch on a Dask cluster: skip finished outputs here, refine the rest on the workers."""
     import math
 
-    from .._dask import connect, run_on_cluster
+    from .._dask import connect
 
     todo = []
     for f in files:
@@ -325,6 +325,112 @@ def _run_dask(spec, files, targets, fmt, config, overwrite, input_format, topolo
             client.close()
         if cluster is not None:
             cluster.close()
+
+
+def run_on_cluster(
+    client, todo: list[Path], targets: dict[Path, Path], fmt_name: str, config, *, input_format: str | None,
+    topology: str | None, files_per_task: int, report, on_task: Callable[[int], None],
+    batch_args: dict | None = None,
+) -> None:
+    """Submit `todo` in tasks of `files_per_task` files (`skeljax._dask.by_length`: similar sizes
+    together, in that order, so the buckets come one after another); merge each finished task's
+    partial report into `report` and call `on_task(files_finished)`.
+
+    Each task is a group of input files that one worker reads, refines (one compiled program per
+    length bucket per worker process; with a shared file system the persistent compilation cache
+    is shared too) and writes atomically into the output folder, which must therefore be reachable
+    by every worker under the same path (a shared file system); the worker returns the files'
+    report entries (`refine_files_task`), merged into `batch_report.json` after every task, so an
+    interrupted client loses nothing finished. A worker that dies mid-task has its task rerun
+    elsewhere by the scheduler; the files of a task that keeps killing workers are retried
+    afterwards one at a time, alone on the cluster, and a file that kills a worker twice so is
+    reported failed (stage `worker`), never retried forever."""
+    from .. import _dask
+
+    distributed = _dask._distributed()
+    flags = _dask._jax_flags()
+    config_dict = config.to_dict()
+
+    def submit(group: list[Path]):
+        return client.submit(
+            refine_files_task, [str(f) for f in group], [str(targets[f]) for f in group], fmt_name, config_dict,
+            input_format, topology, flags, batch_args, pure=False,
+        )
+
+    # No worker restrictions: Dask never moves a task restricted to a worker that died, even a
+    # loose restriction, to the worker that replaces it (`no-worker` for ever, seen in the
+    # worker-death test), so tasks are only ordered, not placed.
+    groups = _dask.by_length(todo, files_per_task)
+    futures = {submit(g): g for g in groups}
+    finished = 0
+    suspects: list[Path] = []
+
+    def settle(group, fut) -> bool:
+        """Merge one finished task; False when its worker died (the files become suspects)."""
+        try:
+            report.absorb(fut.result())
+        except distributed.KilledWorker:
+            return False
+        except Exception as e:  # the task itself raised: report its files, go on
+            for f in group:
+                report.fail(f, "worker", f"{type(e).__name__}: {e}")
+        return True
+
+    try:
+        for fut in _dask._completed(client, list(futures), distributed):
+            group = futures.pop(fut)
+            if not settle(group, fut):
+                # Every task queued on a dying worker is blamed, not only the one that killed
+                # it: retry these files afterwards, one at a time, so that the blame is exact.
+                suspects.extend(group)
+                continue
+            finished += len(group)
+            report.write_partial()
+            on_task(finished)
+        for f in suspects:
+            fut = submit([f])
+            for _ in _dask._completed(client, [fut], distributed):
+                pass
+            if not settle([f], fut):
+                report.fail(f, "worker", "refining this file killed a Dask worker twice (a crash or out of memory)")
+            finished += 1
+            report.write_partial()
+            on_task(finished)
+    except _dask._NoWorkers as e:
+        done = {d["file"] for d in report.done} | {d["file"] for d in report.failed}
+        for f in todo:
+            if str(f) not in done:
+                report.fail(f, "worker", str(e))
+        report.write()
+
+
+def refine_files_task(
+    files: list[str], targets: list[str], fmt_name: str, config: dict, input_format: str | None,
+    topology: str | None, jax_flags: dict, batch_args: dict | None = None,
+) -> dict[str, Any]:
+    """Run on a Dask worker: read, refine and write `files` (to `targets`) as `skeljax batch` does
+    in-process (the same `_refine_files`, so each output carries the same provenance: `config`,
+    `skeljax_version`, `solver`; `skeljax._provenance`); returns the partial report (see
+    `BatchReport.partial`)."""
+    from .. import _dask
+
+    _dask._apply_jax_flags(jax_flags)  # before the modules that build JAX values on import
+    from .._cache import enable_compilation_cache
+    from .._config import RefineConfig
+    from .._io import FORMATS
+
+    enable_compilation_cache()
+    report = BatchReport.scratch()
+    pending = []
+    for f in files:
+        _dask._maybe_crash(f)
+        clips = read_input(f, input_format, topology, report)
+        if clips is not None:
+            pending.append((Path(f), clips))
+    target_of = {Path(f): Path(t) for f, t in zip(files, targets, strict=True)}
+    _refine_files(pending, target_of, FORMATS[fmt_name], RefineConfig.from_dict(config), "loop", report,
+                  batch_args=batch_args)
+    return report.partial()
 
 
 @dataclasses.dataclass
@@ -535,7 +641,7 @@ def _refine_files(pending, targets, fmt, config, strategy, report: BatchReport, 
     """Refine the clips of `pending` files in one `refine_batch` call (`batch_args`: its
     `bucket_sizes` or `plan`); write each file's output, with the provenance `skeljax refine`
     writes (`skeljax._provenance.write_refined`: `config`, `skeljax_version`, `solver` in NPZ,
-    CSV and MCAP outputs). Also what a Dask worker runs (`_dask.refine_files_task`)."""
+    CSV and MCAP outputs). Also what a Dask worker runs (`refine_files_task`)."""
     from .._batch import BatchFailure, refine_batch
     from .._provenance import write_refined
 
