@@ -39,7 +39,7 @@ from .._clip import Clip
 from .._errors import FormatError, InputError
 from .._topology import PRESETS, Topology
 from ._registry import Format
-from .trc import _TEMP_NAME, body_path
+from .trc import _TEMP_NAME, body_path, discard
 
 UNITS: dict[str, float] = {"mm": 0.001, "cm": 0.01, "m": 1.0}  # metres per file unit
 RAW_PREFIX = "raw_"
@@ -136,11 +136,7 @@ def _write_all(path: Path, final: Path, clips: list[Clip], raw: list[Clip] | Non
         for tmp, target in pending:
             os.replace(tmp, target)
     except BaseException:
-        for tmp, _ in pending:
-            try:
-                os.unlink(tmp)
-            except FileNotFoundError:
-                pass
+        discard(pending)
         raise
     return [body_path(final, k) for k in range(len(clips))]
 

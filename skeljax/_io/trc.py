@@ -86,6 +86,15 @@ def body_path(path: str | os.PathLike, body: int) -> Path:
     return path if body == 0 else path.with_name(f"{path.stem}_body{body}{path.suffix}")
 
 
+def discard(pending: list[tuple[Path, Path]]) -> None:
+    """Remove the temporary files of a multi-body write that failed (`(temporary, target)` pairs)."""
+    for tmp, _ in pending:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+
+
 def check_marker_names(topology: Topology, path: Path) -> None:
     """An `InputError` when `topology`'s joint names cannot be TRC marker names (empty,
     duplicate, tab, line break, edge spaces)."""
@@ -187,11 +196,7 @@ def _write_all(path: Path, final: Path, clips: list[Clip], units: str, frame: st
         for tmp, target in pending:
             os.replace(tmp, target)
     except BaseException:
-        for tmp, _ in pending:
-            try:
-                os.unlink(tmp)
-            except FileNotFoundError:
-                pass
+        discard(pending)
         raise
     return [body_path(final, k) for k in range(len(clips))]
 
