@@ -15,7 +15,8 @@ Azure Kinect, precog Kinect v1) is read with `skeljax.read` (every body) and ref
 "Before" uses every finite joint-frame of the input (tracked and inferred). Figures of a few
 recordings go to `benchmarks/results/figures/real_*.png`.
 
-Run: `python benchmarks/real_kinect.py [--data ../shared/data] [--out benchmarks/results]`.
+Run: `python benchmarks/real_kinect.py [--quick] [--data ../shared/data] [--out benchmarks/results]`
+(`--quick`: the first recording of each kind, printed, nothing written).
 """
 
 from __future__ import annotations
@@ -65,9 +66,10 @@ def measures(clip: skeljax.Clip, positions: np.ndarray) -> dict:
     }
 
 
-def run(data: Path, figures: Path | None, log=print) -> dict:
+def run(data: Path, figures: Path | None, log=print, quick: bool = False) -> dict:
     configs = {"default": skeljax.RefineConfig(), "paper": skeljax.RefineConfig.paper()}
-    paths = [p for pat in PATTERNS for p in sorted(data.glob(pat))]
+    # --quick: the first recording of each kind (NTU, Labanotation, Azure Kinect, Kinect v1).
+    paths = [p for pat in PATTERNS for p in sorted(data.glob(pat))[: 1 if quick else None]]
     if not paths:
         raise SystemExit(f"no recordings under {data}")
     rows, warm = [], set()
@@ -123,9 +125,11 @@ def main(argv=None) -> int:
     p.add_argument("--data", type=Path, default=DEFAULT_DATA)
     p.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results")
     p.add_argument("--no-write", action="store_true")
+    p.add_argument("--quick", action="store_true", help="one recording per kind; nothing written")
     args = p.parse_args(argv)
+    args.no_write = args.no_write or args.quick  # a subset never replaces the full tables
     t0 = time.perf_counter()
-    result = run(args.data, None if args.no_write else args.out / "figures")
+    result = run(args.data, None if args.no_write else args.out / "figures", quick=args.quick)
     result["wall_seconds"] = time.perf_counter() - t0
     print(format_table(result))
     if not args.no_write:
