@@ -24,8 +24,9 @@ def run(args) -> int:
     noisy = corrupted.clip
     print(f"demo: {noisy.n_frames} frames of built-in motion at {noisy.fps:g} fps seen by a virtual Kinect, "
           f"{args.severity} Kinect-like corruption (seed {args.seed})")
+    default = RefineConfig()
     rows = []
-    for name, config in (("skeljax default", RefineConfig()), ("skeljax paper preset", RefineConfig.paper())):
+    for name, config in (("skeljax default", default), ("skeljax paper preset", RefineConfig.paper())):
         r = refine(noisy, config)
         rows.append((name, r))
     print(f"\n{'':<22} {'mean joint error':>17} {'bone-length CV':>15} {'steps':>6} {'time':>7}")
@@ -36,10 +37,10 @@ def run(args) -> int:
         cv = np.nanmean(bone_length_cv(r.positions, noisy.topology))
         print(f"{name:<22} {e:>14.1f} mm {cv:>15.2%} {r.steps:>6} {r.seconds:>6.2f}s")
     refined = rows[0][1]  # the default configuration's; written with its provenance, as `refine`
-    write_refined(out / "demo.npz", [refined], RefineConfig())
+    write_refined(out / "demo.npz", [refined], default)
     write(out / "demo_raw.npz", noisy)
     write(out / "demo_clean.npz", clean)  # the ground truth: `skeljax search demo_raw.npz --reference demo_clean.npz`
-    write_refined(out / "demo.mcap", [refined], RefineConfig(), raw=[noisy])
+    write_refined(out / "demo.mcap", [refined], default, raw=[noisy])
     try:
         from .. import plot
 

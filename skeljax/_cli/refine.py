@@ -66,7 +66,7 @@ def run(args) -> int:
         for clip, r in zip(clips, results, strict=True):
             _report(clip, r, swaps)
     failed = sum(not r.converged for r in results)
-    options = {"raw": clips} if fmt.name in ("mcap", "c3d") else {}  # the raw skeleton beside the refined one
+    options = {"raw": clips} if fmt.writes_raw else {}  # the raw skeleton beside the refined one
     # With the provenance (config, skeljax_version, solver) in NPZ, CSV and MCAP, as `batch`.
     write_refined(args.output, results, config_json, format=fmt.name, **options)
     print(f"wrote {args.output}")

@@ -107,7 +107,7 @@ def run(args) -> int:
         if stream_k is not None:
             lengths = stream_k.reference_lengths[np.asarray(topo.bone_group, dtype=np.intp)]
         refined.append(clip.replace(positions=out[k], reliable=reliable[k], bone_lengths=lengths))
-    options_out = {"raw": clips} if fmt.name in ("mcap", "c3d") else {}
+    options_out = {"raw": clips} if fmt.writes_raw else {}
     line = latency_line(latencies, len(timeline), len(clips), warmup=min(options.frames, len(latencies) - 1))
     if fmt.read_metadata is not None:  # NPZ keys, skeljax CSV comment lines, an MCAP record
         from .. import __version__

@@ -34,7 +34,9 @@ class Format:
 
     `read_metadata` is set for the formats that store string metadata beside the clips (a
     refined output's provenance, `skeljax._provenance`): their writer takes `metadata=` (a dict
-    of str to str) and `read_metadata(path)` gives it back.
+    of str to str) and `read_metadata(path)` gives it back. `writes_raw`: the writer also takes
+    `raw=` (the input clips, stored beside the refined ones: MCAP's `/skeleton/raw`, C3D's `raw_`
+    points), which the commands that refine pass.
     """
 
     name: str
@@ -44,6 +46,7 @@ class Format:
     sniff: Sniffer | None = None
     description: str = ""
     read_metadata: MetadataReader | None = None
+    writes_raw: bool = False
 
 
 # Modules that each define `FORMAT` (or `FORMATS`) at import time.

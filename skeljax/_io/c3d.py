@@ -256,6 +256,7 @@ FORMAT = Format(
     write=_write_format,
     sniff=_sniff,
     description="C3D points via ezc3d (mm; one file per body: out.c3d, out_body1.c3d, ...; raw_ points with raw=)",
+    writes_raw=True,
 )
 
 __all__ = ["FORMAT", "RAW_PREFIX", "read_c3d", "write_c3d"]

@@ -963,4 +963,5 @@ FORMAT = Format(
     description="MCAP: skeljax JSON skeleton channels with a Foxglove 3D scene (write/read); "
     "Azure Kinect ROS 2 body tracking MarkerArray (read)",
     read_metadata=read_mcap_metadata,
+    writes_raw=True,
 )
