@@ -101,7 +101,7 @@ GT_NAMES = list(real_gt.GT_JOINTS)  # Lsh, Leb, Lw, Lhip, Lknee, Lank, Rsh, ...
 KINECT_NAMES = [real_gt.GT_JOINTS[n] for n in GT_NAMES]
 GROUPS = {"arms": [i for i, n in enumerate(GT_NAMES) if n[1:] in ("sh", "eb", "w")],
           "legs": [i for i, n in enumerate(GT_NAMES) if n[1:] in ("hip", "knee", "ank")]}
-PARTNER = [GT_NAMES.index(("R" if n[0] == "L" else "L") + n[1:]) for n in GT_NAMES]
+PARTNER = real_gt.PARTNER
 # The joint's limb segment (for the pose-dependent offsets), as (from, to) among the 12.
 SEGMENT = {"sh": ("sh", "eb"), "eb": ("sh", "eb"), "w": ("eb", "w"), "hip": ("hip", "knee"),
            "knee": ("hip", "knee"), "ank": ("knee", "ank")}
@@ -347,10 +347,7 @@ def swap_stats(recs: list[Recording]) -> dict:
     for g, js in GROUPS.items():
         num = den = 0
         for r in recs:
-            err = r.error
-            with np.errstate(invalid="ignore"):
-                mirror = np.linalg.norm(r.raw - r.target[:, PARTNER], axis=-1)
-                true = (err - mirror) > 0.05
+            true = real_gt.closer_to_partner(r.raw, r.target, r.ok)
             v = r.ok & r.ok[:, PARTNER]
             num += int((true & v)[:, js].sum())
             den += int(v[:, js].sum())

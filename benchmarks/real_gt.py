@@ -72,6 +72,9 @@ SEGMENTS = (("Lsh", "Leb"), ("Leb", "Lw"), ("Rsh", "Reb"), ("Reb", "Rw"), ("Lhip
             ("Rhip", "Rknee"), ("Rknee", "Rank"))
 DISTANCES = (("Lw", "Rw"), ("Lw", "Lsh"), ("Rw", "Rsh"), ("Lw", "Rsh"), ("Rw", "Lsh"), ("Leb", "Reb"))
 GROSS_M = 0.100
+# Each scored joint's left/right partner among the 12 (all trials carry the same 12 joints).
+PARTNER = [list(GT_JOINTS).index(("R" if n[0] == "L" else "L") + n[1:]) for n in GT_JOINTS]
+SWAP_MARGIN = 0.05  # m: a reading this much closer to the partner's target than to its own is a true swap
 BLOCK_S = 4.0
 GT_RATE = 60.0
 
@@ -261,6 +264,15 @@ def offset_target(gt, frames_r, coef):
     return gt + coef[None, :, :3] + np.einsum("fab,jb->fja", frames_r, coef[:, 3:])
 
 
+def closer_to_partner(positions: np.ndarray, target: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """Bool `[frames, 12]`: the reading lies `SWAP_MARGIN` closer to its left/right partner's
+    target than to its own (a true swap), where both targets are valid."""
+    with np.errstate(invalid="ignore"):
+        own = np.linalg.norm(positions - target, axis=-1)
+        other = np.linalg.norm(positions - target[:, PARTNER], axis=-1)
+        return ok & ok[:, PARTNER] & (own - other > SWAP_MARGIN)
+
+
 class Trial:
     """One aligned pair: the raw Kinect clip, the target `[frames, 12, 3]` at the Kinect frames
     (ground truth + cross-fitted offsets), its validity, and the Kinect joint of each target."""
@@ -303,24 +315,17 @@ class Trial:
         self.target = np.where(block[:, None, None], target_b, target_a)
         self.target_in_fold = np.where(block[:, None, None], target_a, target_b)
         self.ok = ok
-        self.offset_spread = np.linalg.norm(
-            offset_target(gt, frames_r, coef_a) - offset_target(gt, frames_r, coef_b), axis=-1)
+        self.offset_spread = np.linalg.norm(target_a - target_b, axis=-1)
         self.raw = raw
         self.raw_error = self.errors(raw)
         self.gross = self.raw_error > GROSS_M
+        self.true_swap = closer_to_partner(raw, self.target, ok)
 
     def errors(self, positions_subset: np.ndarray) -> np.ndarray:
         """Per joint-frame error `[frames, 12]` (m) of positions at the 12 scored joints; NaN where
         the target is invalid."""
         e = np.linalg.norm(positions_subset - self.target, axis=-1)
         return np.where(self.ok, e, np.nan)
-
-    def mirror_errors(self, positions_subset: np.ndarray) -> np.ndarray:
-        """Error against the left/right partner's target (for the swap precision)."""
-        mirror = [("R" + n[1:]) if n[0] == "L" else ("L" + n[1:]) for n in self.gt_names]
-        partner = [self.gt_names.index(m) if m in self.gt_names else i for i, m in enumerate(mirror)]
-        e = np.linalg.norm(positions_subset - self.target[:, partner], axis=-1)
-        return np.where(self.ok & self.ok[:, partner], e, np.nan)
 
 
 def load_trials(data: Path, quick: bool = False) -> list[Trial]:
@@ -417,10 +422,10 @@ def score(trials: list[Trial], results: list[dict], configs: list[str]) -> dict:
             if what == "swapped" and n:
                 # A repaired joint-frame is a true swap where the raw reading is > 50 mm closer to
                 # the partner's target than to its own.
-                true = np.concatenate([(t.raw_error - t.mirror_errors(t.raw) > 0.05)[k] for t, k in zip(trials, masks)])
+                true = np.concatenate([t.true_swap[k] for t, k in zip(trials, masks)])
                 entry["precision"] = float(np.mean(true))
             table["methods"][c][what] = entry
-    raw_true_swaps = np.concatenate([(t.raw_error - t.mirror_errors(t.raw) > 0.05)[t.ok].ravel() for t in trials])
+    raw_true_swaps = np.concatenate([t.true_swap[t.ok].ravel() for t in trials])
     table["raw_true_swap_fraction"] = float(np.mean(raw_true_swaps))
     table["alignment"] = {
         t.name: {"lag_s": t.lag, "lag_correlation": t.lag_corr,
