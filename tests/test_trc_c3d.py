@@ -1,5 +1,6 @@
 """TRC (OpenSim markers) and C3D (ezc3d) out and in: round trips, layout, axes, bodies."""
 
+import re
 import sys
 import warnings
 
@@ -267,3 +268,86 @@ def test_cli_refine_to_c3d_keeps_the_raw_skeleton(tmp_path):
     raw = read_c3d(out, topology=c.topology, prefix="raw_")[0]
     np.testing.assert_allclose(raw.positions, c.positions, atol=1e-6)  # the input, as it came
     assert np.abs(refined.positions - c.positions).max() > 1e-4  # and the refined one beside it
+
+
+# ---- --units (TRC output) -------------------------------------------------------------------
+
+
+def _trc_units_and_positions(path):
+    """`Units` of a TRC file and its positions in file units, by the independent parser."""
+    head, rows = parse_trc(path)
+    nj = len(head["names"])
+    pos = np.array([[float(v) if v else np.nan for v in r[2 : 2 + 3 * nj]] for r in rows]).reshape(len(rows), nj, 3)
+    return head["values"][4], pos
+
+
+@pytest.fixture(scope="module")
+def units_input(tmp_path_factory):
+    src = tmp_path_factory.mktemp("units") / "in.npz"
+    c = synth.place_in_camera(synth.demo_motion(seconds=1))
+    skeljax.write(src, c)
+    return src, c
+
+
+def test_cli_convert_units_m_and_mm(units_input, tmp_path):
+    src, c = units_input
+    for units, scale in (("m", 1.0), ("mm", 1000.0)):
+        out = tmp_path / f"out_{units}.trc"
+        assert main(["convert", str(src), str(out), "--units", units]) == 0
+        unit, pos = _trc_units_and_positions(out)
+        assert unit == units
+        np.testing.assert_allclose(pos, scale * c.positions @ R.T, atol=1e-6 * scale)
+        np.testing.assert_allclose(skeljax.read(out)[0].positions, c.positions, atol=1e-8)
+
+
+def test_cli_refine_batch_stream_write_trc_in_metres(units_input, tmp_path):
+    src, c = units_input
+    assert main(["refine", str(src), "-o", str(tmp_path / "r.trc"), "--units", "m"]) == 0
+    assert main(["batch", str(src), "-o", str(tmp_path / "b"), "--format", "trc", "--units", "m", "-q"]) == 0
+    assert main(["stream", str(src), "-o", str(tmp_path / "s.trc"), "--units", "m"]) == 0
+    for out in (tmp_path / "r.trc", tmp_path / "b" / "in.trc", tmp_path / "s.trc"):
+        unit, pos = _trc_units_and_positions(out)
+        assert unit == "m", out
+        # metres, not millimetres: within 0.2 m of the raw input (mm would be ~1000x off)
+        assert np.nanmax(np.abs(pos - c.positions @ R.T)) < 0.2, out
+    # the default stays mm
+    assert main(["refine", str(src), "-o", str(tmp_path / "d.trc")]) == 0
+    assert _trc_units_and_positions(tmp_path / "d.trc")[0] == "mm"
+
+
+@pytest.mark.parametrize("command", ["refine", "convert", "stream", "batch"])
+def test_cli_units_bad_value_is_one_error_line(command, units_input, tmp_path, capsys):
+    src, _ = units_input
+    out = tmp_path / ("o" if command == "batch" else "o.trc")
+    argv = [command, str(src), *(["-o", str(out)] if command != "convert" else [str(out)]), "--units", "cm"]
+    if command == "batch":
+        argv += ["--format", "trc"]
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 2
+    errors = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("error:")]
+    # argparse quotes the choices or not depending on the Python version
+    assert len(errors) == 1 and re.fullmatch(r"error: argument --units: invalid choice: 'cm' "
+                                             r"\(choose from '?mm'?, '?m'?\)", errors[0]), errors
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("command", ["refine", "convert", "stream", "batch"])
+def test_cli_units_for_another_format_is_refused_before_work(command, units_input, tmp_path, capsys):
+    src, _ = units_input
+    out = tmp_path / ("o" if command == "batch" else "o.npz")
+    argv = [command, str(src), *(["-o", str(out)] if command != "convert" else [str(out)]), "--units", "m"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: ") and "--units applies to TRC output" in err[0], err
+    assert "'npz'" in err[0]
+    assert not out.exists()
+
+
+def test_run_batch_units_checked(units_input, tmp_path):
+    from skeljax._cli.batch import run_batch
+
+    src, _ = units_input
+    with pytest.raises(InputError, match="--units must be 'mm' or 'm', got 'cm'"):
+        run_batch([src], tmp_path / "o", format="trc", units="cm", progress=False)
+    assert not (tmp_path / "o").exists()

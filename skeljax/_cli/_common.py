@@ -27,6 +27,28 @@ def add_io_args(p, topology_help="reduce or map to this topology (preset name or
     p.add_argument("--topology", help=topology_help)
 
 
+TRC_UNITS = ("mm", "m")
+
+
+def add_units_arg(p) -> None:
+    """`--units mm|m`: the marker units of a TRC output (`skeljax._io.trc`)."""
+    p.add_argument("--units", choices=TRC_UNITS, default=None,
+                   help="TRC output only: marker units, mm (default, OpenSim's) or m")
+
+
+def write_options(args, fmt, path=None) -> dict:
+    """The writer keywords the output flags give (`units=` for TRC); an `InputError` naming
+    `path` when a flag does not apply to the output's format."""
+    units = getattr(args, "units", None)
+    if units is None:
+        return {}
+    from .._errors import InputError
+
+    if fmt.name != "trc":
+        raise InputError(f"--units applies to TRC output (.trc) only, not to format {fmt.name!r}", path=path)
+    return {"units": units}
+
+
 def write_json(path: Path, data) -> None:
     """Write JSON atomically (temporary file in the same folder + rename)."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")

@@ -21,6 +21,7 @@ from ._common import (
     EXIT_OK,
     add_config_args,
     add_strategy_arg,
+    add_units_arg,
     config_from_args,
     mean_cv,
     nan_to_none,
@@ -181,6 +182,7 @@ def run_batch(
     out=None,
     dask=None,
     buckets: str | Sequence[int] | None = None,
+    units: str | None = None,
 ) -> int:
     """Refine every body track of every input file, writing one output file per input.
 
@@ -200,6 +202,8 @@ def run_batch(
       counts the files still to come, which the programs it compiles will serve too), `"ladder"`
       (every clip in the smallest default bucket that holds it, whatever else the run holds), or
       a sequence of frame counts.
+    - `units`: a TRC output's marker units, `"mm"` (`None`: the writer's default, mm) or `"m"`
+      (`--units`); an `InputError` for another value or another output format.
     - `dask`: run on a Dask cluster instead (`local:N`, `tcp://HOST:PORT`, a scheduler file, or
       a `distributed.Client`; see `skeljax._dask`): same outputs, report and exit status; the output folder must be on a
       file system every worker sees.
@@ -225,6 +229,7 @@ def run_batch(
     if batch_size < 1:
         raise InputError(f"--batch-size must be ≥ 1, got {batch_size}")
     fmt = _output_format(format)
+    write_options = _write_options(units, fmt)
     buckets = parse_buckets(buckets)
     output_dir = Path(output_dir)
     if output_dir.exists() and not output_dir.is_dir():
@@ -253,7 +258,7 @@ def run_batch(
     bar.update(0, 0, 0, 0.0)  # a first line at once: reading and compiling come next
     if dask is not None:
         _run_dask(dask, files, targets, fmt, config, overwrite, input_format, topology, batch_size, report, bar,
-                  buckets)
+                  buckets, write_options)
         bar.close()
         final = report.write(finished=True)
         _print_summary(final, report.path, out)
@@ -275,12 +280,13 @@ def run_batch(
         if sum(len(cs) for _, cs in pending) >= batch_size:
             # The programs this chunk compiles serve the files still to come as well.
             _refine_files(pending, targets, fmt, config, strategy, report, bar.event,
-                          batch_arguments(buckets, (todo - done) / len(pending)))
+                          batch_arguments(buckets, (todo - done) / len(pending)), write_options)
             done += len(pending)
             report.write_partial()
             pending = []
             bar.update(processed, report.clips, report.frames, report.refine_seconds)
-    _refine_files(pending, targets, fmt, config, strategy, report, bar.event, batch_arguments(buckets, 1.0))
+    _refine_files(pending, targets, fmt, config, strategy, report, bar.event, batch_arguments(buckets, 1.0),
+                  write_options)
     bar.update(len(files), report.clips, report.frames, report.refine_seconds)
     bar.close()
     final = report.write(finished=True)
@@ -288,8 +294,22 @@ def run_batch(
     return EXIT_FAILED if report.failed else EXIT_OK
 
 
+def _write_options(units: str | None, fmt) -> dict:
+    """The writer keywords of `run_batch`'s output options (`units=` for TRC)."""
+    from .._errors import InputError
+    from ._common import TRC_UNITS
+
+    if units is None:
+        return {}
+    if units not in TRC_UNITS:
+        raise InputError(f"--units must be 'mm' or 'm', got {units!r}")
+    if fmt.name != "trc":
+        raise InputError(f"--units applies to TRC output (--format trc) only, not to format {fmt.name!r}")
+    return {"units": units}
+
+
 def _run_dask(spec, files, targets, fmt, config, overwrite, input_format, topology, batch_size, report, bar,
-              buckets=None) -> None:
+              buckets=None, write_options=None) -> None:
     """The batch on a Dask cluster: skip finished outputs here, refine the rest on the workers."""
     import math
 
@@ -318,7 +338,7 @@ def _run_dask(spec, files, targets, fmt, config, overwrite, input_format, topolo
         run_on_cluster(
             client, todo, targets, fmt.name, config, input_format=input_format, topology=topology,
             files_per_task=per_task, report=report, batch_args=batch_arguments(buckets, reuse),
-            on_task=lambda n: bar.update(skipped + n, report.clips, report.frames, report.refine_seconds),
+            write_options=write_options, on_task=lambda n: bar.update(skipped + n, report.clips, report.frames, report.refine_seconds),
         )
     finally:
         if owned:
@@ -330,7 +350,7 @@ def _run_dask(spec, files, targets, fmt, config, overwrite, input_format, topolo
 def run_on_cluster(
     client, todo: list[Path], targets: dict[Path, Path], fmt_name: str, config, *, input_format: str | None,
     topology: str | None, files_per_task: int, report, on_task: Callable[[int], None],
-    batch_args: dict | None = None,
+    batch_args: dict | None = None, write_options: dict | None = None,
 ) -> None:
     """Submit `todo` in tasks of `files_per_task` files (`skeljax._dask.by_length`: similar sizes
     together, in that order, so the buckets come one after another); merge each finished task's
@@ -354,7 +374,7 @@ def run_on_cluster(
     def submit(group: list[Path]):
         return client.submit(
             refine_files_task, [str(f) for f in group], [str(targets[f]) for f in group], fmt_name, config_dict,
-            input_format, topology, flags, batch_args, pure=False,
+            input_format, topology, flags, batch_args, write_options, pure=False,
         )
 
     # No worker restrictions: Dask never moves a task restricted to a worker that died, even a
@@ -406,7 +426,7 @@ def run_on_cluster(
 
 def refine_files_task(
     files: list[str], targets: list[str], fmt_name: str, config: dict, input_format: str | None,
-    topology: str | None, jax_flags: dict, batch_args: dict | None = None,
+    topology: str | None, jax_flags: dict, batch_args: dict | None = None, write_options: dict | None = None,
 ) -> dict[str, Any]:
     """Run on a Dask worker: read, refine and write `files` (to `targets`) as `skeljax batch` does
     in-process (the same `_refine_files`, so each output carries the same provenance: `config`,
@@ -429,7 +449,7 @@ def refine_files_task(
             pending.append((Path(f), clips))
     target_of = {Path(f): Path(t) for f, t in zip(files, targets, strict=True)}
     _refine_files(pending, target_of, FORMATS[fmt_name], RefineConfig.from_dict(config), "loop", report,
-                  batch_args=batch_args)
+                  batch_args=batch_args, write_options=write_options)
     return report.partial()
 
 
@@ -637,9 +657,9 @@ def batch_arguments(buckets, reuse: float) -> dict:
 
 
 def _refine_files(pending, targets, fmt, config, strategy, report: BatchReport, progress=None,
-                  batch_args: dict | None = None) -> None:
+                  batch_args: dict | None = None, write_options: dict | None = None) -> None:
     """Refine the clips of `pending` files in one `refine_batch` call (`batch_args`: its
-    `bucket_sizes` or `plan`); write each file's output, with the provenance `skeljax refine`
+    `bucket_sizes` or `plan`); write (with the writer keywords `write_options`, e.g. TRC `units`) each file's output, with the provenance `skeljax refine`
     writes (`skeljax._provenance.write_refined`: `config`, `skeljax_version`, `solver` in NPZ,
     CSV and MCAP outputs). Also what a Dask worker runs (`refine_files_task`)."""
     from .._batch import BatchFailure, refine_batch
@@ -678,7 +698,7 @@ def _refine_files(pending, targets, fmt, config, strategy, report: BatchReport, 
                         bodies=[{"body": i, "code": r.code, "reason": r.reason} for i, r in bad])
             continue
         try:
-            write_refined(targets[f], res, config_json, format=fmt.name)
+            write_refined(targets[f], res, config_json, format=fmt.name, **(write_options or {}))
         except Exception as e:
             report.fail(f, "write", f"{type(e).__name__}: {e}")
             continue
@@ -732,7 +752,7 @@ def run(args) -> int:
         args.inputs, args.output, format=args.output_format, batch_size=args.batch_size,
         overwrite=args.overwrite, topology=args.topology, input_format=args.input_format,
         config=config_from_args(args), strategy=args.strategy, progress=not args.quiet, dask=args.dask,
-        buckets=args.buckets,
+        buckets=args.buckets, units=args.units,
     )
 
 
@@ -749,7 +769,8 @@ def register_parser(subparsers) -> None:
     p.add_argument("inputs", nargs="+", metavar="INPUT_DIR_OR_GLOB", help="folders, files or glob patterns")
     p.add_argument("-o", "--output", type=Path, required=True, metavar="OUTPUT_DIR")
     p.add_argument("--format", dest="output_format", default="npz",
-                   help="output format name (default npz; e.g. kinect_v2_csv, csv, mcap)")
+                   help="output format name (default npz; e.g. kinect_v2_csv, csv, mcap, trc, c3d)")
+    add_units_arg(p)
     p.add_argument("--input-format", help="input format (default: detected per file)")
     p.add_argument("--topology", help="reduce or map inputs to this topology (e.g. kinect_v2_21)")
     p.add_argument("--batch-size", type=int, default=64, help="clips per refine_batch call (default 64)")

@@ -4,15 +4,17 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ._common import EXIT_OK, add_io_args, read_clips
+from ._common import EXIT_OK, add_io_args, add_units_arg, read_clips, write_options
+
 
 def run(args) -> int:
     from .. import write
     from .._io._registry import check_writable
 
-    check_writable(args.output, args.output_format)
+    fmt = check_writable(args.output, args.output_format)
+    options = write_options(args, fmt, args.output)
     clips = read_clips(args.input, args.format, args.topology)
-    write(args.output, clips, format=args.output_format)
+    write(args.output, clips, format=args.output_format, **options)
     print(f"wrote {args.output}: {len(clips)} body track(s), {sum(c.n_frames for c in clips)} frames")
     return EXIT_OK
 
@@ -23,4 +25,5 @@ def register_parser(sub) -> None:
     p.add_argument("output", type=Path)
     add_io_args(p)
     p.add_argument("--output-format", help="output format (default: from the output extension)")
+    add_units_arg(p)
     p.set_defaults(func=run)

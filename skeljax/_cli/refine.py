@@ -10,8 +10,10 @@ from ._common import (
     add_config_args,
     add_io_args,
     config_from_args,
+    add_units_arg,
     config_request,
     read_clips,
+    write_options,
 )
 
 
@@ -46,6 +48,7 @@ def run(args) -> int:
     warm = _lean.load_config(request) if _lean.enabled() else None
     config = None if warm is not None else config_from_args(args, request)
     fmt = check_writable(args.output, args.output_format)  # before any work: `-o out.parquet` fails now
+    options = write_options(args, fmt, args.output)  # `--units m` for a TRC output, refused for others
     clips = read_clips(args.input, args.format, args.topology)
     for clip in clips:
         if not np.isfinite(np.asarray(clip.positions)).all(axis=-1).any():
@@ -66,7 +69,8 @@ def run(args) -> int:
         for clip, r in zip(clips, results, strict=True):
             _report(clip, r, swaps)
     failed = sum(not r.converged for r in results)
-    options = {"raw": clips} if fmt.writes_raw else {}  # the raw skeleton beside the refined one
+    if fmt.writes_raw:
+        options["raw"] = clips  # the raw skeleton beside the refined one
     # With the provenance (config, skeljax_version, solver) in NPZ, CSV and MCAP, as `batch`.
     write_refined(args.output, results, config_json, format=fmt.name, **options)
     print(f"wrote {args.output}")
@@ -122,8 +126,9 @@ def _report(clip, r, swaps: bool) -> None:
 def register_parser(sub) -> None:
     p = sub.add_parser("refine", help="refine one recording (every body in it)")
     p.add_argument("input", type=Path)
-    p.add_argument("-o", "--output", type=Path, required=True, help="output file (.npz, .mcap, .csv)")
+    p.add_argument("-o", "--output", type=Path, required=True, help="output file (.npz, .mcap, .csv, .trc, .c3d, ...)")
     add_io_args(p)
     p.add_argument("--output-format", help="output format (default: from the output extension)")
+    add_units_arg(p)
     add_config_args(p)
     p.set_defaults(func=run)

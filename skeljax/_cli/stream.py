@@ -7,7 +7,7 @@ import sys
 import time
 from pathlib import Path
 
-from ._common import EXIT_OK, add_config_args, add_io_args, config_from_args, read_clips
+from ._common import EXIT_OK, add_config_args, add_io_args, add_units_arg, config_from_args, read_clips, write_options
 
 
 def _timeline(clips):
@@ -46,6 +46,7 @@ def run(args) -> int:
 
     config = config_from_args(args)
     fmt = check_writable(args.output, args.output_format)
+    units = write_options(args, fmt, args.output)
     clips = read_clips(args.input, args.format, args.topology)
     topo, fps = clips[0].topology, clips[0].fps
     if any(c.topology != topo for c in clips):
@@ -108,6 +109,7 @@ def run(args) -> int:
             lengths = stream_k.reference_lengths[np.asarray(topo.bone_group, dtype=np.intp)]
         refined.append(clip.replace(positions=out[k], reliable=reliable[k], bone_lengths=lengths))
     options_out = {"raw": clips} if fmt.writes_raw else {}
+    options_out.update(units)
     line = latency_line(latencies, len(timeline), len(clips), warmup=min(options.frames, len(latencies) - 1))
     if fmt.read_metadata is not None:  # NPZ keys, skeljax CSV comment lines, an MCAP record
         from .. import __version__
@@ -128,9 +130,10 @@ def run(args) -> int:
 def register_parser(sub) -> None:
     p = sub.add_parser("stream", help="replay a recording through the online (live) refinement")
     p.add_argument("input", type=Path)
-    p.add_argument("-o", "--output", type=Path, required=True, help="output file (.npz, .mcap, .csv)")
+    p.add_argument("-o", "--output", type=Path, required=True, help="output file (.npz, .mcap, .csv, .trc, .c3d, ...)")
     add_io_args(p)
     p.add_argument("--output-format", help="output format (default: from the output extension)")
+    add_units_arg(p)
     p.add_argument("--delay", type=int, default=3, help="frames between input and output (default 3, as the paper; 0 allowed)")
     p.add_argument("--window", type=int, default=None, help="frames per fixed-lag solve (default delay + 13)")
     p.add_argument("--steps", type=int, default=None,
