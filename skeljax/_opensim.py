@@ -2,7 +2,7 @@
 
 A Kinect v2 skeleton is a set of joint centres, so the model here is a small one built for
 them: 15 rigid segments (pelvis, torso, head, and per side femur, tibia, foot, humerus, ulna,
-hand), 33 coordinates, and one marker per Kinect v2 joint (the first 21, `kinect_v2_21`; hand
+hand), 35 coordinates, and one marker per Kinect v2 joint (the first 21, `kinect_v2_21`; hand
 tips and thumbs have no segment) placed at that joint's centre. It ships with the package:
 `skeljax/_data/opensim/kinect_v2.osim` (the model without markers) and
 `skeljax/_data/opensim/kinect_v2_markers.xml` (its `MarkerSet`), as Pose2Sim ships its models
@@ -18,15 +18,18 @@ coordinates, in the order of rotation, all in degrees in the results):
 | pelvis | ground_pelvis (ground), 6 DOF | pelvis_tilt (z), pelvis_list (x), pelvis_rotation (y), pelvis_tx/ty/tz | SpineBase, HipLeft, HipRight |
 | torso | lumbar (pelvis, at SpineBase) | lumbar_extension (z), lumbar_bending (x), lumbar_rotation (y) | SpineMid, SpineShoulder, ShoulderLeft, ShoulderRight |
 | head | neck (torso, at SpineShoulder) | neck_flexion (z), neck_bending (x) | Neck, Head |
-| femur_r / _l | hip_r / _l (pelvis, at HipRight / HipLeft) | hip_flexion (z), hip_adduction (±x), hip_rotation (±y) | KneeRight / KneeLeft |
+| femur_r / _l | hip_r / _l (pelvis, at HipRight / HipLeft) | hip_flexion (z), hip_adduction (±x), hip_rotation (±y, clamped) | KneeRight / KneeLeft |
 | tibia_r / _l | knee_r / _l (femur, at the knee) | knee_angle (−z: positive = flexion) | AnkleRight / AnkleLeft |
-| foot_r / _l | ankle_r / _l (tibia, at the ankle) | ankle_angle (z: positive = dorsiflexion) | FootRight / FootLeft |
+| foot_r / _l | ankle_r / _l (tibia, at the ankle) | ankle_rotation (±y: toe-in positive, clamped ±60°), ankle_angle (z: positive = dorsiflexion) | FootRight / FootLeft |
 | humerus_r / _l | shoulder_r / _l (torso, at ShoulderRight / ShoulderLeft) | arm_flex (z), arm_add (±x), arm_rot (±y) | ElbowRight / ElbowLeft |
 | ulna_r / _l | elbow_r / _l (humerus, at the elbow) | elbow_flex (z: positive = flexion) | WristRight / WristLeft |
 | hand_r / _l | wrist_r / _l (ulna, at the wrist) | wrist_flex (z), wrist_dev (±x) | HandRight / HandLeft |
 
-Knee and elbow are clamped to −20…170° (`HINGE_RANGE`; IK respects it): with joint-centre
-markers a bent knee fits as well hyperextended with the hip turned 180°. Coordinates end in `_r` or `_l`. Left-side x and y axes are negated, so a coordinate means the
+Knee and elbow are clamped to −20…170° (`HINGE_RANGE`), hip rotation to ±90°
+(`AXIAL_ROTATION`) and the foot's rotation to ±60° (`FOOT_ROTATION`); IK respects clamps. With
+joint-centre markers a bent knee fits as well hyperextended with the thigh turned 180°, and IK,
+warm-started from the previous frame, can settle there; the shoulder's arm_rot stays free (see
+the constants' comments and docs/biomechanics.md). Coordinates end in `_r` or `_l`. Left-side x and y axes are negated, so a coordinate means the
 same anatomical motion on both sides (adduction toward the midline, rotation internal,
 flexion forward). Flexion of hip and shoulder moves the limb forward; 0 is hanging straight.
 
@@ -106,8 +109,21 @@ _MASS = {"pelvis": 11.0, "torso": 26.0, "head": 5.0, "femur": 8.0, "tibia": 3.5,
 # unclamped IK picks the wrong one on some frames (measured: a 90° RMS error against the marker
 # ground truth on one real trial's left knee). The lower bound lets a straight, noisy limb read
 # slightly negative.
-HINGES = ("knee_angle", "elbow_flex")
+HINGES = ("knee_angle", "elbow_flex", "ankle_rotation", "hip_rotation")
 HINGE_RANGE = (-20.0, 170.0)
+# The foot turns about the shank's long axis too (toe-out), clamped to this range: with the ankle
+# a hinge parallel to the knee, the Foot marker had to lie in the leg's plane and IK bent the knee
+# to reach it (measured on the refined 3r lifting trial: left knee flexion 23.9° RMS from the
+# marker ground truth with the hinge alone, against 12.0° for the flexion of the joint centres).
+FOOT_ROTATION = (-60.0, 60.0)
+# Hip axial rotation, clamped: the leg's mirror solution (knee bent the other way, the thigh
+# turned 180° about its axis) lies outside, so IK, which starts each frame from the last one,
+# cannot settle in it (measured on the 3r lifting trial, 900 frames: left knee flexion 9.2° RMS
+# from the ground truth against 14.3° unclamped). The shoulder's arm_rot is not clamped: ±90°
+# and ±120° made the refined NTU elbows jitter 2–4× more (arms raised sideways, where arm_flex
+# and arm_rot share an axis), and neither kept raw 3r's right elbow out of its mirror solution
+# in every setting (see docs/biomechanics.md).
+AXIAL_ROTATION = (-90.0, 90.0)
 
 ANGLES = {  # the angles the notebook and the docs show: label → (right, left) coordinate
     "knee flexion": ("knee_angle_r", "knee_angle_l"),
@@ -238,11 +254,11 @@ def _model_parts(d: dict[str, float]) -> tuple[list[tuple[str, str, float]], lis
         joints += [
             _joint_xml(f"hip_{side}", "pelvis", f"femur_{side}", (0, -d["hip_drop"], z * d["hip_width"] / 2), [
                 (f"hip_flexion_{side}", (0, 0, 1), full), (f"hip_adduction_{side}", (z, 0, 0), full),
-                (f"hip_rotation_{side}", (0, z, 0), full)]),
+                (f"hip_rotation_{side}", (0, z, 0), AXIAL_ROTATION)]),
             _joint_xml(f"knee_{side}", f"femur_{side}", f"tibia_{side}", (0, -d["thigh"], 0), [
                 (f"knee_angle_{side}", (0, 0, -1), HINGE_RANGE)]),
             _joint_xml(f"ankle_{side}", f"tibia_{side}", f"foot_{side}", (0, -d["shank"], 0), [
-                (f"ankle_angle_{side}", (0, 0, 1), full)]),
+                (f"ankle_rotation_{side}", (0, z, 0), FOOT_ROTATION), (f"ankle_angle_{side}", (0, 0, 1), full)]),
             _joint_xml(f"shoulder_{side}", "torso", f"humerus_{side}",
                        (0, spine - d["shoulder_drop"], z * d["shoulder_width"] / 2), [
                 (f"arm_flex_{side}", (0, 0, 1), full), (f"arm_add_{side}", (z, 0, 0), full),

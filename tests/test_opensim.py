@@ -37,13 +37,14 @@ def test_model_file_structure():
     bodies = [b.get("name") for b in model.iter("Body")]
     assert len(bodies) == 15 and len(set(bodies)) == 15
     coords = [c.get("name") for c in model.iter("Coordinate")]
-    assert len(coords) == 33 and len(set(coords)) == 33
+    assert len(coords) == 35 and len(set(coords)) == 35
     assert model.find("MarkerSet") is None  # the markers are a file of their own
     for right, left in so.ANGLES.values():
         assert right in coords and left in coords
     clamped = {c.get("name"): c.findtext("clamped") for c in model.iter("Coordinate")}
     assert {n for n, v in clamped.items() if v == "true"} == {"knee_angle_r", "knee_angle_l",
-                                                              "elbow_flex_r", "elbow_flex_l"}
+                                                              "elbow_flex_r", "elbow_flex_l", "ankle_rotation_r",
+                                                              "ankle_rotation_l", "hip_rotation_r", "hip_rotation_l"}
     markers = ET.parse(so.MARKERS_FILE).getroot().find("MarkerSet")
     names = [m.get("name") for m in markers.iter("Marker")]
     assert set(names) == set(so.MARKERS) and len(names) == 21
@@ -123,7 +124,7 @@ def osim():
 def test_shipped_model_loads(osim):
     model = so.load_model()
     assert model.getMarkerSet().getSize() == 21
-    assert model.getCoordinateSet().getSize() == 33
+    assert model.getCoordinateSet().getSize() == 35
     assert model.getBodySet().getSize() == 15
     model.initSystem()
 
