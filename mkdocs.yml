@@ -82,6 +82,7 @@ nav:
       - Choosing the weights: weights.md
       - Streaming: streaming.md
       - Datasets and Dask: datasets.md
+      - "Joint angles through OpenSim": biomechanics.md
       - Swaps and tracking failures: swaps.md
       - The solver: solver.md
       - Errors: errors.md
