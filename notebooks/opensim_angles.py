@@ -55,7 +55,7 @@ def jitter(result):
 
 
 def ik_both(clip, stem):
-    """Refine `clip`, write raw and refined TRC, IK on both: {kind: IKResult}, refine seconds."""
+    """Refine `clip`, write raw and refined TRC, IK on both: {kind: IKResult}, the refined clip."""
     start = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -68,14 +68,16 @@ def ik_both(clip, stem):
         # The TRC file opens in OpenSim's own reader with every frame and the 21 markers.
         table = opensim.TRCFileAdapter().read(str(folder / "markers.trc"))["markers"]
         assert (table.getNumRows(), table.getNumColumns()) == (clip.n_frames, 21)
-    return out, seconds
+    out["refine_seconds"] = seconds
+    return out, refined
 
 
 # %%
 rows = {}
 for path in sorted((DATA / "kinect_v2" / "ntu").glob("*.skeleton")):
     clip = skeljax.read(path)[0]
-    res, seconds = ik_both(clip, path.stem)
+    res, _ = ik_both(clip, path.stem)
+    res.pop("refine_seconds")
     rows[path.stem] = res
     for kind, r in res.items():
         j = jitter(r)
@@ -172,10 +174,8 @@ def gt_agreement(stem, frames=None):
     clip = trial.clip
     if frames is not None:
         clip = clip.replace(positions=clip.positions[n], states=clip.states[n], timestamps=clip.timestamps[n])
-    res, seconds = ik_both(clip, f"lifting_{stem}")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        refined = skeljax.refine(clip).clip  # the same refinement ik_both ran (deterministic)
+    res, refined = ik_both(clip, f"lifting_{stem}")
+    res.pop("refine_seconds")
     centres = {"raw": np.asarray(clip.positions)[:, trial.kinect_index],
                "refined": np.asarray(refined.positions)[:, trial.kinect_index]}
     names = trial.gt_names

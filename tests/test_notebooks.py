@@ -15,12 +15,13 @@ NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 # opensim_angles.py needs the `opensim` extra (pip install 'skeljax[opensim]'); skipped without it.
 NEEDS_OPENSIM = pytest.mark.skipif(importlib.util.find_spec("opensim") is None,
                                    reason="opensim not installed (the skeljax[opensim] extra)")
-TIMEOUT = {"opensim_angles.py": 400}  # seconds per cell; measured ≈ 100 s for its longest (2 shared cores)
+TIMEOUT = {"opensim_angles.py": 400}  # seconds per cell; its longest cell ≈ 100 s on 2 shared cores
 
 
 @pytest.mark.parametrize("name", ["paper_figures.py", pytest.param("accuracy.py", marks=pytest.mark.slow),
                                   pytest.param("energy_variants.py", marks=pytest.mark.slow),
-                                  pytest.param("opensim_angles.py", marks=NEEDS_OPENSIM)])
+                                  # 73–196 s: slow, and run by .ci/run on its own where opensim installed
+                                  pytest.param("opensim_angles.py", marks=[NEEDS_OPENSIM, pytest.mark.slow])])
 def test_notebook_executes(name, shared_data, tmp_path, monkeypatch):
     monkeypatch.setenv("SKELJAX_DATA", str(shared_data))
     monkeypatch.setenv("SKELJAX_ROOT", str(NOTEBOOKS.parent))
