@@ -5,7 +5,7 @@ What both share, and nothing of either: connecting (`connect`, `connected`: an e
 (`_jax_flags`, `_apply_jax_flags`), tasks of files of similar size (`by_length`), and waiting on
 a cluster that may lose its workers (`_completed`, `_NoWorkers`). The tasks themselves live with
 what they run: the batch's in `skeljax._cli.batch` (`run_on_cluster`, `refine_files_task`), the
-search's in `skeljax.search` (`_on_cluster`, `_block_task`).
+search's in `skeljax.search._dispatch` (`_on_cluster`, `_block_task`).
 
 An embedded LocalCluster whose worker processes die is kept at strength: its nannies restart
 them, and where one gives up (a restart slower than Dask's `lost-worker-timeout` under load)

@@ -409,8 +409,8 @@ def test_a_lane_whose_probes_fail_is_left_out_with_a_warning(pair, monkeypatch, 
     def failing_lanes(*args):
         raise eqx.EquinoxRuntimeError("The maximum number of solver steps was reached.")
 
-    monkeypatch.setattr(search, "_probed", failing)
-    monkeypatch.setattr(search, "_probed_lanes", failing_lanes)  # vmap: some lane failed, so go lane by lane
+    monkeypatch.setattr(search._lanes, "_probed", failing)  # where the lanes are solved
+    monkeypatch.setattr(search._lanes, "_probed_lanes", failing_lanes)  # vmap: some lane failed, so go lane by lane
     l1 = float(TIGHT.lambda1)
     with pytest.warns(RuntimeWarning, match=r"did not converge for 1 \(point, clip\) pair\(s\).*not selectable\): "
                       + f"lambda2={100.0 * l1:.4g}: clips [01] " + r"\(") as caught:
