@@ -24,8 +24,10 @@ For each: cold time (with compilation), best of two interleaved warm repeats, fr
 of wall time and per second of this process's CPU time (steadier on a shared machine),
 compilations, steps, converged count, and the largest difference to the loop result (mm).
 
-Run: `python benchmarks/batch.py [--clips 64] [--dtype float64|float32|both]`; writes
+Run: `python benchmarks/batch.py [--quick] [--clips 64] [--dtype float64|float32|both]`; writes
 benchmarks/results/batch.{json,md}. Each dtype runs in its own process (x64 is process-wide).
+`--quick`: 8 clips of 49–64 frames (one length bucket, so `refine` per clip compiles nothing the
+loop has not), float64 only; the table printed, nothing written.
 """
 
 from __future__ import annotations
@@ -45,13 +47,13 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
-def make_clips(n: int, seed: int = 0):
+def make_clips(n: int, seed: int = 0, shortest: int = 30, longest: int = 300):
     import numpy as np
 
     from skeljax import synth
 
     rng = np.random.default_rng(seed)
-    lengths = np.clip(np.round(np.exp(rng.normal(np.log(80.0), 0.5, n))), 30, 300).astype(int)
+    lengths = np.clip(np.round(np.exp(rng.normal(np.log(80.0), 0.5, n))), shortest, longest).astype(int)
     clips, clean = [], []
     for i, f in enumerate(lengths):
         c, k = synth.kinect_like_demo(seed=seed * 1000 + i, severity="moderate", seconds=float(f) / 30.0)
@@ -86,7 +88,7 @@ def _summary(results, clips, reference=None):
     return out
 
 
-def run_one(dtype: str, n_clips: int, seed: int) -> dict:
+def run_one(dtype: str, n_clips: int, seed: int, quick: bool = False) -> dict:
     import jax
 
     jax.config.update("jax_enable_x64", dtype == "float64")
@@ -96,7 +98,7 @@ def run_one(dtype: str, n_clips: int, seed: int) -> dict:
     from skeljax._batch import BucketPlan, count_compilations, refine_batch
     from skeljax._metrics import mean_joint_error
 
-    clips, clean = make_clips(n_clips, seed)
+    clips, clean = make_clips(n_clips, seed, *((49, 64) if quick else (30, 300)))
     frames = sum(c.n_frames for c in clips)
     config = skeljax.RefineConfig()
 
@@ -177,6 +179,7 @@ def run_one(dtype: str, n_clips: int, seed: int) -> dict:
     padded = sum(sizes)
     return {
         "dtype": dtype,
+        "quick": quick,
         "clips": n_clips,
         "frames": frames,
         "lengths": {"min": min(lengths), "median": float(np.median(lengths)), "max": max(lengths)},
@@ -214,6 +217,9 @@ def to_markdown(report: dict) -> str:
         "(21 joints, moderate corruption), NTU-like lengths. `RefineConfig()` defaults (L-BFGS, rtol = atol = 1e-6).",
         "",
     ]
+    if any(run.get("quick") for run in report["runs"]):
+        lines[-1:-1] = ["`--quick`: a smoke run (8 clips clipped to 49–64 frames, float64 only), "
+                        "not the published table.", ""]
     for run in report["runs"]:
         lines += [
             f"## {run['dtype']}: {run['clips']} clips, {run['frames']} frames "
@@ -284,14 +290,18 @@ def main(argv=None) -> int:
     p.add_argument("--dtype", choices=("float64", "float32", "both"), default="both")
     p.add_argument("--json-only", action="store_true", help="print one run's JSON (used internally)")
     p.add_argument("--markdown-only", action="store_true", help="rewrite batch.md from batch.json")
+    p.add_argument("--quick", action="store_true",
+                   help="8 clips of 49–64 frames, float64 only; printed, nothing written")
     args = p.parse_args(argv)
+    if args.quick:  # a small run never replaces the full tables
+        args.clips, args.dtype = 8, "float64"
     if args.markdown_only:
         report = json.loads((RESULTS / "batch.json").read_text())
         (RESULTS / "batch.md").write_text(to_markdown(report))
         print(to_markdown(report))
         return 0
     if args.json_only:
-        print(json.dumps(run_one(args.dtype, args.clips, args.seed)))
+        print(json.dumps(run_one(args.dtype, args.clips, args.seed, args.quick)))
         return 0
     info = machine()
     runs = []
@@ -300,15 +310,17 @@ def main(argv=None) -> int:
         # cache would otherwise serve programs of earlier runs).
         with tempfile.TemporaryDirectory() as cache:
             out = subprocess.run(
-                [sys.executable, __file__, "--json-only", "--dtype", dtype, "--clips", str(args.clips), "--seed", str(args.seed)],
+                [sys.executable, __file__, "--json-only", "--dtype", dtype, "--clips", str(args.clips), "--seed", str(args.seed)]
+                + (["--quick"] if args.quick else []),
                 check=True, stdout=subprocess.PIPE, text=True, env=dict(os.environ, SKELJAX_CACHE_DIR=cache),
             )
         runs.append(json.loads(out.stdout.strip().splitlines()[-1]))
         print(f"{dtype}: done", file=sys.stderr)
     report = {"machine": info, "runs": runs}
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "batch.json").write_text(json.dumps(report, indent=2) + "\n")
-    (RESULTS / "batch.md").write_text(to_markdown(report))
+    if not args.quick:
+        RESULTS.mkdir(parents=True, exist_ok=True)
+        (RESULTS / "batch.json").write_text(json.dumps(report, indent=2) + "\n")
+        (RESULTS / "batch.md").write_text(to_markdown(report))
     print(to_markdown(report))
     return 0
 
