@@ -112,4 +112,5 @@ nav:
       - Errors: api/errors.md
       - skeljax.search: api/search.md
       - skeljax.synth: api/synth.md
+      - "skeljax._opensim (OpenSim IK)": api/opensim.md
   - Project layout: layout.md
