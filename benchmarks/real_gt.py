@@ -315,6 +315,7 @@ class Trial:
         self.target = np.where(block[:, None, None], target_b, target_a)
         self.target_in_fold = np.where(block[:, None, None], target_a, target_b)
         self.ok = ok
+        self.gt, self.body_r = gt, frames_r  # aligned ground truth (no offsets) and its body frames
         self.offset_spread = np.linalg.norm(target_a - target_b, axis=-1)
         self.raw = raw
         self.raw_error = self.errors(raw)
