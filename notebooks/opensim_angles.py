@@ -83,7 +83,8 @@ for path in sorted((DATA / "kinect_v2" / "ntu").glob("*.skeleton")):
         j = jitter(r)
         print(f"{path.stem[-4:]} {kind:8s} {clip.n_frames:4d} frames  IK marker RMS {1e3 * np.mean(r.marker_rms):5.1f} mm"
               f" (max {1e3 * np.max(r.marker_max):5.1f})  jitter knee {j['knee flexion']:5.2f} elbow "
-              f"{j['elbow flexion']:5.2f} shoulder {j['shoulder flexion']:5.2f}  warnings {len(r.warnings)}")
+              f"{j['elbow flexion']:5.2f} shoulder {j['shoulder flexion']:5.2f}  warnings {len(r.warnings)}"
+              f"  IK vs centre flexion > 20°: {sum(r.centre_disagreement.values())} joint-frames")
 
 summary = {kind: {"marker_rms_mm": float(np.mean([1e3 * np.mean(v[kind].marker_rms) for v in rows.values()])),
                   **{k: float(np.mean([jitter(v[kind])[k] for v in rows.values()])) for k in SHOWN}}
@@ -151,10 +152,7 @@ GT_TRIALS = ["2u", "3l", "3r", "3u", "3w"] if FULL else ["3r"]
 LIFT = DATA / real_gt.LIFTING
 
 
-def flexion(p, a, b, c):
-    u, v = p[:, a] - p[:, b], p[:, c] - p[:, b]
-    cos = (u * v).sum(-1) / np.linalg.norm(u, axis=-1) / np.linalg.norm(v, axis=-1)
-    return 180.0 - np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+flexion = so.centre_flexion  # 180° − ∠(a, b, c) at joint b
 
 
 GT_ANGLES = {"knee_angle_r": ("Rhip", "Rknee", "Rank"), "knee_angle_l": ("Lhip", "Lknee", "Lank"),
@@ -200,6 +198,7 @@ for stem, (trial, gt_res, gt_table) in gt_runs.items():
     print(f"\ntrial {stem}, {len(gt_res['raw'].times)} frames, lag correlation {trial.lag_corr:.3f}")
     for kind, r in gt_res.items():
         print(f"  {kind:8s} IK marker RMS {1e3 * np.nanmean(r.marker_rms):5.1f} mm; warnings: {r.warnings}")
+        print(f"  {'':8s} frames where IK's flexion is > 20° from the joint centres': {r.centre_disagreement}")
     print(f"  {'angle':13s} {'source':16s} {'bias':>6s} {'RMS':>6s} {'RMS-bias':>8s} {'corr':>5s} {'jitter':>6s}")
     for coord, t in gt_table.items():
         print(f"  {coord:13s} {'ground truth':16s} {'':6s} {'':6s} {'':8s} {'':5s} {t['gt_jitter']:6.2f}")

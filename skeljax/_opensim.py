@@ -484,7 +484,10 @@ class IKResult:
     OpenSim's per-frame error over the markers it used), `warnings` (the lines OpenSim logged at
     level warning or above, and one line per model marker that the TRC file lacks or leaves
     empty in every frame: OpenSim skips those silently), `model` (the scaled model's file) and
-    `marker_frames` (model marker → the number of frames where the file has it)."""
+    `marker_frames` (model marker → the number of frames where the file has it). `joint_angles`
+    also sets `centre_disagreement`: knee and elbow coordinate → the frames where IK's flexion
+    differs from the flexion at the input's joint centres (`centre_flexion`) by more than
+    `DISAGREE_DEG` (20°): a mirror solution, or markers the rigid model cannot follow."""
 
     times: np.ndarray
     coordinates: dict[str, np.ndarray]
@@ -493,6 +496,7 @@ class IKResult:
     warnings: list[str]
     model: Path | None = None
     marker_frames: dict[str, int] = dataclasses.field(default_factory=dict)
+    centre_disagreement: dict[str, int] = dataclasses.field(default_factory=dict)
 
     def angle(self, label: str) -> tuple[np.ndarray, np.ndarray]:
         """The (right, left) series of one of `ANGLES` (degrees)."""
@@ -634,10 +638,39 @@ def joint_angles(clip: Clip, out_dir: str | os.PathLike | None = None, *, units:
     try:
         trc = write_trc(folder / f"{name}.trc", clip, units=units)[0]
         model = scale_model(clip)
-        return inverse_kinematics(trc, model, folder if keep else None)
+        result = inverse_kinematics(trc, model, folder if keep else None)
     finally:
         if tmp is not None:
             tmp.cleanup()
+    # IK's knee and elbow flexion would equal the flexion at the joint centres (the hinge's plane
+    # turns freely with the 3-DOF hip and shoulder) if the model could follow every marker; it
+    # differs where IK settled in a mirror solution or where it cannot (the rigid torso carries
+    # the shoulders; a raw skeleton's bones change length).
+    pos = np.asarray(clip.positions, dtype=np.float64)
+    for coord, (a, b, c) in CENTRE_FLEXION.items():
+        centre = centre_flexion(pos, *(MARKERS.index(j) for j in (a, b, c)))
+        ik = result.coordinates.get(coord)
+        if ik is not None and len(ik) == len(centre):
+            with np.errstate(invalid="ignore"):
+                result.centre_disagreement[coord] = int((np.abs(ik - centre) > DISAGREE_DEG).sum())
+    return result
+
+
+# Knee and elbow flexion at the joint centres: coordinate → (proximal, joint, distal) marker.
+CENTRE_FLEXION = {"knee_angle_r": ("HipRight", "KneeRight", "AnkleRight"),
+                  "knee_angle_l": ("HipLeft", "KneeLeft", "AnkleLeft"),
+                  "elbow_flex_r": ("ShoulderRight", "ElbowRight", "WristRight"),
+                  "elbow_flex_l": ("ShoulderLeft", "ElbowLeft", "WristLeft")}
+DISAGREE_DEG = 20.0
+
+
+def centre_flexion(positions: np.ndarray, a: int, b: int, c: int) -> np.ndarray:
+    """Flexion (degrees) at joint `b` of `positions` `[F, J, 3]`: 180° − ∠(a, b, c); NaN where a
+    joint is missing."""
+    u, v = positions[:, a] - positions[:, b], positions[:, c] - positions[:, b]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cos = (u * v).sum(-1) / (np.linalg.norm(u, axis=-1) * np.linalg.norm(v, axis=-1))
+    return 180.0 - np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
 
 
 def second_difference_rms(series: np.ndarray) -> float:
@@ -647,6 +680,6 @@ def second_difference_rms(series: np.ndarray) -> float:
     return float(np.sqrt(np.mean(d2**2))) if d2.size else float("nan")
 
 
-__all__ = ["ANGLES", "GENERIC", "IKResult", "KINECT_V1", "MARKERS", "MARKERS_FILE", "MODEL_FILE", "build_generic_model",
-           "clip_dimensions", "inverse_kinematics", "joint_angles", "load_model", "model_clip",
+__all__ = ["ANGLES", "CENTRE_FLEXION", "GENERIC", "IKResult", "KINECT_V1", "MARKERS", "DISAGREE_DEG", "MARKERS_FILE", "MODEL_FILE", "build_generic_model",
+           "centre_flexion", "clip_dimensions", "inverse_kinematics", "joint_angles", "load_model", "model_clip",
            "model_distances", "scale_factors", "scale_model", "second_difference_rms", "write_generic_model"]

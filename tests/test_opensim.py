@@ -178,6 +178,9 @@ def test_ik_recovers_known_angles(osim, tmp_path):
                       ("arm_flex_r", 0.5), ("arm_add_l", 0.5), ("hip_flexion_r", 4.0), ("pelvis_tilt", 4.0)):
         np.testing.assert_allclose(result.coordinates[name], [p.get(name, 0.0) for p in poses], atol=tol,
                                    err_msg=name)
+    assert result.centre_disagreement == {c: 0 for c in so.CENTRE_FLEXION}
+    idx = [so.MARKERS.index(j) for j in so.CENTRE_FLEXION["knee_angle_r"]]
+    np.testing.assert_allclose(so.centre_flexion(markers, *idx), [p["knee_angle_r"] for p in poses], atol=1e-6)
     assert (tmp_path / "ik.mot").is_file() and (tmp_path / "model_scaled.osim").is_file()
     # The TRC file the IK read opens in OpenSim's own reader with the clip's frames and markers.
     table = osim.TRCFileAdapter().read(str(tmp_path / "markers.trc"))["markers"]
