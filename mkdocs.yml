@@ -84,6 +84,7 @@ nav:
       - Datasets and Dask: datasets.md
       - "Joint angles through OpenSim": biomechanics.md
       - Swaps and tracking failures: swaps.md
+      - The learned motion prior: learned_prior.md
       - The solver: solver.md
       - Errors: errors.md
   - Results:

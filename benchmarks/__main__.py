@@ -20,7 +20,7 @@ HERE = Path(__file__).resolve().parent
 PRODUCT = (
     "accuracy", "real_gt", "kinect_error_model", "real_kinect", "speed", "batch", "memory", "stream",
     "swaps", "swaps_real", "time_grid", "lambda_selection", "anatomy", "cli_startup", "batch_report",
-    "dask_batch", "dask_search", "speed_limits",
+    "dask_batch", "dask_search", "speed_limits", "learned_prior",
 )
 
 

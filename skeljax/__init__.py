@@ -44,6 +44,10 @@ if TYPE_CHECKING:  # what static tools see; at run time each name is imported on
     from ._energy import PerBoneLengthTerm as PerBoneLengthTerm
     from ._energy import PredictionTerm as PredictionTerm
     from ._energy import SymmetricBoneLengthTerm as SymmetricBoneLengthTerm
+    from ._prior import LearnedPriorTerm as LearnedPriorTerm
+    from ._prior import MotionPrior as MotionPrior
+    from ._prior import load_motion_prior as load_motion_prior
+    from ._prior import train_motion_prior as train_motion_prior
     from ._energy import VelocityTerm as VelocityTerm
     from ._energy import energy as energy
     from ._energy import energy_terms as energy_terms
@@ -138,6 +142,7 @@ _EXPORTS: dict[str, tuple[str, ...]] = {
         "fit_pose_prior", "pose_features"
     ),
     "skeljax._batch": ("BatchFailure", "BucketPlan", "refine_batch"),
+    "skeljax._prior": ("LearnedPriorTerm", "MotionPrior", "load_motion_prior", "train_motion_prior"),
     "skeljax._clip": ("INFERRED", "NOT_TRACKED", "TRACKED", "Clip"),
     "skeljax._errors": ("ClusterError", "FormatError", "InputError", "SkeljaxError"),
     "skeljax._io": ("FORMATS", "detect_format", "read", "write"),

@@ -35,6 +35,7 @@ from jaxtyping import Array, Float
 
 from . import _anatomy as A
 from . import _energy as E
+from . import _prior as P
 from ._energy import AbstractTerm, _scalar, length_term
 from ._solve import GaussNewtonCG, ResolvedLBFGS
 from ._repetition import AbstractFill, RepetitionFill
@@ -99,7 +100,7 @@ WEIGHT_ALIASES: dict[str, tuple[str, ...]] = {
     "lambda_vel": ("velocity",),
 }
 _ADDABLE = {"acceleration": E.AccelerationTerm, "velocity": E.VelocityTerm, "damping": E.DampingTerm,
-            "joint_limits": A.JointLimitTerm, "torso": A.TorsoTerm}
+            "joint_limits": A.JointLimitTerm, "torso": A.TorsoTerm, "learned_prior": P.LearnedPriorTerm}
 
 
 def default_terms(
@@ -491,7 +492,7 @@ def _builtin_classes() -> dict[str, type]:
     from . import _weighting as W
 
     classes: dict[str, type] = {}
-    for module in (E, W, S, R, A):
+    for module in (E, W, S, R, A, P):
         for name, obj in vars(module).items():
             if isinstance(obj, type) and issubclass(obj, eqx.Module) and not name.startswith("_"):
                 classes[name] = obj

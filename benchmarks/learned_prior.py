@@ -1,0 +1,189 @@
+"""The learned motion prior (`LearnedPriorTerm`, issue 35) on held-out motion capture.
+
+On the held-out Bandai Namco clips (`../shared/data/mocap_extra`, never trained on; segments,
+placement and corruption exactly as in `benchmarks/accuracy.py`: `load_segments`, `synth.corrupt`
+with its test seeds), every configuration refines the same corrupted clips, and the mean joint
+error (mm) is reported over:
+
+- `clean`: the joint-frames without a gross error (what the prior must not hurt);
+- `occluded ≥16`: the occluded joint-frames (inferred or not tracked) in stretches of ≥ 16 frames;
+- `gross 5-15`, `gross 16-60`, `gross >60`: all grossly corrupted joint-frames by stretch length;
+- `all`: every joint-frame (MPJPE);
+
+with ratios to raw and to the default, and the refinement's cost per frame (warm: each program is
+compiled on the first segment of its bucket length, whose time is reported apart as `compile`).
+
+Configurations: `default` (`RefineConfig()`), and `default + learned_prior w, min_frames m` for
+each weight in `--weights` and stretch threshold in `--min-frames` (`LearnedPriorTerm(weight=w,
+min_frames=m)` added to the default, the packaged weights), and the same with `--model PATH` for
+another file. Severities: `failures` (long occlusions and misplaced limbs) and `moderate` (the preset
+noise; clean frames dominate).
+
+Run: `python benchmarks/learned_prior.py [--quick] [--stride K] [--weights 0.2 1.0] [--min-frames 16]
+[--severities failures moderate] [--stem NAME]`; writes `benchmarks/results/<stem>.json` and `.md`
+(default stem `learned_prior`, `learned_prior_quick` with `--quick`).
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from skeljax import LearnedPriorTerm, RefineConfig, synth
+from skeljax._cache import enable_compilation_cache
+from skeljax._metrics import joint_errors
+
+from accuracy import ALL_SEVERITIES, DEFAULT_DATA, _bucket, _json_safe, load_segments, refine_padded, versions  # noqa: E402
+
+CATEGORIES = ("clean", "occluded ≥16", "gross 1-4", "gross 5-15", "gross 16-60", "gross >60", "all")
+
+
+def masks(cor: synth.Corrupted) -> dict[str, np.ndarray]:
+    """Bool `[frames, joints]` masks of the reported categories (module docstring)."""
+    length = cor.stretch_length
+    occluded = cor.inferred | cor.not_tracked
+    return {
+        "clean": ~cor.gross,
+        "occluded ≥16": occluded & (length >= 16),
+        "gross 1-4": cor.gross & (length >= 1) & (length <= 4),
+        "gross 5-15": cor.gross & (length >= 5) & (length <= 15),
+        "gross 16-60": cor.gross & (length >= 16) & (length <= 60),
+        "gross >60": cor.gross & (length > 60),
+        "all": np.ones_like(cor.gross),
+    }
+
+
+def run(data: Path, which: str, stride: int, quick: bool, weights: list[float], model: str | None,
+        severities: list[str], min_frames: list[float] = (16.0,), log=print) -> dict:
+    enable_compilation_cache()
+    segments = load_segments(data, quick, which)[::stride]
+    log(f"{len(segments)} segments, {sum(s.clean.n_frames for s in segments)} frames")
+    base = RefineConfig()
+    configs = {"default": base}
+    for mf in min_frames:
+        for w in weights:
+            for label, m in (("", "packaged"), *(((f" ({Path(model).name})", model),) if model else ())):
+                term = LearnedPriorTerm(weight=w, min_frames=mf, model=m)
+                configs[f"default + learned_prior {w:g}, min_frames {mf:g}{label}"] = base.replace(terms=(*base.terms, term))
+    out = {}
+    for severity in severities:
+        seeds = [1000 * ALL_SEVERITIES.index(severity) + i for i in range(len(segments))]
+        cors = [synth.corrupt(seg.clean, severity, seed) for seg, seed in zip(segments, seeds)]
+        sums = {m: {k: 0.0 for k in CATEGORIES} for m in ["raw", *configs]}
+        counts = {k: 0 for k in CATEGORIES}
+        cost = {m: {"seconds": 0.0, "frames": 0, "compile_seconds": 0.0} for m in configs}
+        for seg, cor in zip(segments, cors):
+            mk = masks(cor)
+            estimates = {"raw": cor.clip.positions}
+            for name, cfg in configs.items():
+                seen = cost[name].setdefault("_buckets", set())
+                bucket = _bucket(seg.clean.n_frames)
+                t0 = time.perf_counter()
+                r = refine_padded(cor.clip, cfg)
+                dt = time.perf_counter() - t0
+                if bucket in seen:
+                    cost[name]["seconds"] += r.seconds
+                    cost[name]["frames"] += seg.clean.n_frames
+                else:  # the first segment of a bucket compiles its program
+                    seen.add(bucket)
+                    cost[name]["compile_seconds"] += dt
+                estimates[name] = r.positions
+            for name, est in estimates.items():
+                err = joint_errors(est, seg.clean.positions)
+                for k, m in mk.items():
+                    e = err[m]
+                    sums[name][k] += float(np.nansum(e))
+            for k, m in mk.items():
+                counts[k] += int(m.sum())
+        table = {}
+        for name in sums:
+            row = {}
+            for k in CATEGORIES:
+                mm = 1e3 * sums[name][k] / counts[k] if counts[k] else float("nan")
+                row[k] = {"mm": mm, "joint_frames": counts[k]}
+            table[name] = row
+        for name, row in table.items():
+            for k, cell in row.items():
+                raw, dft = table["raw"][k]["mm"], table["default"][k]["mm"]
+                cell["ratio_to_raw"] = cell["mm"] / raw if raw else float("nan")
+                cell["ratio_to_default"] = cell["mm"] / dft if dft else float("nan")
+        for name, c in cost.items():
+            c.pop("_buckets", None)
+            c["ms_per_frame"] = 1e3 * c["seconds"] / c["frames"] if c["frames"] else float("nan")
+        out[severity] = {"table": table, "cost": cost, "seeds": seeds}
+        log(format_table(severity, out[severity]))
+    return {"segments": [{"name": s.name, "frames": s.clean.n_frames} for s in segments], "data_set": which,
+            "stride": stride, "quick": quick, "configs": {n: c.to_dict() for n, c in configs.items()},
+            "results": out, "versions": versions()}
+
+
+def format_table(severity: str, res: dict) -> str:
+    table, cost = res["table"], res["cost"]
+    lines = [f"### {severity}", "",
+             "| method | " + " | ".join(f"{k} mm (/ raw, / default)" for k in CATEGORIES) + " | ms / frame | compile s |",
+             "|---|" + "---:|" * (len(CATEGORIES) + 2)]
+    lines.append("| joint-frames | " + " | ".join(str(table["raw"][k]["joint_frames"]) for k in CATEGORIES) + " | | |")
+    for name, row in table.items():
+        cells = []
+        for k in CATEGORIES:
+            c = row[k]
+            cells.append(f"{c['mm']:.1f}" if name == "raw" else f"{c['mm']:.1f} ({c['ratio_to_raw']:.3f}, {c['ratio_to_default']:.3f})")
+        co = cost.get(name)
+        tail = f" | {co['ms_per_frame']:.2f} | {co['compile_seconds']:.1f} |" if co else " | | |"
+        lines.append(f"| {name} | " + " | ".join(cells) + tail)
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--data", type=Path, default=DEFAULT_DATA)
+    p.add_argument("--set", dest="which", default="mocap_extra", choices=("mocap", "mocap_extra"))
+    p.add_argument("--stride", type=int, default=4)
+    p.add_argument("--quick", action="store_true", help="three 120-frame segments")
+    p.add_argument("--weights", type=float, nargs="+", default=[0.2, 1.0])
+    p.add_argument("--min-frames", type=float, nargs="+", default=[16.0])
+    p.add_argument("--model", default=None, help="another motion prior file, beside the packaged one")
+    p.add_argument("--severities", nargs="+", default=["failures", "moderate"], choices=ALL_SEVERITIES)
+    p.add_argument("--stem", default=None)
+    p.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results")
+    args = p.parse_args(argv)
+    t0 = time.perf_counter()
+    result = run(args.data, args.which, args.stride, args.quick, args.weights, args.model, args.severities, args.min_frames)
+    result["wall_seconds"] = time.perf_counter() - t0
+    command = " ".join(["python benchmarks/learned_prior.py", *(argv if argv is not None else sys.argv[1:])])
+    result["command"] = command
+    stem = args.stem or ("learned_prior_quick" if args.quick else "learned_prior")
+    v = result["versions"]
+    text = "\n".join([
+        "# Learned motion prior on held-out motion capture", "",
+        f"Command: `{command}`  ",
+        f"Wall time: {result['wall_seconds']:.0f} s on {v['cpu_count']} CPU cores (shared); jax {v['jax']}, float64.", "",
+        f"{len(result['segments'])} segments ({sum(s['frames'] for s in result['segments'])} frames at 30 Hz) of "
+        f"`../shared/data/{args.which}`, corrupted as in `benchmarks/accuracy.py`. Mean joint error (mm); in brackets "
+        "the ratio to raw and to the default. Cost: warm refinement time per frame (the first segment of each "
+        "bucket length compiles; its wall time is the compile column).", "",
+        *(format_table(s, r) for s, r in result["results"].items())])
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / f"{stem}.md").write_text(text + "\n")
+    (args.out / f"{stem}.json").write_text(json.dumps(_json_safe(result), indent=1) + "\n")
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

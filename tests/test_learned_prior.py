@@ -1,0 +1,201 @@
+"""The learned motion prior (skeljax/_prior.py): the network, its file format, the energy term."""
+
+import json
+import os
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import skeljax
+from skeljax import LearnedPriorTerm, MotionPrior, RefineConfig, load_motion_prior, synth, train_motion_prior
+from skeljax._errors import InputError
+from skeljax._prior import (
+    FORMAT_VERSION,
+    failure_mask,
+    infill,
+    packaged_prior_path,
+    prepare_training_data,
+    prior_loss,
+    sample_batch,
+    stretch_lengths,
+    window_starts,
+)
+from skeljax._refine import clip_arrays, prepare
+
+
+@pytest.fixture(scope="module")
+def tiny_path(tmp_path_factory):
+    """A small untrained network on the 21-joint Kinect v2 skeleton, saved."""
+    prior = MotionPrior("kinect_v2_21", window=32, channels=16, dilations=(1, 2), key=jax.random.PRNGKey(3))
+    path = tmp_path_factory.mktemp("prior") / "tiny.npz"
+    prior.save(path)
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def clip():
+    return synth.place_in_camera(synth.demo_motion(seconds=1.5, fps=30.0, seed=1))
+
+
+def test_packaged_weights_load_and_match_the_topology():
+    path = packaged_prior_path()
+    assert os.path.getsize(path) < 10e6
+    prior = load_motion_prior(path, "kinect_v2_21")
+    assert prior.joints == skeljax.get_topology("kinect_v2_21").joints and prior.fps == 30.0
+    meta = prior.meta()
+    assert meta["version"] == FORMAT_VERSION and meta["training"]["source"]["repository"]
+    assert LearnedPriorTerm().prior.window == prior.window
+
+
+def test_infill_is_deterministic_and_never_reads_untrusted_positions(tiny_path, clip):
+    prior = load_motion_prior(tiny_path)
+    x = jnp.asarray(clip.positions)
+    rng = np.random.default_rng(0)
+    hidden, _ = failure_mask(rng, clip.n_frames, prior.joints)
+    trusted = jnp.asarray(~hidden)
+    run = jax.jit(lambda x, m: infill(prior, x, m))
+    a, sa = run(x, trusted)
+    b, sb = run(x, trusted)
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(np.asarray(sa), np.asarray(sb))
+    garbage = jnp.where(jnp.asarray(hidden)[..., None], jnp.nan, x)  # untrusted: NaN
+    d, sd = run(garbage, trusted)
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(d))
+    assert np.all(np.isfinite(np.asarray(a))) and np.all(np.asarray(sa) > 0)
+    assert a.shape == x.shape and sa.shape == x.shape[:2]
+
+
+def test_windows_cover_the_clip():
+    assert window_starts(10, 32) == (0,)
+    for n in (32, 33, 63, 64, 100, 257):
+        s = window_starts(n, 32)
+        covered = np.zeros(n, bool)
+        for a in s:
+            covered[a:a + 32] = True
+        assert covered.all() and s[-1] == n - 32
+
+
+def test_infill_is_invariant_to_moving_and_turning_the_person(tiny_path, clip):
+    prior = load_motion_prior(tiny_path)
+    x = np.asarray(clip.positions)
+    trusted = jnp.ones(x.shape[:2], bool)
+    run = jax.jit(lambda x, m: infill(prior, x, m))
+    a, _ = run(jnp.asarray(x), trusted)
+    th = 0.7
+    r = np.array([[np.cos(th), 0, np.sin(th)], [0, 1, 0], [-np.sin(th), 0, np.cos(th)]])
+    shift = np.array([0.3, -0.1, 0.5])
+    b, _ = run(jnp.asarray(x @ r.T + shift), trusted)
+    np.testing.assert_allclose(np.asarray(b), np.asarray(a) @ r.T + shift, atol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def prepared_clip(clip):
+    cor = synth.corrupt(clip, "severe", seed=4)
+    noisy = cor.clip
+    return noisy, eqx.filter_jit(prepare)(clip_arrays(noisy), RefineConfig(), noisy.topology)
+
+
+def test_term_gradient_matches_finite_differences(tiny_path, prepared_clip):
+    _, pr = prepared_clip
+    data = pr.data
+    assert not bool(jnp.all(data.reliable))  # the severe corruption leaves untrusted joints
+    term = LearnedPriorTerm(weight=0.7, model=tiny_path, min_frames=1)
+    x0 = pr.y0[0] + 0.01 * jnp.sin(jnp.arange(pr.y0[0].size).reshape(pr.y0[0].shape))
+    f = jax.jit(lambda x: term.energy((x, pr.y0[1]), data))
+    g = jax.jit(jax.grad(lambda x: term.energy((x, pr.y0[1]), data)))(x0)
+    rng = np.random.default_rng(1)
+    eps = 1e-5
+    d = jnp.asarray(rng.normal(size=(4, *x0.shape)))
+    fd = jax.vmap(lambda v: (f(x0 + eps * v) - f(x0 - eps * v)) / (2 * eps))(d)
+    np.testing.assert_allclose(np.sum(np.asarray(g)[None] * np.asarray(d), axis=(1, 2, 3)), np.asarray(fd), rtol=1e-6, atol=1e-10)
+    assert float(jnp.sum(g**2)) > 0
+    # The curvature hint is the exact Gauss–Newton diagonal (the term is quadratic): e_iᵀ H e_i
+    # by central second differences on the untrusted joint-frames' coordinates and a few others.
+    curv = np.asarray(term.curvature((x0, pr.y0[1]), data))
+    untrusted = np.argwhere(np.asarray(~data.reliable & (data.frame_mask[:, None] > 0)))[:4]
+    picks = [(int(t), int(j), c) for t, j in untrusted for c in (0, 2)] + [(0, 0, 0), (1, 3, 1)]
+    basis = np.zeros((len(picks), *x0.shape))
+    for k, (t, j, c) in enumerate(picks):
+        basis[k, t, j, c] = 1.0
+    h = 1e-3
+    second = jax.vmap(lambda v: (f(x0 + h * v) - 2 * f(x0) + f(x0 - h * v)) / h**2)(jnp.asarray(basis))
+    np.testing.assert_allclose(np.asarray(second) / float(term.weight), [curv[p] for p in picks], rtol=1e-5, atol=1e-8)
+    assert any(curv[p] > 0 for p in picks)
+
+
+def test_term_acts_only_on_untrusted_joint_frames(tiny_path, prepared_clip):
+    _, pr = prepared_clip
+    data = pr.data
+    untrusted = np.asarray(~data.reliable & (data.frame_mask[:, None] > 0))
+    r = np.asarray(LearnedPriorTerm(model=tiny_path, min_frames=1).residuals(pr.y0, data))
+    assert np.all(r[~untrusted] == 0) and np.any(r[untrusted] != 0)
+    # min_frames: only stretches of at least that many untrusted frames (per joint).
+    lengths = synth.run_lengths(untrusted)
+    k = int(np.median(lengths[untrusted])) + 1
+    r = np.asarray(LearnedPriorTerm(model=tiny_path, min_frames=k).residuals(pr.y0, data))
+    active = np.any(r != 0, axis=-1)
+    assert np.any(active) and np.all(untrusted[active] & (lengths[active] >= k))
+
+
+def test_stretch_lengths():
+    trusted = np.array([[1, 0], [0, 0], [0, 1], [1, 1], [0, 0]], bool)
+    np.testing.assert_array_equal(np.asarray(stretch_lengths(jnp.asarray(trusted))),
+                                  [[0, 2], [2, 2], [2, 0], [0, 0], [1, 1]])
+
+
+def test_tiny_training_run_lowers_its_loss(clip):
+    data = prepare_training_data([clip], window=32, placements=1, seed=0)
+    joints = clip.topology.joints
+    batch = sample_batch(np.random.default_rng(5), data, 8, joints)
+    untrained = MotionPrior("kinect_v2_21", window=32, channels=16, dilations=(1, 2), key=jax.random.PRNGKey(0))
+    before = float(prior_loss(untrained, *map(jnp.asarray, batch)))
+    prior, history = train_motion_prior(data, steps=40, batch=8, learning_rate=3e-3, window=32, channels=16,
+                                        dilations=(1, 2), log_every=20, seed=0)
+    after = float(prior_loss(prior, *map(jnp.asarray, batch)))
+    assert after < 0.7 * before and len(history) == 2
+
+
+def test_wrong_topology_or_version_gives_clear_errors(tmp_path, tiny_path, clip):
+    v1 = MotionPrior("kinect_v1", window=16, channels=8, dilations=(1,))
+    v1.save(tmp_path / "v1.npz")
+    with pytest.raises(InputError, match="trained on joints .* not on topology 'kinect_v2_21'"):
+        load_motion_prior(tmp_path / "v1.npz", "kinect_v2_21")
+    term = LearnedPriorTerm(model=str(tmp_path / "v1.npz"))  # a valid file, for another skeleton
+    pr = eqx.filter_jit(prepare)(clip_arrays(clip), RefineConfig(), clip.topology)
+    with pytest.raises(ValueError, match="learned prior .* was trained on joints .* this clip lacks"):
+        term.residuals(pr.y0, pr.data)
+    with np.load(tiny_path) as z:
+        arrays = {k: z[k] for k in z.files}
+    meta = json.loads(str(arrays.pop("meta")))
+    np.savez(tmp_path / "v99.npz", meta=np.asarray(json.dumps({**meta, "version": 99})), **arrays)
+    with pytest.raises(InputError, match="format version 99; this skeljax reads version 1"):
+        load_motion_prior(tmp_path / "v99.npz")
+    np.savez(tmp_path / "other.npz", meta=np.asarray(json.dumps({**meta, "format": "something"})), **arrays)
+    with pytest.raises(InputError, match="not a motion prior file"):
+        load_motion_prior(tmp_path / "other.npz")
+    np.savez(tmp_path / "pose.npz", mean=np.zeros(3))
+    with pytest.raises(InputError, match="not a motion prior file"):
+        LearnedPriorTerm(model=str(tmp_path / "pose.npz"))
+    arrays["leaf_0"] = arrays["leaf_0"][:1]
+    np.savez(tmp_path / "shape.npz", meta=np.asarray(json.dumps(meta)), **arrays)
+    with pytest.raises(InputError, match="array 0 has shape"):
+        load_motion_prior(tmp_path / "shape.npz")
+    with pytest.raises(InputError, match="motion prior not found|cannot read motion prior"):
+        LearnedPriorTerm(model=str(tmp_path / "missing.npz"))
+
+
+def test_config_round_trip_and_weight_by_name(tiny_path):
+    term = LearnedPriorTerm(weight=0.3, model=tiny_path)
+    cfg = RefineConfig().replace(terms=(*RefineConfig().terms, term))
+    d = cfg.to_dict()
+    assert d["terms"][-1] == {"type": "LearnedPriorTerm", "weight": 0.3, "model": tiny_path, "sigma_ref": 0.05,
+                              "sigma_floor": 0.02, "min_frames": 45.0, "name": "learned_prior"}
+    back = RefineConfig.from_json(cfg.to_json())
+    assert back.term("learned_prior").model == tiny_path and float(back.weight("learned_prior")) == 0.3
+    added = RefineConfig(learned_prior=0.25)  # the packaged weights, added by name
+    assert added.term("learned_prior").model == "packaged" and float(added.weight("learned_prior")) == 0.25
+    assert "learned_prior" not in [t.name for t in RefineConfig().terms]
+    assert "learned_prior" not in [t.name for t in RefineConfig.paper().terms]
