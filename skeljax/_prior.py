@@ -376,8 +376,9 @@ class LearnedPriorTerm(AbstractTerm):
     1 where the network expects a `sigma_ref` error). The infill does not depend on the unknowns,
     so the term is quadratic in them.
 
-    **Fields:** `weight` (default 0.1, with `min_frames` 45: the measured best of
-    `benchmarks/learned_prior.py`); `model`: `"packaged"` (the default, the weights shipped with skeljax:
+    **Fields:** `weight` (default 0.05, with `min_frames` 45: on the held-out benchmark of
+    `benchmarks/learned_prior.py` the setting that keeps clean frames within 1 % of the default
+    configuration's error; docs/learned_prior.md); `model`: `"packaged"` (the default, the weights shipped with skeljax:
     Kinect v2 topology, 21 joints; docs/learned_prior.md) or the path of a `MotionPrior.save` file
     (read and checked when the term is built); `sigma_ref`, `sigma_floor` (m); `min_frames`: the
     term acts only inside untrusted stretches (per joint, consecutive untrusted frames) of at
@@ -387,7 +388,7 @@ class LearnedPriorTerm(AbstractTerm):
     and be at the model's frame rate (30 Hz for the packaged one; not checked).
     """
 
-    weight: Float[Array, ""] = eqx.field(default=0.1, converter=_scalar)
+    weight: Float[Array, ""] = eqx.field(default=0.05, converter=_scalar)
     model: str = eqx.field(default=PACKAGED, static=True, converter=_model_name)
     sigma_ref: Float[Array, ""] = eqx.field(default=0.05, converter=_scalar)
     sigma_floor: Float[Array, ""] = eqx.field(default=0.02, converter=_scalar)
