@@ -12,8 +12,8 @@ Strategies (all share one `RefineConfig()`; times after `block_until_ready`):
   (interleaved), and the whole set's is the loop's scaled by that ratio; its cold time is
   `distinct buckets × the loop's compile time per program + warm time` (estimates, labelled so:
   in this process its programs are mostly the loop's already).
-- `refine_batch(strategy="loop")`: clips padded to the length buckets of its default plan
-  (`BucketPlan`: a few buckets, chosen by compile and padding cost), one compiled solve per bucket
+- `refine_batch(strategy="loop")`: each clip padded to its `refine_length` (the default since
+  0.5.12, so that a clip's result does not depend on the batch), one compiled solve per bucket
   shape, called once per clip. The cache directory is a new, empty one, so "cold" compiles.
 - `refine_batch(strategy="threads")`: the loop's solves on 2 threads (one per core).
 - `refine_batch(strategy="vmap")`: one vmapped solve per bucket (chunks of ≤ 64 clips).
@@ -95,7 +95,8 @@ def run_one(dtype: str, n_clips: int, seed: int, quick: bool = False) -> dict:
     import numpy as np
 
     import skeljax
-    from skeljax._batch import BucketPlan, count_compilations, refine_batch
+    from skeljax._batch import count_compilations, refine_batch
+    from skeljax._host import refine_length
     from skeljax._metrics import mean_joint_error
 
     clips, clean = make_clips(n_clips, seed, *((49, 64) if quick else (30, 300)))
@@ -173,8 +174,8 @@ def run_one(dtype: str, n_clips: int, seed: int, quick: bool = False) -> dict:
         r["frames_per_cpu_s_warm"] = frames / r["warm_cpu_s"]
         r["frames_per_s_cold"] = frames / r["cold_s"]
     lengths = [c.n_frames for c in clips]
-    # The buckets refine_batch's default plan chose for the cold runs (nothing stored yet).
-    sizes = BucketPlan().choose(lengths)
+    # The buckets refine_batch used by default: each clip at refine's padded length.
+    sizes = [refine_length(n) for n in lengths]
     buckets = sorted(set(sizes))
     padded = sum(sizes)
     return {

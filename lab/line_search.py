@@ -71,7 +71,7 @@ def _optimum(tmp: Path) -> None:
 def _label(case: str) -> str:
     tree, variant = case.split(":")
     name, _, bits = variant.partition("@")
-    label = f", {name}" if name.startswith("cg=") else LABELS[name]
+    label = f", {name}" if name.startswith(("cg=", "newton=")) else LABELS[name]
     return ("baseline" if tree == "baseline" else "this tree") + label + (", float64" if bits else "")
 
 
@@ -94,6 +94,8 @@ def _case(tmp: Path, variant: str) -> dict:
         config = skeljax.RefineConfig(solver=optx.LBFGS(rtol=1e-6, atol=1e-6))
     elif variant.startswith("cg="):
         config = skeljax.RefineConfig(solver=skeljax.ResolvedLBFGS(rtol=1e-6, atol=1e-6, newton_cg_rtol=float(variant[3:])))
+    elif variant.startswith("newton="):
+        config = skeljax.RefineConfig(solver=skeljax.ResolvedLBFGS(rtol=1e-6, atol=1e-6, newton_steps=int(variant[7:])))
     elif variant == "no_finish":
         config = skeljax.RefineConfig(solver=skeljax.ResolvedLBFGS(rtol=1e-6, atol=1e-6, newton_steps=0))
     else:
@@ -115,7 +117,7 @@ def main(argv=None) -> int:
     p.add_argument("--baseline", type=Path)
     p.add_argument("--rounds", type=int, default=2)
     p.add_argument("--cases", nargs="+", default=list(CASES), help="TREE:VARIANT (TREE baseline or this; "
-                   f"VARIANT one of {sorted(LABELS)} or cg=R, '@64' for float64)")
+                   f"VARIANT one of {sorted(LABELS)}, cg=R or newton=N, '@64' for float64)")
     p.add_argument("--stem", default="line_search")
     p.add_argument("--out", type=Path, default=HERE / "results")
     p.add_argument("--case", help=argparse.SUPPRESS)

@@ -40,6 +40,7 @@ from ._clip import Clip
 from ._config import RefineConfig
 from ._host import MIN_BUCKET as MIN_BUCKET
 from ._host import default_bucket as default_bucket
+from ._host import refine_length
 from ._programs import LISTENER_PROBE
 from ._refine import (
     ClipArrays,
@@ -105,8 +106,9 @@ def ladder(low: int, high: int) -> list[int]:
 
 @dataclasses.dataclass(frozen=True)
 class BucketPlan:
-    """How `refine_batch` chooses its padded lengths: the buckets (a subset of the default ones,
-    `ladder`) that minimise the estimated wall time of the call,
+    """How `refine_batch(plan=...)` (and `skeljax batch --buckets auto`) chooses its padded
+    lengths: the buckets (a subset of the default ones, `ladder`) that minimise the estimated
+    wall time of the call,
 
         compile_seconds · (programs to compile) + load_seconds · (programs in the store)
         + reuse · frame_seconds · Σ_clips (the clip's padded length),
@@ -454,12 +456,14 @@ def refine_batch(
       length).
     - `config`: one `RefineConfig` shared by every clip; default `RefineConfig()`.
     - `bucket_sizes`: padded lengths to use (frames); a clip longer than every given size falls
-      back to `default_bucket`. Default: the buckets `plan` chooses.
-    - `plan`: a `BucketPlan` (default `BucketPlan()`): which of the default buckets (16, 24, 32,
-      48, 64, 96, …) to use, trading programs to compile against padding; used where
-      `bucket_sizes` is not given. `BucketPlan(compile_seconds=0)` puts every clip in the
-      smallest default bucket that holds it (`default_bucket`, the rule before 0.5.3), whatever
-      else is in the batch.
+      back to `default_bucket`. Default: each clip at the length `refine` solves it at
+      (`refine_length`: its default bucket, 16, 24, 32, 48, 64, 96, …), so that a clip's result
+      is `refine`'s, bit for bit with `"loop"` or `"threads"`, whatever else is in the batch.
+    - `plan`: a `BucketPlan`, to choose fewer, longer buckets where compiling would cost more
+      than the padding (a small batch's first run). A clip padded to another length runs
+      another program, and float32 rounding then moves its result: ≤ 0.02 mm on most
+      recordings, up to ≈ 4 mm on a clip with long untrusted stretches at its ends, where the
+      energy is nearly flat (docs/datasets.md, "Same results however they are run").
     - `strategy`: `"loop"` (one compiled solve per clip, per bucket shape), `"threads"` (the same
       solves on `workers` threads at once), `"vmap"` (one vmapped solve per chunk of a bucket,
       batch axis sharded over `devices`), or `"auto"` (`default_strategy()`: threads on a
@@ -511,8 +515,7 @@ def refine_batch(
             stored[bucket] = _program_cached(bucket, clip, config)
         return stored[bucket]
 
-    buckets = _buckets(work, bucket_sizes, BucketPlan() if plan is None else plan,
-                       None if strategy == "vmap" else in_store)
+    buckets = _buckets(work, bucket_sizes, plan, None if strategy == "vmap" else in_store)
     cached = {} if strategy == "vmap" else {key: in_store(key, items[0][1]) for key, items in buckets.items()}
     known = bool(cached) and all(c is not None for c in cached.values())
     _notify(progress, event="start", clips=len(clips), buckets=len(buckets),
@@ -530,17 +533,20 @@ def refine_batch(
     return _at_input_frames(results.items, clips, grids)
 
 
-def _buckets(work: dict[Topology, list[tuple[int, Clip]]], bucket_sizes, plan: BucketPlan,
+def _buckets(work: dict[Topology, list[tuple[int, Clip]]], bucket_sizes, plan: BucketPlan | None,
              in_store: Callable[[tuple[Topology, int], Clip], bool | None] | None,
              ) -> dict[tuple[Topology, int], list[tuple[int, Clip]]]:
     """The clips of each topology (`(index, clip)`, in input order) by bucket: `bucket_sizes`
     where given, else `plan`'s choice, asking `in_store((topology, size), clip)` whether the
-    program store holds a bucket's program (`None`: it holds none of them, as for `"vmap"`)."""
+    program store holds a bucket's program (`None`: it holds none of them, as for `"vmap"`);
+    without a plan, each clip's `refine_length` (the length `refine` solves it at)."""
     buckets: dict[tuple[Topology, int], list[tuple[int, Clip]]] = {}
     for topology, items in work.items():
         lengths = [clip.n_frames for _, clip in items]
         if bucket_sizes:
             sizes = [bucket_length(n, bucket_sizes) for n in lengths]
+        elif plan is None:
+            sizes = [refine_length(n) for n in lengths]
         else:
             shortest = min((clip for _, clip in items), key=lambda c: c.n_frames)  # fits every candidate size
 

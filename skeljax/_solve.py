@@ -354,7 +354,10 @@ class ResolvedLBFGS(optx.AbstractLBFGS):
         iteration stopped: `(y, steps taken, Hessian–vector products)`. A step is taken unless
         it raises the energy by more than 64 ulps (rounding) plus 10⁻⁴ of the decrease its
         quadratic model predicts: near the optimum the energy cannot tell steps apart, far from
-        it (a solve stopped by its step cap) a Newton step can head for a saddle, and is refused."""
+        it (a solve stopped by its step cap) a Newton step can head for a saddle, and is refused.
+        A refused step is halved up to three times (`NEWTON_BACKTRACK`) before it is given up:
+        where an untrusted limb turns about its parent the full step overshoots (measured on an
+        NTU clip: +170 ulps refused, its half taken)."""
         grad = jax.grad(fn)
         taken = jnp.zeros((), jnp.int32)
         products = jnp.zeros((), jnp.int32)
@@ -362,13 +365,26 @@ class ResolvedLBFGS(optx.AbstractLBFGS):
         for _ in range(self.newton_steps):
             g, hvp = jax.linearize(lambda u: grad(u, args), y)
             delta, k = _truncated_cg(hvp, -g, self.newton_cg_rtol, self.newton_cg_max_steps)
-            f1 = fn(y + delta, args)
             slack = 64.0 * jnp.finfo(f0.dtype).eps * jnp.abs(f0)
-            ok = jnp.isfinite(f1) & (f1 - f0 <= 1e-4 * jnp.sum(g * delta) + slack)
+            gd = jnp.sum(g * delta)
+            # The first of the step and its halvings that passes: along a bone the energy is
+            # not quadratic (a joint turning about its parent), and a full step can overshoot.
+            step, ok = jnp.zeros_like(delta), jnp.asarray(False)
+            f_new = f0
+            for t in NEWTON_BACKTRACK:
+                f1 = fn(y + t * delta, args)
+                passes = ~ok & jnp.isfinite(f1) & (f1 - f0 <= 1e-4 * t * gd + slack)
+                step = jnp.where(passes, t * delta, step)
+                f_new = jnp.where(passes, f1, f_new)
+                ok = ok | passes
+            delta = step
             y = jnp.where(ok, y + delta, y)
-            f0 = jnp.where(ok, f1, f0)
+            f0 = jnp.where(ok, f_new, f0)
             taken, products = taken + (ok & jnp.any(delta != 0)).astype(jnp.int32), products + k
         return y, taken, products
+
+
+NEWTON_BACKTRACK = (1.0, 0.5, 0.25, 0.125)  # step fractions `ResolvedLBFGS.finish` tries
 
 
 def _truncated_cg(matvec, b, rtol, max_steps):

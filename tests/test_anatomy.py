@@ -271,8 +271,19 @@ def test_terms_run_through_refine_and_refine_batch(demo, prior):
     data = eqx.filter_jit(prepare)(clip_arrays(clip), base, clip.topology).data
     assert _energy(limit, anat.positions, data) < 0.2 * _energy(limit, pos, data)
     looped = skeljax.refine_batch([clip, clean], with_terms, strategy="loop")
-    vmapped = skeljax.refine_batch([clip, clean], with_terms, strategy="vmap")
     np.testing.assert_allclose(looped[0].positions, anat.positions, atol=1e-6)
+
+
+@pytest.mark.slow  # vmap of this configuration compiles for ≈ 40 s on 2 cores; the loop runs above
+def test_terms_run_through_vmap(demo, prior):
+    clean = synth.place_in_camera(demo.frames(slice(0, 32)), distance=2.5, height=0.9)
+    pos = np.asarray(clean.positions).copy()
+    pos[6:26] = _bend(pos[6:26], "ShoulderLeft", "ElbowLeft", "WristLeft", -50.0)
+    clip = clean.replace(positions=pos)
+    base = RefineConfig(rtol=1e-8, atol=1e-8, fill=False)
+    with_terms = base.replace(terms=(*base.terms, *_terms(prior)))
+    looped = skeljax.refine_batch([clip, clean], with_terms, strategy="loop")
+    vmapped = skeljax.refine_batch([clip, clean], with_terms, strategy="vmap")
     for a, b in zip(looped, vmapped):
         np.testing.assert_allclose(a.positions, b.positions, atol=1e-6)
 

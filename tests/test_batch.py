@@ -230,6 +230,34 @@ def test_loop_equals_single_refine_padding_and_topologies(data):
     assert [type(t) for t in threaded] == [type(r) for r in results]
 
 
+def test_a_clips_result_does_not_depend_on_the_rest_of_the_batch(data):
+    """Issue 36: by default every clip runs at `refine`'s padded length, so its result is
+    `refine`'s bit for bit, alone or among longer and shorter clips, in any order, looped or on
+    threads; a `BucketPlan` or explicit sizes may pad it longer (another program: solver
+    rounding, here within TOL)."""
+    clips, single = data
+    longer = demo(10, frames=60)[1]  # bucket 64: before 0.5.12 a small batch padded everything to it
+    shorter = [demo(11)[1].frames(slice(0, 37)), clips[3]]
+    rng = np.random.default_rng(36)
+    for trial in range(3):
+        pool = [(i, clips[i]) for i in range(3)] + [(None, c) for c in [longer, *shorter]]
+        picked = [pool[k] for k in rng.permutation(len(pool))[: rng.integers(3, len(pool) + 1)]]
+        if not any(i is not None for i, _ in picked):
+            picked.append((0, clips[0]))
+        strategy = ("loop", "threads")[trial % 2]
+        results = refine_batch([c for _, c in picked], TIGHT, strategy=strategy)
+        for (i, _), r in zip(picked, results):
+            if i is not None:
+                np.testing.assert_array_equal(r.positions, single[i].positions)
+    # Random plans and sizes pad the 48-frame clips to 64 frames or not: another program, the
+    # same optimum to the solver's precision.
+    for plan_seed in range(2):
+        sizes = sorted(set(rng.choice([48, 64], size=rng.integers(1, 3)).tolist()))
+        out = refine_batch([clips[0], longer], TIGHT, bucket_sizes=sizes if plan_seed else None,
+                           plan=None if plan_seed else BucketPlan(compile_seconds=float(rng.uniform(1, 20))))
+        np.testing.assert_allclose(out[0].positions, single[0].positions, rtol=0, atol=TOL)
+
+
 def test_threads_start_every_buckets_first_solve_at_once(data):
     """With threads the buckets' first solves (which compile their programs) run side by side: the
     first bucket's callback waits for the second bucket to start, which it could not if they ran
@@ -430,15 +458,15 @@ def test_batch_command_other_format_progress_and_usage_errors(tmp_path, data, ca
 def test_batch_command_bucket_arguments():
     from skeljax._cli.batch import batch_arguments, parse_buckets
 
-    assert parse_buckets(None) == parse_buckets("auto") == parse_buckets(" AUTO ") == "auto"
-    assert parse_buckets("ladder") == "ladder" and parse_buckets("96, 192,384") == (96, 192, 384)
+    assert parse_buckets("auto") == parse_buckets(" AUTO ") == "auto"
+    # The default: each clip at refine's length, so a file's result does not depend on the run.
+    assert parse_buckets(None) == parse_buckets("ladder") == "ladder" and parse_buckets("96, 192,384") == (96, 192, 384)
     assert parse_buckets([64, 128]) == (64, 128)
     assert batch_arguments((64, 128), 5.0) == {"bucket_sizes": [64, 128]}
     # Each chunk of a long run counts the files still to come (the programs it compiles serve them).
     assert batch_arguments("auto", 40.0) == {"plan": BucketPlan(reuse=40.0)}
     assert batch_arguments("auto", 0.2) == {"plan": BucketPlan(reuse=1.0)}
-    plan = batch_arguments("ladder", 1.0)["plan"]
-    assert plan.choose([20, 70, 300]) == [default_bucket(n) for n in (20, 70, 300)]
+    assert batch_arguments("ladder", 1.0) == {}  # refine_batch's default: refine_length per clip
 
 
 def test_batch_command_keeps_a_result_that_ran_out_of_steps(tmp_path, data, monkeypatch):

@@ -197,11 +197,12 @@ def run_batch(
     - `topology`, `input_format`: passed to `skeljax.read`.
     - `config`: a `RefineConfig` (default `RefineConfig()`); `strategy`: as in `refine_batch`.
     - `progress`: print a status line on stderr; `out`: where the summary goes (default stdout).
-    - `buckets`: the padded lengths (`--buckets`): `None` or `"auto"` (`BucketPlan`: fewer,
-      longer buckets for a small run, every default bucket for a large one; each chunk's choice
-      counts the files still to come, which the programs it compiles will serve too), `"ladder"`
-      (every clip in the smallest default bucket that holds it, whatever else the run holds), or
-      a sequence of frame counts.
+    - `buckets`: the padded lengths (`--buckets`): `None` or `"ladder"` (every clip in the
+      smallest default bucket that holds it, the length `skeljax refine` solves it at: a file's
+      result is `refine`'s whatever else the run holds), `"auto"` (`BucketPlan`: fewer, longer
+      buckets for a small run, every default bucket for a large one; each chunk's choice counts
+      the files still to come, which the programs it compiles will serve too; a clip padded
+      longer than `refine` pads it moves by float32 rounding), or a sequence of frame counts.
     - `units`: a TRC output's marker units, `"mm"` (`None`: the writer's default, mm) or `"m"`
       (`--units`); an `InputError` for another value or another output format.
     - `dask`: run on a Dask cluster instead (`local:N`, `tcp://HOST:PORT`, a scheduler file, or
@@ -627,7 +628,7 @@ def parse_buckets(value) -> str | tuple[int, ...]:
     from .._errors import InputError
 
     if value is None:
-        return "auto"
+        return "ladder"
     if isinstance(value, str):
         text = value.strip().lower()
         if text in ("auto", "ladder"):
@@ -649,11 +650,11 @@ def batch_arguments(buckets, reuse: float) -> dict:
     times over this call's programs will serve clips like these (`BucketPlan.reuse`)."""
     from .._batch import BucketPlan
 
-    if buckets == "ladder":
-        return {"plan": BucketPlan(compile_seconds=0.0, load_seconds=0.0)}
+    if buckets == "auto":
+        return {"plan": BucketPlan(reuse=max(1.0, float(reuse)))}
     if isinstance(buckets, tuple):
         return {"bucket_sizes": list(buckets)}
-    return {"plan": BucketPlan(reuse=max(1.0, float(reuse)))}
+    return {}  # "ladder": each clip at the length `skeljax refine` solves it at
 
 
 def _refine_files(pending, targets, fmt, config, strategy, report: BatchReport, progress=None,
@@ -774,11 +775,12 @@ def register_parser(subparsers) -> None:
     p.add_argument("--input-format", help="input format (default: detected per file)")
     p.add_argument("--topology", help="reduce or map inputs to this topology (e.g. kinect_v2_21)")
     p.add_argument("--batch-size", type=int, default=64, help="clips per refine_batch call (default 64)")
-    p.add_argument("--buckets", default="auto", metavar="auto|ladder|N,N,…",
-                   help="padded clip lengths: auto (default: fewer, longer buckets for a small run, where "
-                        "compiling would cost more than the padding), ladder (each clip in the smallest of "
-                        "16, 24, 32, 48, 64, 96, … frames that holds it, whatever else the run holds), or "
-                        "frame counts such as 96,192,384")
+    p.add_argument("--buckets", default="ladder", metavar="auto|ladder|N,N,…",
+                   help="padded clip lengths: ladder (default: each clip in the smallest of 16, 24, 32, 48, "
+                        "64, 96, … frames that holds it, as skeljax refine solves it, so a file's result does "
+                        "not depend on the other files), auto (fewer, longer buckets for a small run, where "
+                        "compiling would cost more than the padding; results then move by float32 rounding "
+                        "with the run's other files), or frame counts such as 96,192,384")
     p.add_argument("--overwrite", action="store_true", help="refine again where an output exists")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress line")
     p.add_argument("--dask", metavar="CLUSTER",
