@@ -281,42 +281,47 @@ class BlockHoldout(AbstractDistanceCriterion):
         return ("block_holdout", self.fraction, self.block)
 
 
-class BoneVariance(AbstractCriterion):
+class _AbstractReportCriterion(AbstractCriterion):
+    """Report only (`selects` False): one number per lane (`_per_lane`), averaged over clips,
+    computed on whatever the selecting criterion refines (no solves of its own)."""
+
+    selects: ClassVar[bool] = False
+
+    def share_key(self):
+        return None
+
+    @abc.abstractmethod
+    def _per_lane(self, lanes: Lanes) -> np.ndarray:
+        """The number per lane, `[L]`."""
+
+    def statistics(self, lanes):
+        return np.stack([self._per_lane(lanes), np.ones(lanes.positions.shape[0])], axis=-1)
+
+    def value(self, stats):
+        return stats[..., 0] / stats[..., 1]
+
+
+class BoneVariance(_AbstractReportCriterion):
     """`"bone_variance"` (report only): the paper's Fig. 11 number, the sum over bones of the
     variance over frames of the refined bone length (m²), averaged over clips. It falls as λ2/λ1
     grows (rigid bones), so minimising it always picks the largest ratio."""
 
     name: ClassVar[str] = "bone_variance"
-    selects: ClassVar[bool] = False
     unit: ClassVar[str] = "m²"
 
-    def share_key(self):
-        return None  # computed on whatever the selecting criterion refines (no solves of its own)
-
-    def statistics(self, lanes):
-        return np.stack([_bone_variance(lanes.positions, lanes.frame_mask, lanes.topology),
-                         np.ones(lanes.positions.shape[0])], axis=-1)
-
-    def value(self, stats):
-        return stats[..., 0] / stats[..., 1]
+    def _per_lane(self, lanes):
+        return _bone_variance(lanes.positions, lanes.frame_mask, lanes.topology)
 
 
-class EnergyPerFrame(AbstractCriterion):
+class EnergyPerFrame(_AbstractReportCriterion):
     """`"energy"` (report only): eq. 9 at the solution per frame, at the point's own weights. It
     scales with the weights: not comparable across grid points as a measure of quality."""
 
     name: ClassVar[str] = "energy"
-    selects: ClassVar[bool] = False
     unit: ClassVar[str] = ""
 
-    def share_key(self):
-        return None  # computed on whatever the selecting criterion refines (no solves of its own)
-
-    def statistics(self, lanes):
-        return np.stack([lanes.energy / lanes.frame_mask.sum(axis=1), np.ones(lanes.positions.shape[0])], axis=-1)
-
-    def value(self, stats):
-        return stats[..., 0] / stats[..., 1]
+    def _per_lane(self, lanes):
+        return lanes.energy / lanes.frame_mask.sum(axis=1)
 
 
 def _bone_variance(positions: np.ndarray, frame_mask: np.ndarray, topology: Topology) -> np.ndarray:

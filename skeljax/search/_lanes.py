@@ -24,6 +24,16 @@ from ._criteria import AbstractCriterion, Lanes
 from ._influence import _probed, _probed_lanes, influence_probes
 
 
+def _each(fn: Callable, items: Sequence, threads: bool) -> list:
+    """`[fn(x) for x in items]`; with `threads` (and two or more items) the first alone, so that it
+    compiles the program once, then the rest on one thread per CPU core."""
+    if not threads or len(items) < 2:
+        return [fn(x) for x in items]
+    first = fn(items[0])
+    with ThreadPoolExecutor(max_workers=cpu_workers()) as pool:
+        return [first, *pool.map(fn, items[1:])]
+
+
 def _reference_positions(ref, clip: Clip, i: int) -> np.ndarray:
     pos = np.asarray(ref.positions if isinstance(ref, Clip) else ref, dtype=np.float64)
     if pos.shape != clip.positions.shape:
@@ -106,13 +116,7 @@ def _solve_chunk(lane_arrays, configs, lane_probes, sl: slice, topology, devices
         solved(1)
         return out
 
-    ks = range(sl.start, sl.stop)
-    if strategy == "threads" and len(ks) > 1:
-        first = solve(ks[0])  # compiles once, then the rest in parallel
-        with ThreadPoolExecutor(max_workers=cpu_workers()) as pool:
-            outs = [first, *pool.map(solve, ks[1:])]
-    else:
-        outs = [solve(k) for k in ks]
+    outs = _each(solve, range(sl.start, sl.stop), threads=strategy == "threads")
     out = jax.tree.map(lambda *xs: np.stack(xs), *[o for o, _ in outs])
     return out, (None if lane_probes is None else np.stack([d for _, d in outs]))
 

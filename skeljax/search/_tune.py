@@ -9,14 +9,13 @@ import dataclasses
 import math
 import time
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._batch import bucket_length, cpu_workers
+from .._batch import bucket_length
 from .._clip import Clip
 from .._config import WEIGHT_ALIASES, RefineConfig
 from .._refine import ClipArrays, refine_arrays
@@ -25,7 +24,7 @@ from .._trust import safe_norm
 from ._bracket import Bracket
 from ._criteria import DEFAULT_HOLDOUT_FRACTION, AbstractDistanceCriterion, Scored
 from ._grid import GridResult, weight_grid
-from ._lanes import _on_time_grid, _pad_target, _reference_positions
+from ._lanes import _each, _on_time_grid, _pad_target, _reference_positions
 from ._names import as_criterion
 
 
@@ -95,12 +94,7 @@ def criterion_and_grad(
         value, grads, ok = _error_value_and_grad(config, arrays, t.astype(arrays.positions.dtype), m, s.input.topology)
         return float(value), int(m.sum()), bool(ok), jax.device_get(grads)
 
-    if strategy == "threads" and len(scored) > 1:
-        first = one(scored[0])  # compiles once, then the rest in parallel
-        with ThreadPoolExecutor(max_workers=cpu_workers()) as pool:
-            outs = [first, *pool.map(one, scored[1:])]
-    else:
-        outs = [one(s) for s in scored]
+    outs = _each(one, scored, threads=strategy == "threads")
     total = sum(o[0] for o in outs)
     count = sum(o[1] for o in outs)
     all_ok = all(o[2] for o in outs)
