@@ -255,16 +255,21 @@ weight = 1e-4
     assert RefineConfig.from_dict(lim.to_dict()).term("joint_limits").max_flexion_deg == 150.0
 
 
-def test_terms_run_through_refine_and_refine_batch(demo, prior):
-    # Observations with a bent-back left elbow for 20 frames: the joint-limit term straightens it.
-    # 32 frames = a bucket length: `refine` and the batch loop share one compiled program.
+def _bent_elbow(demo, prior):
+    """A clean 32-frame clip, the same with a bent-back left elbow for 20 frames (which the
+    joint-limit term straightens), the base config and that config with the anatomical terms.
+    32 frames = a bucket length: `refine` and the batch loop share one compiled program; the
+    fill is not under test here, and under vmap it compiles for minutes on 2 cores."""
     clean = synth.place_in_camera(demo.frames(slice(0, 32)), distance=2.5, height=0.9)
     pos = np.asarray(clean.positions).copy()
     pos[6:26] = _bend(pos[6:26], "ShoulderLeft", "ElbowLeft", "WristLeft", -50.0)
-    clip = clean.replace(positions=pos)
-    # The fill is not under test here, and under vmap it compiles for minutes on 2 cores.
     base = RefineConfig(rtol=1e-8, atol=1e-8, fill=False)
-    with_terms = base.replace(terms=(*base.terms, *_terms(prior)))
+    return clean, clean.replace(positions=pos), base, base.replace(terms=(*base.terms, *_terms(prior)))
+
+
+def test_terms_run_through_refine_and_refine_batch(demo, prior):
+    clean, clip, base, with_terms = _bent_elbow(demo, prior)
+    pos = np.asarray(clip.positions)
     anat = skeljax.refine(clip, with_terms)
     assert anat.converged and {"joint_limits", "torso", "pose_prior"} <= set(anat.term_values)
     limit = JointLimitTerm()
@@ -276,12 +281,7 @@ def test_terms_run_through_refine_and_refine_batch(demo, prior):
 
 @pytest.mark.slow  # vmap of this configuration compiles for ≈ 40 s on 2 cores; the loop runs above
 def test_terms_run_through_vmap(demo, prior):
-    clean = synth.place_in_camera(demo.frames(slice(0, 32)), distance=2.5, height=0.9)
-    pos = np.asarray(clean.positions).copy()
-    pos[6:26] = _bend(pos[6:26], "ShoulderLeft", "ElbowLeft", "WristLeft", -50.0)
-    clip = clean.replace(positions=pos)
-    base = RefineConfig(rtol=1e-8, atol=1e-8, fill=False)
-    with_terms = base.replace(terms=(*base.terms, *_terms(prior)))
+    clean, clip, _, with_terms = _bent_elbow(demo, prior)
     looped = skeljax.refine_batch([clip, clean], with_terms, strategy="loop")
     vmapped = skeljax.refine_batch([clip, clean], with_terms, strategy="vmap")
     for a, b in zip(looped, vmapped):
