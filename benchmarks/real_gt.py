@@ -405,6 +405,8 @@ def score(trials: list[Trial], results: list[dict], configs: list[str]) -> dict:
             "clean_mm": _mean_mm(np.concatenate([e[~t.gross] for t, e in zip(trials, errs)])),
             "per_subject_mm": {s: _mean_mm(np.concatenate([e.ravel() for t, e in zip(trials, errs) if t.subject == s]))
                                for s in table["subjects"]},
+            "per_subject_gross_mm": {s: _mean_mm(np.concatenate([e[t.gross] for t, e in zip(trials, errs)
+                                                                 if t.subject == s])) for s in table["subjects"]},
             "per_trial_mm": {t.name: _mean_mm(e) for t, e in zip(trials, errs)},
             "well_aligned_mm": _mean_mm(np.concatenate(
                 [e.ravel() for t, e in zip(trials, errs) if t.lag_corr >= WELL_ALIGNED] or [np.full(1, np.nan)])),
@@ -420,6 +422,10 @@ def score(trials: list[Trial], results: list[dict], configs: list[str]) -> dict:
             for m in methods:
                 e = np.concatenate([t.errors(r[m]["positions"])[k] for t, r, k in zip(trials, results, masks)])
                 entry[m] = _mean_mm(e)
+                entry.setdefault("per_subject_mm", {})[m] = {
+                    sub: _mean_mm(np.concatenate([t.errors(r[m]["positions"])[k]
+                                                  for t, r, k in zip(trials, results, masks) if t.subject == sub]))
+                    for sub in table["subjects"]}
             if what == "swapped" and n:
                 # A repaired joint-frame is a true swap where the raw reading is > 50 mm closer to
                 # the partner's target than to its own.
@@ -450,12 +456,20 @@ def format_tables(table: dict, configs: list[str]) -> str:
              f"lag r ≥ {WELL_ALIGNED}: mm (× raw) | " + " | ".join(f"subject {s}" for s in table["subjects"]) + " |",
              "|---|---:|---:|---:|---:|---:|---:|" + "---:|" * len(table["subjects"])]
     raw_gross = methods["raw"]["gross_mm"]
+    raw_row_gross = methods["raw"]["per_subject_gross_mm"]
     for m, row in methods.items():
         lines.append(
             f"| {m} | {row['mpjpe_mm']:.1f} | {row['mpjpe_mm'] / raw:.3f} | {row['mpjpe_mm'] / best_filter:.3f} | "
             f"{row['gross_mm']:.1f} ({row['gross_mm'] / raw_gross:.2f}) | {row['clean_mm']:.1f} | "
             f"{row['well_aligned_mm']:.1f} ({row['well_aligned_mm'] / methods['raw']['well_aligned_mm']:.3f}) | "
             + " | ".join(f"{row['per_subject_mm'][s]:.1f}" for s in table["subjects"]) + " |")
+    lines += ["", "Per subject on raw > 100 mm joint-frames (mm, × raw):", "",
+              "| method | " + " | ".join(f"subject {s}" for s in table["subjects"]) + " |",
+              "|---|" + "---:|" * len(table["subjects"])]
+    for m, row in methods.items():
+        g = row["per_subject_gross_mm"]
+        lines.append(f"| {m} | " + " | ".join(f"{g[s]:.1f} ({g[s] / raw_row_gross[s]:.3f})" for s in table["subjects"])
+                     + " |")
     lines += ["", "Per joint (mm):", "",
               "| method | " + " | ".join(table["joints"]) + " |", "|---|" + "---:|" * len(table["joints"])]
     for m, row in methods.items():
@@ -472,6 +486,10 @@ def format_tables(table: dict, configs: list[str]) -> str:
             extra = f", precision {e['precision']:.2f}" if "precision" in e else ""
             lines += ["", f"On the {e['joint_frames']} joint-frames {c} {what} ({100 * e['fraction']:.1f} %{extra}): "
                       + ", ".join(f"{m} {e[m]:.1f}" for m in methods) + " mm"]
+            if what == "flagged":
+                lines += ["", "  per subject (mm): " + "; ".join(
+                    f"subject {s}: raw {e['per_subject_mm']['raw'][s]:.1f}, "
+                    + ", ".join(f"{k} {e['per_subject_mm'][k][s]:.1f}" for k in configs) for s in table["subjects"])]
     lines += ["", f"Raw joint-frames > 50 mm closer to the mirror partner's target: "
               f"{100 * table['raw_true_swap_fraction']:.2f} %.", "",
               "Alignment (its uncertainty: lag correlation; the offsets' fold-to-fold difference; raw error with "

@@ -5,7 +5,9 @@ where it went; how people move does. `MotionPrior` is a dilated temporal convolu
 (equinox) that reads a window of `window` frames of a skeleton together with a mask of the
 joint-frames it may trust, and returns, for every joint-frame, a position and a standard
 deviation (its confidence). `LearnedPriorTerm` puts it into the energy: it pulls the untrusted
-joints towards the network's infill, weighted by that confidence.
+joints towards the network's infill, weighted by that confidence. Clips of other topologies
+(Kinect v1, Azure Kinect, NuiTrack) are mapped onto the model's joints by name
+(`model_joint_map`); model joints a clip lacks are fed untrusted and infilled, never pulled on.
 
 **Normalisation** (`normalise_window`): per window, positions are taken relative to the mean
 trusted root (`SpineBase`) position and rotated about the vertical (`+y`, camera coordinates as
@@ -360,6 +362,69 @@ def stretch_lengths(trusted: Bool[Array, "frames joints"]) -> Int[Array, "frames
     return jnp.where(trusted, 0, nxt - prev - 1)
 
 
+# Other topologies onto the model's, by joint name: per preset, its names that differ from
+# Kinect v2's (the rest match by name). A table applies to a clip that has its root joint.
+# Kinect v1 is `skeljax._opensim.KINECT_V1` (HipCenter → SpineBase, Spine → SpineMid,
+# ShoulderCenter → SpineShoulder; no Neck). Azure Kinect: PELVIS, SPINE_NAVEL, SPINE_CHEST, NECK,
+# HEAD and the limbs by name (its clavicles, hand tips, thumbs and face joints are not mapped).
+# NuiTrack: Waist, Torso, its Neck (at the neck base, where its collars are) onto SpineShoulder,
+# Head and the limbs (no Neck, no feet).
+_AZURE_TO_V2 = {"PELVIS": "SpineBase", "SPINE_NAVEL": "SpineMid", "SPINE_CHEST": "SpineShoulder", "NECK": "Neck",
+                "HEAD": "Head", **{f"{a.upper()}_{s.upper()}": f"{a}{s}" for s in ("Left", "Right")
+                                   for a in ("Shoulder", "Elbow", "Wrist", "Hand", "Hip", "Knee", "Ankle", "Foot")}}
+_NUITRACK_TO_V2 = {"Waist": "SpineBase", "Torso": "SpineMid", "Neck": "SpineShoulder",
+                   **{f"{s}{a}": f"{a}{s}" for s in ("Left", "Right")
+                      for a in ("Shoulder", "Elbow", "Wrist", "Hand", "Hip", "Knee", "Ankle")}}
+
+
+def _alias_tables() -> tuple[dict[str, str], ...]:
+    from ._opensim import KINECT_V1
+
+    return (dict(KINECT_V1), _AZURE_TO_V2, _NUITRACK_TO_V2)
+
+
+def _canonical(joints: tuple[str, ...]) -> tuple[str, ...]:
+    """The joints' Kinect v2 names: renamed by the table whose root (the name it maps onto
+    SpineBase) the joints hold, else as they are."""
+    for table in _alias_tables():
+        root = next(k for k, v in table.items() if v == "SpineBase")
+        if root in joints:
+            return tuple(table.get(n, n) for n in joints)
+    return tuple(joints)
+
+
+MIN_MAPPED = 2 / 3  # of the model's joints a clip must have (by name, after mapping)
+
+
+@functools.cache
+def model_joint_map(model_joints: tuple[str, ...], clip_joints: tuple[str, ...], model: str = "") -> np.ndarray:
+    """Per model joint, the index of the clip joint it is (int `[model_joints]`; −1 where the clip
+    has none): matched by name after renaming both to Kinect v2's names (`_canonical`: Kinect v1,
+    Azure Kinect and NuiTrack presets); the identity for a clip of the model's own topology, and a
+    prefix for a superset of it (Kinect v2's 25 joints for the 21-joint model). Static: derived
+    from the names alone, so it is fixed at trace time.
+
+    Raises `ValueError` where the clip lacks the model's root (its first joint, `SpineBase` for
+    the packaged model) or has fewer than `MIN_MAPPED` of its joints.
+    """
+    index: dict[str, int] = {}
+    for i, n in enumerate(_canonical(clip_joints)):
+        index.setdefault(n, i)
+    canon = _canonical(model_joints)
+    cols = np.asarray([index.get(n, -1) for n in canon], dtype=np.intp)
+    missing = [model_joints[k] for k in np.flatnonzero(cols < 0)]
+    root = model_joints[0]
+    if cols[0] < 0 or np.mean(cols >= 0) < MIN_MAPPED:
+        why = (f"its root {root!r} has no counterpart" if cols[0] < 0 else
+               f"only {int(np.sum(cols >= 0))} of its {len(model_joints)} joints have one (at least "
+               f"{int(np.ceil(MIN_MAPPED * len(model_joints)))} are needed)")
+        raise ValueError(f"learned prior {model!r} was trained on joints {list(model_joints)}; this clip lacks "
+                         f"{missing} (joints {list(clip_joints)}; mapped by name, Kinect v1, Azure Kinect and "
+                         f"NuiTrack names included): {why}. Train one on this topology (skeljax.train_motion_prior)")
+    cols.setflags(write=False)
+    return cols
+
+
 def _model_name(value: Any) -> str:
     if isinstance(value, MotionPrior):
         raise TypeError("LearnedPriorTerm(model=...) takes a path or 'packaged' (save the MotionPrior first), "
@@ -383,9 +448,14 @@ class LearnedPriorTerm(AbstractTerm):
     (read and checked when the term is built); `sigma_ref`, `sigma_floor` (m); `min_frames`: the
     term acts only inside untrusted stretches (per joint, consecutive untrusted frames) of at
     least this many frames (an array leaf, like the weight: variants share one program); shorter
-    ones are left to the other terms, which fill them better (docs/learned_prior.md). The clip must have
-    the model's joints (by name; extra joints, such as Kinect v2's hand tips, get no residual)
-    and be at the model's frame rate (30 Hz for the packaged one; not checked).
+    ones are left to the other terms, which fill them better (docs/learned_prior.md). The clip's joints
+    are mapped onto the model's by name (`model_joint_map`: Kinect v1's HipCenter, Spine and
+    ShoulderCenter onto SpineBase, SpineMid and SpineShoulder, Azure Kinect's and NuiTrack's
+    names likewise); a model joint the clip lacks (Kinect v1's Neck) goes into the network
+    untrusted, is infilled and gets no residual, and clip joints the model lacks (Kinect v2's
+    hand tips) get none either. A clip without the model's root or with fewer than 2/3 of its
+    joints raises `ValueError`. The clip must be at the model's frame rate (30 Hz for the
+    packaged one; not checked).
     """
 
     weight: Float[Array, ""] = eqx.field(default=0.05, converter=_scalar)
@@ -407,38 +477,42 @@ class LearnedPriorTerm(AbstractTerm):
         return get_motion_prior(self.model)
 
     def _columns(self, data: EnergyArgs) -> np.ndarray:
-        names = tuple(data.joint_names)
-        index = {n: i for i, n in enumerate(names)}
-        missing = [j for j in self.prior.joints if j not in index]
-        if missing:
-            raise ValueError(f"learned prior {self.model!r} was trained on joints {list(self.prior.joints)}; "
-                             f"this clip lacks {missing} (joints {list(names)}): train one on this topology "
-                             "(skeljax.train_motion_prior)")
-        return np.asarray([index[j] for j in self.prior.joints])
+        """Per model joint, the clip's column (`model_joint_map`; −1 where the clip lacks it)."""
+        return model_joint_map(self.prior.joints, tuple(data.joint_names), self.model)
 
     def target(self, data: EnergyArgs) -> tuple[Float[Array, "frames model_joints 3"], Float[Array, "frames model_joints"], np.ndarray]:
-        """The infill `q`, the confidence `c` (both on the model's joints, gradient-free) and the
-        clip's columns of the model's joints."""
+        """The infill `q`, the confidence `c` (both on the model's joints, gradient-free) and, per
+        model joint, the clip's column (−1 where the clip lacks the joint: it goes in untrusted,
+        so the network infills it, and gets no residual)."""
         cols = self._columns(data)
-        trusted = (data.reliable & data.valid)[:, cols] & (data.frame_mask[:, None] > 0)
-        q, sigma = infill(self.prior, jax.lax.stop_gradient(data.observed[:, cols]), trusted)
+        have = cols >= 0
+        take = np.where(have, cols, 0)
+        trusted = ((data.reliable & data.valid)[:, take] & (data.frame_mask[:, None] > 0)) & jnp.asarray(have)[None, :]
+        q, sigma = infill(self.prior, jax.lax.stop_gradient(data.observed[:, take]), trusted)
         c = (self.sigma_ref / jnp.maximum(sigma, self.sigma_floor)) ** 2
         return jax.lax.stop_gradient(q), jax.lax.stop_gradient(c), cols
 
-    def _mask(self, data: EnergyArgs, cols: np.ndarray) -> Float[Array, "frames model_joints"]:
-        """1 on the untrusted joint-frames in untrusted stretches of ≥ `min_frames` frames."""
+    def _mask(self, data: EnergyArgs, cols: np.ndarray) -> Float[Array, "frames mapped"]:
+        """1 on the untrusted joint-frames in untrusted stretches of ≥ `min_frames` frames, on the
+        clip's columns `cols` (the mapped model joints, in the model's order)."""
         trusted = data.reliable[:, cols] | (data.frame_mask[:, None] <= 0)
         long = stretch_lengths(trusted) >= self.min_frames
         untrusted = (~trusted & long).astype(data.observed.dtype)
         return data.frame_mask[:, None] * untrusted
 
-    def residuals(self, y, data):
+    def _mapped(self, data: EnergyArgs):
+        """`q`, `c` `[frames, mapped]` on the model joints the clip has and their clip columns."""
         q, c, cols = self.target(data)
+        keep = np.flatnonzero(cols >= 0)
+        return q[:, keep], c[:, keep], cols[keep]
+
+    def residuals(self, y, data):
+        q, c, cols = self._mapped(data)
         w = self._mask(data, cols) * c
         return jnp.sqrt(w)[..., None] * (y[0][:, cols] - q.astype(y[0].dtype))
 
     def curvature(self, y, data):
-        q, c, cols = self.target(data)
+        q, c, cols = self._mapped(data)
         w = self._mask(data, cols) * c
         return jnp.zeros_like(y[0]).at[:, cols].set(2.0 * jnp.broadcast_to(w[..., None], (*w.shape, 3)))
 

@@ -16,6 +16,7 @@ from skeljax._prior import (
     FORMAT_VERSION,
     failure_mask,
     infill,
+    model_joint_map,
     packaged_prior_path,
     prepare_training_data,
     prior_loss,
@@ -163,10 +164,13 @@ def test_wrong_topology_or_version_gives_clear_errors(tmp_path, tiny_path, clip)
     v1.save(tmp_path / "v1.npz")
     with pytest.raises(InputError, match="trained on joints .* not on topology 'kinect_v2_21'"):
         load_motion_prior(tmp_path / "v1.npz", "kinect_v2_21")
-    term = LearnedPriorTerm(model=str(tmp_path / "v1.npz"))  # a valid file, for another skeleton
-    pr = eqx.filter_jit(prepare)(clip_arrays(clip), RefineConfig(), clip.topology)
-    with pytest.raises(ValueError, match="learned prior .* was trained on joints .* this clip lacks"):
-        term.residuals(pr.y0, pr.data)
+    # A valid file for a skeleton the clip cannot be mapped onto: too few joints, or no root.
+    upper = clip.to_topology(clip.topology.subset(clip.topology.joints[:12], name="upper_body"))
+    pr = eqx.filter_jit(prepare)(clip_arrays(upper), RefineConfig(), upper.topology)
+    with pytest.raises(ValueError, match="learned prior .* was trained on joints .* this clip lacks .* only 12 of its 21"):
+        LearnedPriorTerm(model=tiny_path).residuals(pr.y0, pr.data)
+    with pytest.raises(ValueError, match="this clip lacks .* its root 'SpineBase' has no counterpart"):
+        model_joint_map(clip.topology.joints, tuple(f"j{i}" for i in range(21)))
     with np.load(tiny_path) as z:
         arrays = {k: z[k] for k in z.files}
     meta = json.loads(str(arrays.pop("meta")))
@@ -199,3 +203,52 @@ def test_config_round_trip_and_weight_by_name(tiny_path):
     assert added.term("learned_prior").model == "packaged" and float(added.weight("learned_prior")) == 0.25
     assert "learned_prior" not in [t.name for t in RefineConfig().terms]
     assert "learned_prior" not in [t.name for t in RefineConfig.paper().terms]
+
+
+def test_other_topologies_are_mapped_onto_the_model(tiny_path, prepared_clip):
+    """Kinect v1 clips run through the Kinect v2 model by joint mapping (HipCenter → SpineBase …,
+    its missing Neck infilled and never pulled on); on Kinect v2 the mapping is the identity."""
+    v2 = skeljax.get_topology("kinect_v2_21").joints
+    assert np.array_equal(model_joint_map(v2, v2), np.arange(21))
+    assert np.array_equal(model_joint_map(v2, skeljax.get_topology("kinect_v2").joints), np.arange(21))
+    v1 = skeljax.get_topology("kinect_v1").joints
+    cols = model_joint_map(v2, v1)
+    named = {m: (v1[c] if c >= 0 else None) for m, c in zip(v2, cols)}
+    assert named["SpineBase"] == "HipCenter" and named["SpineMid"] == "Spine"
+    assert named["SpineShoulder"] == "ShoulderCenter" and named["Neck"] is None
+    assert all(named[n] == n for n in v2 if n not in ("SpineBase", "SpineMid", "SpineShoulder", "Neck"))
+    for other in ("azure_kinect", "nuitrack"):
+        assert model_joint_map(v2, skeljax.get_topology(other).joints)[0] >= 0
+
+    noisy, pr = prepared_clip
+    term = LearnedPriorTerm(weight=0.7, model=tiny_path, min_frames=1)
+    # Kinect v2: the mapped term is the unmapped one (the model's joints, in order).
+    q, c, cols = term.target(pr.data)
+    assert np.array_equal(cols, np.arange(21))
+    prior = load_motion_prior(tiny_path)
+    trusted = (pr.data.reliable & pr.data.valid) & (pr.data.frame_mask[:, None] > 0)
+    q0, s0 = infill(prior, pr.data.observed, trusted)
+    np.testing.assert_array_equal(np.asarray(q), np.asarray(q0))
+    np.testing.assert_array_equal(np.asarray(c), np.asarray((0.05 / jnp.maximum(s0, 0.02)) ** 2))
+
+    # Kinect v1: the same motion renamed and without the Neck.
+    keep = [j for j in range(21) if v2[j] != "Neck"]
+    rename = {"SpineBase": "HipCenter", "SpineMid": "Spine", "SpineShoulder": "ShoulderCenter"}
+    v1_order = [v2.index(next((k for k, v in rename.items() if v == n), n)) for n in v1]
+    assert sorted(v1_order) == keep
+    topo = skeljax.get_topology("kinect_v1")
+    take = lambda a: None if a is None else a[:, v1_order]
+    noisy1 = noisy.replace(positions=noisy.positions[:, v1_order], states=noisy.states[:, v1_order], topology=topo,
+                           confidence=take(noisy.confidence), reliable=take(noisy.reliable),
+                           swapped=take(noisy.swapped), bone_lengths=None)
+    pr1 = eqx.filter_jit(prepare)(clip_arrays(noisy1), RefineConfig(), topo)
+    assert pr1.data.joint_names == v1
+    f = jax.jit(lambda x: term.energy((x, pr1.y0[1]), pr1.data))
+    g = jax.jit(jax.grad(lambda x: term.energy((x, pr1.y0[1]), pr1.data)))(pr1.y0[0])
+    assert np.isfinite(float(f(pr1.y0[0]))) and np.all(np.isfinite(np.asarray(g)))
+    r = np.asarray(term.residuals(pr1.y0, pr1.data))
+    assert r.shape == (noisy.n_frames, 20, 3) and np.all(np.isfinite(r)) and np.any(r != 0)
+    q1, _, cols1 = term.target(pr1.data)
+    assert np.all(np.isfinite(np.asarray(q1))) and cols1[v2.index("Neck")] == -1
+    curv = np.asarray(term.curvature(pr1.y0, pr1.data))
+    assert curv.shape == pr1.y0[0].shape and np.all(np.isfinite(curv))
