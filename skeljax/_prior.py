@@ -7,7 +7,8 @@ joint-frames it may trust, and returns, for every joint-frame, a position and a 
 deviation (its confidence). `LearnedPriorTerm` puts it into the energy: it pulls the untrusted
 joints towards the network's infill, weighted by that confidence. Clips of other topologies
 (Kinect v1, Azure Kinect, NuiTrack) are mapped onto the model's joints by name
-(`model_joint_map`); model joints a clip lacks are fed untrusted and infilled, never pulled on.
+(`model_joint_map`); model joints a clip lacks are infilled (from a midpoint proxy where they
+lie between two joints the clip has, `proxy_joints`), never pulled on.
 
 **Normalisation** (`normalise_window`): per window, positions are taken relative to the mean
 trusted root (`SpineBase`) position and rotated about the vertical (`+y`, camera coordinates as
@@ -425,6 +426,23 @@ def model_joint_map(model_joints: tuple[str, ...], clip_joints: tuple[str, ...],
     return cols
 
 
+@functools.cache
+def proxy_joints(model_parents: tuple[int, ...], cols: tuple[int, ...]) -> tuple[tuple[int, int, int], ...]:
+    """For the model joints a clip lacks (`cols[j] < 0`, `model_joint_map`) that sit between a
+    parent and a single child the clip has (Kinect v1's and NuiTrack's Neck, between SpineShoulder
+    and Head): `(joint, parent's clip column, child's clip column)`. Their network input is the
+    midpoint of the two, trusted where both are: a joint absent from every frame is a pattern the
+    network never saw in training, and it degrades the infill of the others (docs/learned_prior.md).
+    Static, like the map."""
+    out = []
+    for j, c in enumerate(cols):
+        kids = [k for k, p in enumerate(model_parents) if p == j]
+        p = model_parents[j]
+        if c < 0 and p >= 0 and len(kids) == 1 and cols[p] >= 0 and cols[kids[0]] >= 0:
+            out.append((j, int(cols[p]), int(cols[kids[0]])))
+    return tuple(out)
+
+
 def _model_name(value: Any) -> str:
     if isinstance(value, MotionPrior):
         raise TypeError("LearnedPriorTerm(model=...) takes a path or 'packaged' (save the MotionPrior first), "
@@ -451,9 +469,10 @@ class LearnedPriorTerm(AbstractTerm):
     ones are left to the other terms, which fill them better (docs/learned_prior.md). The clip's joints
     are mapped onto the model's by name (`model_joint_map`: Kinect v1's HipCenter, Spine and
     ShoulderCenter onto SpineBase, SpineMid and SpineShoulder, Azure Kinect's and NuiTrack's
-    names likewise); a model joint the clip lacks (Kinect v1's Neck) goes into the network
-    untrusted, is infilled and gets no residual, and clip joints the model lacks (Kinect v2's
-    hand tips) get none either. A clip without the model's root or with fewer than 2/3 of its
+    names likewise); a model joint the clip lacks goes into the network untrusted and is
+    infilled (where it sits between a parent and a single child the clip has, as Kinect v1's Neck
+    does, its input is their midpoint, trusted where both are: `proxy_joints`); it gets no
+    residual, and clip joints the model lacks (Kinect v2's hand tips) get none either. A clip without the model's root or with fewer than 2/3 of its
     joints raises `ValueError`. The clip must be at the model's frame rate (30 Hz for the
     packaged one; not checked).
     """
@@ -487,8 +506,13 @@ class LearnedPriorTerm(AbstractTerm):
         cols = self._columns(data)
         have = cols >= 0
         take = np.where(have, cols, 0)
-        trusted = ((data.reliable & data.valid)[:, take] & (data.frame_mask[:, None] > 0)) & jnp.asarray(have)[None, :]
-        q, sigma = infill(self.prior, jax.lax.stop_gradient(data.observed[:, take]), trusted)
+        ok = (data.reliable & data.valid) & (data.frame_mask[:, None] > 0)  # [frames, clip joints]
+        trusted = ok[:, take] & jnp.asarray(have)[None, :]
+        x = jax.lax.stop_gradient(data.observed[:, take])
+        for j, a, b in proxy_joints(self.prior.parents, tuple(int(c) for c in cols)):
+            x = x.at[:, j].set(0.5 * (data.observed[:, a] + data.observed[:, b]))
+            trusted = trusted.at[:, j].set(ok[:, a] & ok[:, b])
+        q, sigma = infill(self.prior, jax.lax.stop_gradient(x), trusted)
         c = (self.sigma_ref / jnp.maximum(sigma, self.sigma_floor)) ** 2
         return jax.lax.stop_gradient(q), jax.lax.stop_gradient(c), cols
 

@@ -17,6 +17,7 @@ from skeljax._prior import (
     failure_mask,
     infill,
     model_joint_map,
+    proxy_joints,
     packaged_prior_path,
     prepare_training_data,
     prior_loss,
@@ -250,5 +251,9 @@ def test_other_topologies_are_mapped_onto_the_model(tiny_path, prepared_clip):
     assert r.shape == (noisy.n_frames, 20, 3) and np.all(np.isfinite(r)) and np.any(r != 0)
     q1, _, cols1 = term.target(pr1.data)
     assert np.all(np.isfinite(np.asarray(q1))) and cols1[v2.index("Neck")] == -1
+    # The missing Neck's input: the midpoint of ShoulderCenter and Head (both in the clip).
+    assert proxy_joints(prior.parents, tuple(int(c) for c in cols1)) == (
+        (v2.index("Neck"), v1.index("ShoulderCenter"), v1.index("Head")),)
+    assert proxy_joints(prior.parents, tuple(range(21))) == ()
     curv = np.asarray(term.curvature(pr1.y0, pr1.data))
     assert curv.shape == pr1.y0[0].shape and np.all(np.isfinite(curv))
