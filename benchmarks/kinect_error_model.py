@@ -940,8 +940,9 @@ def main(argv=None) -> int:
     p.add_argument("--no-benchmark", action="store_true", help="the statistics only")
     p.add_argument("--calibrate", action="store_true", help="re-run the rotation-rate calibration on demo_motion")
     p.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results")
-    p.add_argument("--stem", default="kinect_error_model")
+    p.add_argument("--stem", default=None, help="output file stem (default kinect_error_model, kinect_error_model_quick with --quick)")
     a = p.parse_args(argv)
+    a.stem = a.stem or ("kinect_error_model_quick" if a.quick else "kinect_error_model")
     res = run(a.data, a.quick, not a.no_benchmark, a.stride, a.max_segments, a.which, a.presets, a.real_json,
               a.calibrate)
     command = "python benchmarks/kinect_error_model.py " + " ".join(sys.argv[1:] if argv is None else argv)

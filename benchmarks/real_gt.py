@@ -526,8 +526,9 @@ def main(argv=None) -> int:
                    help=f"presets ({', '.join(CONFIGS)}), TOML/JSON files or JSON objects of fields")
     p.add_argument("--quick", action="store_true", help="one trial per subject")
     p.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results")
-    p.add_argument("--stem", default="real_gt")
+    p.add_argument("--stem", default=None, help="output file stem (default real_gt, real_gt_quick with --quick)")
     a = p.parse_args(argv)
+    a.stem = a.stem or ("real_gt_quick" if a.quick else "real_gt")
     table = run(a.data, a.configs, a.quick)
     names = [parse_config(c)[0] for c in a.configs]
     text = format_tables(table, names)
