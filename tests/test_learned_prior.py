@@ -257,3 +257,17 @@ def test_other_topologies_are_mapped_onto_the_model(tiny_path, prepared_clip):
     assert proxy_joints(prior.parents, tuple(range(21))) == ()
     curv = np.asarray(term.curvature(pr1.y0, pr1.data))
     assert curv.shape == pr1.y0[0].shape and np.all(np.isfinite(curv))
+
+
+def test_refine_batch_runs_the_term_as_refine_does(tiny_path):
+    """A configuration with the learned prior goes through `refine_batch` like any other: the same
+    program as `refine` (each clip at `refine_length`), the same bits; the term acts (untrusted
+    stretches: a hidden forearm)."""
+    clean, noisy = synth.kinect_like_demo(seed=4, severity="failures", seconds=1.6)
+    clip = noisy.clip.frames(slice(0, 48))
+    config = RefineConfig(fill=False).replace(
+        terms=(*RefineConfig().terms, LearnedPriorTerm(weight=0.5, model=tiny_path, min_frames=1)))
+    alone = skeljax.refine(clip, config)
+    assert alone.converged and alone.term_values["learned_prior"] > 0
+    (batched,) = skeljax.refine_batch([clip], config, strategy="loop")
+    np.testing.assert_array_equal(batched.positions, alone.positions)
