@@ -8,7 +8,7 @@ RSS of the process, the RSS before refining (Python, JAX and the clip), their di
 frame of that difference, and seconds per solver step.
 
 Run: `python benchmarks/memory.py [--sizes 3000 18000 54000] [--steps 30] [--quick]`; writes
-benchmarks/results/memory.{json,md}.
+benchmarks/results/memory.{json,md} (`memory_quick.*` with `--quick`).
 """
 
 from __future__ import annotations
@@ -111,8 +111,9 @@ def main(argv=None) -> int:
         "steps": args.steps, "results": results,
     }
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "memory.json").write_text(json.dumps(report, indent=1))
-    (args.out / "memory.md").write_text(to_markdown(report))
+    stem = "memory_quick" if args.quick else "memory"  # a quick run never replaces the full results
+    (args.out / f"{stem}.json").write_text(json.dumps(report, indent=1))
+    (args.out / f"{stem}.md").write_text(to_markdown(report))
     print(to_markdown(report))
     return 0
 

@@ -350,10 +350,11 @@ def main(argv=None) -> int:
         args.out.mkdir(parents=True, exist_ok=True)
         for r in results:
             r.pop("save", None), r.pop("compare", None)
-        (args.out / "speed.json").write_text(json.dumps({"versions": meta, "results": results,
+        stem = "speed_quick" if args.quick else "speed"  # a quick run never replaces the full results
+        (args.out / f"{stem}.json").write_text(json.dumps({"versions": meta, "results": results,
                                                          "wall_seconds": time.perf_counter() - t0}, indent=1))
         cmd = "python benchmarks/speed.py " + " ".join(argv if argv is not None else sys.argv[1:])
-        (args.out / "speed.md").write_text(
+        (args.out / f"{stem}.md").write_text(
             "# Speed\n\n" f"Command: `{cmd.strip()}`  \n"
             f"Machine: {meta['cpu_count']} CPU cores, {meta['platform']}, backend {meta['jax_backend']}; "
             f"jax {meta['jax']}, optimistix {meta['optimistix']}, scipy {meta['scipy']}. "
