@@ -63,10 +63,10 @@ Run: `python benchmarks/accuracy.py [--quick] [--configs benchmarks/variants/*.t
 [--data ../shared/data] [--out benchmarks/results]`. The failure-kind results in the README:
 `--set mocap --severities failures --skip-paper --configs '{"fill": true}' --stem accuracy_failures_dev`
 (development clips, where the fill's parameters were picked; the final run is `--stem accuracy_failures_dev2` with `'{"fill": {"min_frames": 1}}'` beside it) and the same with `--set mocap_extra --stride 4
---stem accuracy_failures` (held out). The gated fill (now the default; README, "Gates"), with the
+--stem accuracy_failures` (held out; these three runs' files are in `lab/results/history/`). The gated fill (now the default; README, "Gates"), with the
 code of that commit: `--quick --severities mild moderate severe --skip-paper --configs '{"fill": true}'
 '{"fill": {"max_relative_cost": 1e9, "min_disagreement": 0.0, "max_end_mismatch": 1e9}}'
---stem accuracy_fill_gated_presets_quick` (also `--set mocap_extra`, stem `..._quick_extra`) and
+--stem accuracy_fill_gated_presets_quick` (also `--set mocap_extra`, stem `..._quick_extra`, in `lab/results/history/`) and
 `--set mocap_extra --stride 4 --severities failures` with the same configs (stem
 `accuracy_fill_gated_failures`); there `skeljax default` was still the fill-off default (since
 the flip, `{"fill": false}` gives that row).
