@@ -32,7 +32,7 @@ acc = {k: [0.0, 0] for k in keys}; acc45 = {k: [0.0, 0] for k in keys}
 for seg in segs:
     x = np.asarray(seg.clean.positions)[:, :21]
     for rep in range(3):
-        hidden, _ = failure_mask(rng, x.shape[0], J, events=4.0)
+        hidden, *_ = failure_mask(rng, x.shape[0], J, events=4.0)
         hidden[:, neck] = False
         L = np.asarray(stretch_lengths(jnp.asarray(~hidden)))
         sel = hidden.copy()

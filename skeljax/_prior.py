@@ -28,9 +28,9 @@ clip's end) blended with triangular weights (`infill`).
 **Training** (`train_motion_prior`): masked-motion modelling on clean motion capture: random
 windows, Kinect-like jitter and bone breathing on the inputs (`skeljax.synth.corrupt` with its gross
 errors switched off), and masks shaped like real tracking failures (`failure_mask`: limb-wise
-stretches of 1–90 frames, log-uniform; whole-arm drops; isolated joint-frames; freezes reported
-as trusted); the loss is the Gaussian negative log-likelihood of the hidden and frozen joint-frames'
-true positions. Fixed seeds; `benchmarks/train_prior.py` reproduces the packaged weights
+stretches of 1–90 frames, log-uniform; whole-arm drops; isolated joint-frames; freezes and
+hand-to-hip snaps reported as trusted); the loss is the Gaussian negative log-likelihood of the
+hidden, frozen and snapped joint-frames' true positions. Fixed seeds; `benchmarks/train_prior.py` reproduces the packaged weights
 (docs/learned_prior.md has the data card).
 
 **File format** (`MotionPrior.save` / `load_motion_prior`): one `.npz` holding the leaves
@@ -44,10 +44,12 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import json
 import os
 from collections.abc import Sequence
 from importlib import resources
+from pathlib import Path
 from typing import Any
 
 import equinox as eqx
@@ -287,17 +289,37 @@ def packaged_prior_path() -> str:
     return str(resources.files("skeljax").joinpath("_data", _PACKAGED_FILE))
 
 
-@functools.cache
-def _cached_prior(path: str) -> MotionPrior:
+def _resolve(model: str | os.PathLike) -> tuple[str, tuple[int, int]]:
+    """The absolute path of a model name and its file's (modification time, size): the cache
+    key, so that a file retrained in place is read again."""
+    path = packaged_prior_path() if str(model) == PACKAGED else os.path.abspath(os.fspath(model))
+    st = os.stat(path)
+    return path, (st.st_mtime_ns, st.st_size)
+
+
+@functools.lru_cache(maxsize=16)
+def _cached_prior(path: str, stamp: tuple[int, int]) -> MotionPrior:
     return load_motion_prior(path)
 
 
+@functools.lru_cache(maxsize=16)
+def _digest(path: str, stamp: tuple[int, int]) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
 def get_motion_prior(model: str | os.PathLike | MotionPrior = PACKAGED) -> MotionPrior:
-    """A `MotionPrior`: as given, the packaged one (`"packaged"`), or read from a path (cached)."""
+    """A `MotionPrior`: as given, the packaged one (`"packaged"`), or read from a path (cached
+    while the file is unchanged)."""
     if isinstance(model, MotionPrior):
         return model
-    path = packaged_prior_path() if str(model) == PACKAGED else os.path.abspath(os.fspath(model))
-    return _cached_prior(path)
+    return _cached_prior(*_resolve(model))
+
+
+def model_digest(model: str | os.PathLike = PACKAGED) -> str:
+    """SHA-256 of a model file's bytes (`"packaged"`: the shipped weights). The network's weights
+    are compiled into a refinement's program as constants, so the program store keys a
+    configuration with the term on this digest, not on the path alone."""
+    return _digest(*_resolve(model))
 
 
 # ---------------------------------------------------------------------------------------
@@ -495,6 +517,12 @@ class LearnedPriorTerm(AbstractTerm):
     def prior(self) -> MotionPrior:
         return get_motion_prior(self.model)
 
+    def program_identity(self) -> str:
+        """What the program store adds to this term's key: the model file's digest (its weights
+        become constants of the compiled program; a file retrained in place must not load the
+        program of the old weights)."""
+        return model_digest(self.model)
+
     def _columns(self, data: EnergyArgs) -> np.ndarray:
         """Per model joint, the clip's column (`model_joint_map`; −1 where the clip lacks it)."""
         return model_joint_map(self.prior.joints, tuple(data.joint_names), self.model)
@@ -567,18 +595,22 @@ def _log_uniform(rng: np.random.Generator, lo: int, hi: int) -> int:
 
 
 def failure_mask(rng: np.random.Generator, frames: int, joints: tuple[str, ...], events: float = 2.0,
-                 max_frames: int = 90) -> tuple[np.ndarray, np.ndarray]:
+                 max_frames: int = 90) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A training mask shaped like real tracking failures.
 
     **Returns:** `hidden` bool `[frames, joints]` (joint-frames the network must infill: limb-wise
     stretches of a log-uniform 1–`max_frames` frames from the elbow, wrist, knee or ankle down,
-    whole-arm drops from the shoulder, ~1 % isolated joint-frames) and `frozen` int `[frames,
+    whole-arm drops from the shoulder, ~1 % isolated joint-frames), `frozen` int `[frames,
     joints]`: −1 where the input is true, else the frame whose position the input repeats (a
-    freeze the tracker reports as tracked). `events` is the mean number of failure events.
+    freeze the tracker reports as tracked), and `snapped` int `[frames, joints]`: −1, else the
+    joint (the same side's hip) at which the input puts a wrist and hand (Kinect's guess for a
+    hidden hand: a hand-to-hip snap; reported tracked, with a random middle part of it hidden, as
+    trust detection catches part of such a snap). `events` is the mean number of failure events.
     """
     n = len(joints)
     hidden = rng.random((frames, n)) < 0.01
     frozen = np.full((frames, n), -1)
+    snapped = np.full((frames, n), -1)
     ch = _chains(joints)
     for _ in range(1 + rng.poisson(events)):
         length = min(_log_uniform(rng, 1, max_frames), frames)
@@ -588,18 +620,27 @@ def failure_mask(rng: np.random.Generator, frames: int, joints: tuple[str, ...],
         if kind < 0.45:  # a limb from the elbow or wrist down
             arm = ch.arms[side]
             chain = arm[int(rng.integers(1, max(len(arm) - 1, 2))):] if len(arm) > 2 else arm
-        elif kind < 0.65:  # a whole arm
+        elif kind < 0.6:  # a whole arm
             chain = ch.arms[side]
-        elif kind < 0.9:  # a leg from the knee or ankle down
+        elif kind < 0.85:  # a leg from the knee or ankle down
             leg = ch.legs[side]
             chain = leg[int(rng.integers(1, max(len(leg) - 1, 2))):] if len(leg) > 2 else leg
-        else:  # a freeze, reported tracked: the chain repeats its position at the start
+        elif kind < 0.93 or len(ch.arms[side]) < 3 or not ch.legs[side]:  # a freeze, reported tracked
             chain = ch.arms[side][1:] if rng.random() < 0.7 else ch.legs[side][1:]
             frozen[start:start + length, list(chain)] = start
             continue
+        else:  # a hand-to-hip snap: the wrist and hand at the hip, reported tracked
+            chain = ch.arms[side][2:]
+            snapped[start:start + length, list(chain)] = ch.legs[side][0]
+            if rng.random() < 0.5:
+                a, b = sorted(int(v) for v in rng.integers(start, start + length + 1, 2))
+                hidden[a:b, list(chain)] = True
+            continue
         hidden[start:start + length, list(chain)] = True
     frozen[hidden] = -1
-    return hidden, frozen
+    snapped[hidden] = -1
+    frozen[snapped >= 0] = -1
+    return hidden, frozen, snapped
 
 
 def _mirror_perm(joints: tuple[str, ...]) -> np.ndarray:
@@ -684,14 +725,17 @@ def sample_batch(rng: np.random.Generator, data: TrainingData, batch: int, joint
             y[b], x[b] = y[b][:, perm], x[b][:, perm]
             y[b][..., 0] *= -1
             x[b][..., 0] *= -1
-        hidden, frozen = failure_mask(rng, t, joints)
+        hidden, frozen, snapped = failure_mask(rng, t, joints)
         fr, jn = np.nonzero(frozen >= 0)
         x[b][fr, jn] = x[b][frozen[fr, jn], jn]
+        fr, jn = np.nonzero(snapped >= 0)
+        x[b][fr, jn] = x[b][fr, snapped[fr, jn]] + rng.normal(0.0, 0.03, 3)  # one offset per window
+        wrong = (frozen >= 0) | (snapped >= 0)
         trusted[b][hidden] = 0.0
         x[b][hidden] = 0.0
         weight[b][hidden] = 1.0
-        weight[b][frozen >= 0] = 1.0
-        weight[b] += 0.05 * (~hidden & (frozen < 0))  # a little denoising on the trusted ones
+        weight[b][wrong] = 1.0
+        weight[b] += 0.05 * (~hidden & ~wrong)  # a little denoising on the trusted ones
     return x, trusted, y, weight
 
 

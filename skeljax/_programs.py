@@ -160,7 +160,10 @@ def _describe(value) -> Any:
         if not _known(cls):
             raise _Unkeyable(cls)
         fields = tuple((f.name, _describe(getattr(value, f.name))) for f in dataclasses.fields(value))
-        return ("object", cls.__module__, cls.__qualname__, fields)
+        # What a value reads at trace time beyond its fields (a file's contents) it names itself.
+        identity = getattr(value, "program_identity", None)
+        extra = (("identity", identity()),) if callable(identity) else ()
+        return ("object", cls.__module__, cls.__qualname__, fields, *extra)
     raise _Unkeyable(value)
 
 

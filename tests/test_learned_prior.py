@@ -56,7 +56,7 @@ def test_infill_is_deterministic_and_never_reads_untrusted_positions(tiny_path, 
     prior = load_motion_prior(tiny_path)
     x = jnp.asarray(clip.positions)
     rng = np.random.default_rng(0)
-    hidden, _ = failure_mask(rng, clip.n_frames, prior.joints)
+    hidden, *_ = failure_mask(rng, clip.n_frames, prior.joints)
     trusted = jnp.asarray(~hidden)
     run = jax.jit(lambda x, m: infill(prior, x, m))
     a, sa = run(x, trusted)
@@ -146,6 +146,35 @@ def test_stretch_lengths():
     trusted = np.array([[1, 0], [0, 0], [0, 1], [1, 1], [0, 0]], bool)
     np.testing.assert_array_equal(np.asarray(stretch_lengths(jnp.asarray(trusted))),
                                   [[0, 2], [2, 2], [2, 0], [0, 0], [1, 1]])
+
+
+def test_training_masks_hold_every_failure_kind(clip):
+    """`failure_mask` draws hidden stretches, freezes and hand-to-hip snaps (the wrist and hand put
+    at the same side's hip, reported tracked); `sample_batch` builds the inputs from them and
+    scores the network on every wrong joint-frame."""
+    joints = skeljax.get_topology("kinect_v2_21").joints
+    index = {n: i for i, n in enumerate(joints)}
+    rng = np.random.default_rng(0)
+    kinds = {"hidden": 0, "frozen": 0, "snapped": 0}
+    for _ in range(200):
+        hidden, frozen, snapped = failure_mask(rng, 64, joints)
+        assert not (hidden & (frozen >= 0)).any() and not (hidden & (snapped >= 0)).any()
+        assert not ((frozen >= 0) & (snapped >= 0)).any()
+        for f, j in zip(*np.nonzero(snapped >= 0)):
+            side = "Left" if joints[j].endswith("Left") else "Right"
+            assert joints[j] in (f"Wrist{side}", f"Hand{side}") and snapped[f, j] == index[f"Hip{side}"]
+        kinds["hidden"] += hidden.any()
+        kinds["frozen"] += (frozen >= 0).any()
+        kinds["snapped"] += (snapped >= 0).any()
+    assert min(kinds.values()) >= 10, kinds
+    data = prepare_training_data([clip], window=32, placements=1, seed=0)
+    x, trusted, y, weight = sample_batch(np.random.default_rng(2), data, 64, joints, mirror=False)
+    wrong = (trusted > 0) & (weight == 1.0)  # reported tracked but scored as a failure
+    assert wrong.any()
+    near_hip = np.linalg.norm(x - y[:, :, [index["HipLeft"]]], axis=-1) < 0.15
+    near_hip |= np.linalg.norm(x - y[:, :, [index["HipRight"]]], axis=-1) < 0.15
+    hand = np.isin(np.arange(len(joints)), [index[f"{j}{s}"] for j in ("Wrist", "Hand") for s in ("Left", "Right")])
+    assert (wrong & near_hip & hand[None, None]).any()  # some snapped hands sit at a hip in the input
 
 
 def test_tiny_training_run_lowers_its_loss(clip):
@@ -271,3 +300,79 @@ def test_refine_batch_runs_the_term_as_refine_does(tiny_path):
     assert alone.converged and alone.term_values["learned_prior"] > 0
     (batched,) = skeljax.refine_batch([clip], config, strategy="loop")
     np.testing.assert_array_equal(batched.positions, alone.positions)
+
+
+@pytest.fixture(scope="module")
+def hidden_forearm_clip():
+    """A corrupted (`failures`) clip with untrusted stretches, and its clean motion."""
+    clean, noisy = synth.kinect_like_demo(seed=4, severity="failures", seconds=1.6)
+    return clean.frames(slice(0, 48)), noisy.clip.frames(slice(0, 48))
+
+
+def test_stream_runs_the_term_causally_on_its_window(tiny_path, hidden_forearm_clip):
+    """`Stream` takes a configuration with the learned prior: the term acts on the window
+    (results differ from the same stream without it), and an output frame still depends only on
+    the input up to `delay` frames after it (the network sees the window, never the future)."""
+    from skeljax._stream import Stream, StreamOptions
+
+    _, clip = hidden_forearm_clip
+    term = LearnedPriorTerm(weight=2.0, model=tiny_path, min_frames=1)
+    with_prior = RefineConfig(fill=False).replace(terms=(*RefineConfig().terms, term))
+    options = StreamOptions(delay=3, window=32)
+
+    def run(config, n=None, positions=None):
+        stream = Stream(clip.topology, config, options, fps=clip.fps)
+        pos = clip.positions if positions is None else positions
+        out = []
+        for i in range(clip.n_frames if n is None else n):
+            out += stream.push(pos[i], clip.states[i], clip.times[i])
+        return np.stack([f.positions for f in out])
+
+    full = run(with_prior)
+    plain = run(RefineConfig(fill=False))
+    assert np.isfinite(full).all()
+    assert np.abs(full - plain).max() > 1e-3  # the term acts inside the stream
+    t, d = 30, options.delay
+    cut = run(with_prior, n=t + d + 1)  # the input stops at t + delay
+    np.testing.assert_array_equal(cut, full[: t + 1])
+    changed = clip.positions.copy()
+    changed[t + d + 1] += 0.05  # a later frame changes: frames up to t do not
+    np.testing.assert_array_equal(run(with_prior, positions=changed)[: t + 1], full[: t + 1])
+
+
+def test_search_takes_the_terms_weight_as_an_axis(tiny_path, hidden_forearm_clip):
+    """`search.weight_grid` over the learned prior's weight (its name, an array leaf: one
+    program for the axis): each point is the refinement `refine` gives at that weight."""
+    from skeljax import search
+
+    clean, clip = hidden_forearm_clip
+    term = LearnedPriorTerm(weight=0.05, model=tiny_path, min_frames=1)
+    config = RefineConfig(fill=False, rtol=1e-9, atol=1e-9).replace(terms=(*RefineConfig().terms, term))
+    weights = [0.01, 2.0]
+    g = search.weight_grid([clip], {"learned_prior": weights}, "mpjpe", [clean], config, strategy="loop")
+    assert np.isfinite(g.values).all() and g.values[0] != g.values[1]
+    for w, value in zip(weights, g.values):
+        one = config.replace(terms=(*RefineConfig().terms, LearnedPriorTerm(weight=w, model=tiny_path, min_frames=1)))
+        refined = skeljax.refine(clip, one)
+        err = np.linalg.norm(refined.positions - clean.positions, axis=-1)
+        assert value == pytest.approx(float(np.nanmean(err)), rel=1e-4)
+
+
+def test_a_model_retrained_in_place_gets_a_new_program(tmp_path, tiny_path):
+    """The weights are constants of the compiled program: the program store's key follows the
+    model file's contents (not only its path), and the term reads the new file."""
+    from skeljax._programs import program_key
+
+    path = tmp_path / "mine.npz"
+    path.write_bytes(open(tiny_path, "rb").read())
+    config = RefineConfig().replace(terms=(*RefineConfig().terms, LearnedPriorTerm(model=str(path))))
+    before = program_key("refine_arrays", config)
+    assert before is not None and program_key("refine_arrays", config) == before
+    first = config.terms[-1].prior
+    other = MotionPrior("kinect_v2_21", window=32, channels=16, dilations=(1, 2), key=jax.random.PRNGKey(9))
+    other.save(path)
+    os.utime(path, ns=(os.stat(path).st_atime_ns, os.stat(path).st_mtime_ns + 10**9))  # a coarse clock
+    assert program_key("refine_arrays", config) != before
+    leaves = [np.asarray(x) for x in jax.tree.leaves(eqx.filter(config.terms[-1].prior, eqx.is_array))]
+    assert not all(np.array_equal(a, np.asarray(b)) for a, b in
+                   zip(leaves, jax.tree.leaves(eqx.filter(first, eqx.is_array))))
