@@ -33,8 +33,8 @@ reading is closer to the mirror partner's target than to its own by > 50 mm).
 The alignment's own uncertainty: the lag's correlation; the offsets' fold-to-fold difference;
 the raw error with offsets fitted in-fold against cross-fitted.
 
-Run: `python benchmarks/real_gt.py [--configs default swap-geometry no-swaps-no-fill paper FILE.toml '{"swaps": false}']
-[--quick] [--stem NAME]`; presets: default, no-swaps, no-fill, no-swaps-no-fill, paper, swap-geometry (0.5.10's swap
+Run: `python benchmarks/real_gt.py [--configs default learned-prior swap-geometry no-swaps-no-fill paper FILE.toml '{"swaps": false}']
+[--quick] [--stem NAME]`; presets: default, learned-prior (`learned_prior = 0.05`), no-swaps, no-fill, no-swaps-no-fill, paper, swap-geometry (0.5.10's swap
 repair). Writes `benchmarks/results/real_gt.md` and `.json` (stage ablations: `--stem real_gt_stages`).
 """
 
@@ -86,6 +86,8 @@ CONFIGS = {
     "paper": lambda: RefineConfig.paper(),
     # The swap repair's bone-geometry cost as in 0.5.10 (it made real squats read as leg swaps).
     "swap-geometry": lambda: RefineConfig(swaps=ViterbiSwaps(bone_cap=9.0)),
+    # The learned motion prior (opt-in, docs/learned_prior.md) on the default.
+    "learned-prior": lambda: RefineConfig(learned_prior=0.05),
 }
 WELL_ALIGNED = 0.9  # lag correlation at or above which a trial counts as well aligned
 FILTERS = {
@@ -522,7 +524,7 @@ def run(data: Path = DEFAULT_DATA, configs: list[str] = ("default",), quick: boo
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--data", type=Path, default=DEFAULT_DATA)
-    p.add_argument("--configs", nargs="+", default=["default", "swap-geometry", "no-swaps-no-fill", "paper"],
+    p.add_argument("--configs", nargs="+", default=["default", "learned-prior", "swap-geometry", "no-swaps-no-fill", "paper"],
                    help=f"presets ({', '.join(CONFIGS)}), TOML/JSON files or JSON objects of fields")
     p.add_argument("--quick", action="store_true", help="one trial per subject")
     p.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results")
