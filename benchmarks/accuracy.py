@@ -68,7 +68,7 @@ code of that commit: `--quick --severities mild moderate severe --skip-paper --c
 '{"fill": {"max_relative_cost": 1e9, "min_disagreement": 0.0, "max_end_mismatch": 1e9}}'
 --stem accuracy_fill_gated_presets_quick` (also `--set mocap_extra`, stem `..._quick_extra`, in `lab/results/history/`) and
 `--set mocap_extra --stride 4 --severities failures` with the same configs (stem
-`accuracy_fill_gated_failures`); there `skeljax default` was still the fill-off default (since
+`accuracy_fill_gated_failures`; both in `lab/results/history/`); there `skeljax default` was still the fill-off default (since
 the flip, `{"fill": false}` gives that row).
 """
 

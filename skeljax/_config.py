@@ -148,7 +148,7 @@ class RefineConfig(eqx.Module):
       `ViterbiSwaps()`, measured in benchmarks/results/swaps.md), or `None` for none (the paper).
     - `fill`: a stage filling unreliable limb stretches before the solve (`skeljax._repetition`:
       default `RepetitionFill()`, from the best-matching reliable cycle of the same clip, gated by
-      evidence; measured in benchmarks/results/accuracy_fill_gated_*.md), or `None` (the paper).
+      evidence; measured in lab/results/history/accuracy_fill_gated_*.md), or `None` (the paper).
 
     Flat keywords change the parts by name: `RefineConfig(lambda2=4.0, sigma=2.0, rtol=1e-8)`;
     see `replace`. Continuous parameters are array leaves, so a grid of them can be `vmap`-ed.
