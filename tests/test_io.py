@@ -126,7 +126,7 @@ def test_kinect_v2_csv_real(shared_data, name):
     (clip,) = skeljax.read(path)
     assert clip.n_frames == LABAN[name] and clip.n_joints == 25
     assert clip.timestamps[0] == 0.0 and (np.diff(clip.timestamps) > 0).all()
-    assert 30.2 < clip.fps < 30.4  # median step ≈ 330000 ticks = 33.0 ms
+    assert 29.99 < clip.fps < 30.01  # the fitted clock: Kinect v2's 30 Hz (the median step, 33.0 ms, says 30.3)
     assert set(np.unique(clip.states).tolist()) <= {1, 2}  # this recorder writes no 0 states
     tracked = clip.states == 2
     near = 0.5 if name == "joints.csv" else 1.0  # joints.csv: sitting about 1.3 m from the sensor
@@ -150,7 +150,11 @@ def test_kinect_v2_csv_values_match_text(shared_data):
     assert clip.states[5, 24] == int(rows[5][100])
     assert clip.timestamps[10] == (int(rows[10][0]) - int(rows[0][0])) / 1e7
     steps = np.diff([int(r[0]) for r in rows])
-    assert clip.fps == pytest.approx(1e7 / np.median(steps))
+    # the rate of the clock fitted to the ms-quantised ticks (33 and 34 ms steps), not the median step's
+    from skeljax._timegrid import grid_period
+
+    assert clip.fps == pytest.approx(1.0 / grid_period(clip.timestamps)) == pytest.approx(30.0, abs=0.01)
+    assert 1e7 / np.median(steps) > 30.2
 
 
 @pytest.mark.parametrize("name", sorted(PRECOG))

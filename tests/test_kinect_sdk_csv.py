@@ -71,7 +71,7 @@ def test_read_values_axes_times_fps(tmp_path):
     np.testing.assert_allclose(clip.times, (ticks - ticks[0]) / 1000.0)
     assert clip.times[0] == 0.0
     assert clip.source == str(path)
-    assert clip.fps == pytest.approx(1000.0 / steps.mean())  # 30.29 Hz
+    assert clip.fps == pytest.approx(1000.0 / steps.mean(), rel=1e-3)  # 30.29 Hz: the fitted clock
     assert np.median(steps) == 34 and abs(clip.fps - 1000.0 / 34) > 0.8
     # a dropped frame (a double step) does not lower the rate
     dropped = ticks.copy()
@@ -82,6 +82,19 @@ def test_read_values_axes_times_fps(tmp_path):
     ticks = _ticks(121)
     (clip,) = skeljax.read(_write(tmp_path / "clock.csv", _lines(_body(121), ticks)))
     assert clip.fps == pytest.approx(29.985, abs=0.01)
+
+
+def test_a_repeated_tick_is_read_and_left_to_the_time_grid(tmp_path):
+    """A frame logged twice (the same tick) is not a format error: the reader keeps both rows and
+    the time grid gives the repeat its first occurrence's slot, with a warning naming the frame."""
+    from skeljax._timegrid import to_time_grid
+
+    ticks = np.insert(_ticks(40), 20, _ticks(40)[19])  # row 20 repeats row 19's tick
+    (clip,) = skeljax.read(_write(tmp_path / "repeat.csv", _lines(_body(41), ticks)))
+    assert clip.n_frames == 41 and clip.fps == pytest.approx(29.985, abs=0.02)
+    with pytest.warns(UserWarning, match=r"1 frame\(s\) repeat an earlier frame's time slot \(frames 20\)"):
+        grid = to_time_grid(clip)
+    assert grid.slot[20] == grid.slot[19]
 
 
 def test_axis_mapping_is_a_rotation_keeping_left_at_minus_x(tmp_path):
@@ -159,8 +172,8 @@ def test_errors_name_file_line_and_column(tmp_path):
     with pytest.raises(FormatError, match=r"short\.csv: line 3: expected 141 fields, got 140"):
         skeljax.read(path)
 
-    back = _lines(pos, np.array([10, 43, 77, 77, 110]))
-    with pytest.raises(FormatError, match=r"line 5: Ticks 77 does not increase \(previous row: 77\)"):
+    back = _lines(pos, np.array([10, 43, 77, 70, 110]))
+    with pytest.raises(FormatError, match=r"line 5: Ticks 70 goes back \(previous row: 77\); ticks must not decrease"):
         skeljax.read(_write(tmp_path / "back.csv", back))
 
     no_ticks = list(lines)

@@ -14,7 +14,7 @@ one row per (frame, body). `timestamp` is in microseconds; `(c)` is the k4abt co
 NONE → 0, LOW → 1, MEDIUM/HIGH → 2 (positions of NONE joints are kept: they are k4abt's
 prediction). Each `body_idx` becomes a clip spanning its first to last timestamp on the file's
 grid of distinct timestamps (absent frames NaN, state 0). Timestamps are seconds relative to the
-file's earliest one; `fps` is one over the median step. Identical duplicate rows are dropped.
+file's earliest one; `fps` is one over the period of the clock fitted to them (`estimate_fps`). Identical duplicate rows are dropped.
 
 **JSON** (format `azure_json`, written by microsoft/Azure-Kinect-Samples
 `body-tracking-samples/offline_processor`): an object with `k4abt_sdk_version`, `source_file`,

@@ -3,8 +3,9 @@
 **Kinect v2 CSV** (format `kinect_v2_csv`; microsoft/LabanotationSuite's recorder): no header;
 one row per frame, `timestamp, 25 × (x, y, z, trackingState)` in Kinect v2 `JointType` order,
 comma separated, usually with a trailing comma. `timestamp` is the Kinect `RelativeTime` in
-100 ns ticks; it becomes seconds relative to the first row, and `fps` is estimated as one over
-the median timestamp step. Positions are metres in Kinect camera space (x to the sensor's left,
+100 ns ticks; it becomes seconds relative to the first row (a repeated timestamp is read and left
+to the time grid, which warns; a decreasing one is an error), and `fps` is one over the period
+of the clock fitted to the timestamps (`estimate_fps`). Positions are metres in Kinect camera space (x to the sensor's left,
 y up, z away from the sensor), which is skeljax's convention, so they are kept as they are.
 trackingState is 0 not tracked, 1 inferred, 2 tracked. The writer emits the same layout
 (shortest round-trip float text, `nan` for missing joints).
@@ -28,6 +29,7 @@ import numpy as np
 
 from .._clip import NOT_TRACKED, TRACKED, Clip
 from .._errors import FormatError, InputError
+from .._timegrid import grid_period
 from .._topology import KINECT_V1, KINECT_V2, Topology
 from ._registry import Format
 
@@ -149,11 +151,12 @@ def check_states(
 
 
 def estimate_fps(times: np.ndarray, *, default: float = 30.0) -> float:
-    """One over the median positive step of `times` (seconds); `default` for < 2 distinct times."""
-    steps = np.diff(np.unique(times[np.isfinite(times)]))
-    if steps.size == 0:
-        return default
-    return float(1.0 / np.median(steps))
+    """A reader's frame rate: one over the period of the clock fitted to `times` (seconds;
+    `_timegrid.grid_period`, the fit the refinement's time grid uses, so jitter, millisecond
+    quantisation and dropped frames do not bias it as a median or mean step would); `default`
+    for fewer than two distinct times."""
+    period = grid_period(times)
+    return default if period is None or not period > 0 else float(1.0 / period)
 
 
 def fmt_float(values: np.ndarray) -> list[str]:
@@ -234,11 +237,11 @@ def read_kinect_v2_csv(path: Path, topology: Topology | None = None) -> list[Cli
     data = table[:, 1:].reshape(len(table), KINECT_V2.n_joints, 4)
     states = check_states(data[:, :, 3], numbers, path=path, joints=KINECT_V2.joints, what="trackingState")
     times = (ticks - ticks[0]) / V2_TICKS_PER_SECOND
-    bad = np.flatnonzero(np.diff(times) <= 0)
+    bad = np.flatnonzero(np.diff(times) < 0)  # a repeat is left to the time grid (it warns)
     if bad.size:
         r = int(bad[0]) + 1
         raise FormatError(
-            f"timestamp {ticks[r]:.0f} does not increase (previous row: {ticks[r - 1]:.0f})",
+            f"timestamp {ticks[r]:.0f} goes back (previous row: {ticks[r - 1]:.0f}); timestamps must not decrease",
             path=path, line=numbers[r],
         )
     return [

@@ -15,11 +15,13 @@ a Kinect v1 SDK skeleton stream saved with each joint's position and orientation
 - There are no tracking states: every joint with a position is read as tracked (2). A joint
   with an empty or `nan` field, or at exactly (0, 0, 0) (the SDK's "no position"), is missing
   (NaN, state 0). The real files have neither: all their joints are present in every frame.
-- `Ticks` become `timestamps` in seconds relative to the first row; they must increase. The
-  recorder's clock is quantised to whole milliseconds, so a ~33.35 ms frame period shows as steps
-  of 32 and 34 ms alternately, and the median step (34 ms, 29.4 Hz) is wrong: `fps` is one over
-  the *mean* step (≈ 29.99 Hz on the real files), taken over the regular steps (a step over 1.5 ×
-  the median, a dropped frame, is left out of the mean; the real files have none).
+- `Ticks` become `timestamps` in seconds relative to the first row; they must not go back (a
+  repeated tick, a frame logged twice, is read: the time grid gives the repeat the first one's
+  slot and warns). The recorder's clock is quantised to whole milliseconds, so a ~33.35 ms frame
+  period shows as steps of 32 and 34 ms alternately, and the median step (34 ms, 29.4 Hz) is
+  wrong: `fps` is one over the period of the clock fitted to the ticks (`_timegrid.grid_period`,
+  the time grid's own fit: ≈ 29.99 Hz on the real files; dropped frames, whole missing periods,
+  do not lower it).
 
 **Axes.** The file's frame is not the SDK's camera frame: X points away from the sensor (depth:
 the hips' median 2.3–3.1 m in the real files), Y is lateral with the person's left at −Y, Z is up
@@ -47,10 +49,9 @@ from .._clip import NOT_TRACKED, TRACKED, Clip
 from .._errors import FormatError
 from .._topology import KINECT_V1, Topology
 from ._registry import Format
-from .kinect_csv import float_table, read_text_lines
+from .kinect_csv import estimate_fps, float_table, read_text_lines
 
 TICKS_PER_SECOND = 1000.0
-_DROPPED_STEP = 1.5  # a step over this many median steps is a dropped frame, not a period
 _AXES = ("X", "Y", "Z")
 # skeljax axis k takes the file's axis _FROM_FILE[k]: x = Y, y = Z, z = X (a proper rotation).
 _FROM_FILE = (1, 2, 0)
@@ -90,16 +91,6 @@ def _check_header(fields: list[str], path: Path) -> None:
         )
 
 
-def estimate_fps_mean(times: np.ndarray, *, default: float = 30.0) -> float:
-    """One over the mean step of increasing times (s), dropped-frame steps (over 1.5 × the
-    median) left out; `default` for fewer than two rows."""
-    steps = np.diff(times)
-    if steps.size == 0:
-        return default
-    regular = steps[steps <= _DROPPED_STEP * np.median(steps)]
-    return float(1.0 / regular.mean())
-
-
 def read_kinect_v1_sdk_csv(path: Path, topology: Topology | None = None) -> list[Clip]:
     """Read a Kinect v1 SDK CSV with quaternions and ticks (one body; see the module docstring)."""
     lines = read_text_lines(path)
@@ -133,11 +124,11 @@ def read_kinect_v1_sdk_csv(path: Path, topology: Topology | None = None) -> list
             f"field {col[_TICKS] + 1} ({_TICKS}): expected a number of milliseconds, got an empty field",
             path=path, line=numbers[r],
         )
-    back = np.flatnonzero(np.diff(ticks) <= 0)
+    back = np.flatnonzero(np.diff(ticks) < 0)
     if back.size:
         r = int(back[0]) + 1
         raise FormatError(
-            f"{_TICKS} {ticks[r]:.0f} does not increase (previous row: {ticks[r - 1]:.0f})",
+            f"{_TICKS} {ticks[r]:.0f} goes back (previous row: {ticks[r - 1]:.0f}); ticks must not decrease",
             path=path, line=numbers[r],
         )
     order = [col[f"{j}{_AXES[a]}"] for j in KINECT_V1.joints for a in _FROM_FILE]
@@ -148,7 +139,7 @@ def read_kinect_v1_sdk_csv(path: Path, topology: Topology | None = None) -> list
     times = (ticks - ticks[0]) / TICKS_PER_SECOND
     return [
         Clip(
-            positions=pos, states=states, topology=KINECT_V1, fps=estimate_fps_mean(times),
+            positions=pos, states=states, topology=KINECT_V1, fps=estimate_fps(times),
             timestamps=times, source=str(path),
         )
     ]

@@ -27,7 +27,7 @@ What this reader assumes:
 - One clip per (`serial`, `id`); `body_id` is the id (prefixed `serial/` when the file has more
   than one sensor). Each clip spans its first to last timestamp on its sensor's grid of distinct
   timestamps. Timestamps are seconds relative to the file's earliest one; `fps` is one over the
-  median step. Identical repeated rows are dropped; differing rows for the same user and
+  period of the clock fitted to them (`estimate_fps`). Identical repeated rows are dropped; differing rows for the same user and
   timestamp are an error.
 
 The writer emits `timestamp,serial,id,JOINT_<NAME>.x,.y,.z,...` in metres in NuiTrack's axes
