@@ -12,7 +12,10 @@ Per clip, the largest joint-frame distance (mm) from `skeljax.refine`'s result o
 (`skeljax batch --dask` runs `refine_batch` per task: `tests/test_dask.py` compares it with the
 in-process batch.) Program store off, so that every program is compiled here, by this tree.
 
-Run: `python lab/run_modes.py [--stem run_modes]` → `lab/results/STEM.md/.json`.
+`--solver '{"newton_steps": 3}'` runs every mode with `ResolvedLBFGS(rtol=1e-6, atol=1e-6, **options)`
+instead of the default solver; `--clips S004 joints` keeps the clips whose names contain one of the words.
+
+Run: `python lab/run_modes.py [--stem run_modes] [--solver JSON] [--clips WORD ...]` → `lab/results/STEM.md/.json`.
 """
 
 from __future__ import annotations
@@ -51,21 +54,28 @@ def gap(a: skeljax.Refined, b: skeljax.Refined) -> float:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--stem", default="run_modes")
+    p.add_argument("--solver", default=None, help="JSON of ResolvedLBFGS options (module docstring)")
+    p.add_argument("--clips", nargs="*", default=None)
     args = p.parse_args()
     t0 = time.perf_counter()
-    named = clips()
+    named = [(n, c) for n, c in clips() if not args.clips or any(w in n for w in args.clips)]
     items = [c for _, c in named]
-    single = [skeljax.refine(c) for c in items]
+    config = skeljax.RefineConfig()
+    if args.solver:
+        from skeljax._solve import ResolvedLBFGS
+
+        config = config.replace(solver=ResolvedLBFGS(rtol=1e-6, atol=1e-6, **json.loads(args.solver)))
+    single = [skeljax.refine(c, config) for c in items]
     modes = {
-        "batch": refine_batch(items),
-        "batch, BucketPlan()": refine_batch(items, plan=skeljax.BucketPlan()),
-        "batch, vmap": refine_batch(items, strategy="vmap"),
-        "padded ×4/3": [refine_batch([c], bucket_sizes=[refine_length(c.n_frames) * 4 // 3])[0] for c in items],
+        "batch": refine_batch(items, config),
+        "batch, BucketPlan()": refine_batch(items, config, plan=skeljax.BucketPlan()),
+        "batch, vmap": refine_batch(items, config, strategy="vmap"),
+        "padded ×4/3": [refine_batch([c], config, bucket_sizes=[refine_length(c.n_frames) * 4 // 3])[0] for c in items],
     }
     rows = [{"clip": name, "frames": c.n_frames, **{m: gap(r[i], single[i]) for m, r in modes.items()}}
             for i, (name, c) in enumerate(named)]
     lines = [f"# Run modes against `refine` (issue 36)\n",
-             f"`python lab/run_modes.py`; skeljax {skeljax.__version__}, float32, default configuration, program "
+             f"`python lab/run_modes.py{' --solver ' + repr(args.solver) if args.solver else ''}`; skeljax {skeljax.__version__}, float32, default configuration, program "
              f"store off; {time.perf_counter() - t0:.0f} s on 2 shared cores. Largest joint-frame distance from "
              f"`refine`'s result, mm (0: bit for bit).\n",
              "| clip | frames | " + " | ".join(modes) + " |", "|---|---:|" + "---:|" * len(modes)]

@@ -296,14 +296,18 @@ class ResolvedLBFGS(optx.AbstractLBFGS):
     (lab/results/line_search.md).
 
     Where the energy's rounding stops the line search, in float32 up to ≈ 1 mm from the optimum,
-    the gradient still resolves the remaining step: `solve` then takes `newton_steps` Newton steps
-    (`finish`), each solving `H δ = −∇f` by conjugate gradients on exact Hessian–vector products
-    to a relative residual `newton_cg_rtol` (at most `newton_cg_max_steps` products). One step
-    takes the worst joint-frame of those 16 clips from 1.18 to 0.028 mm of the float64 optimum,
-    at 0.82× the warm `refine_batch` throughput (lab/results/newton_finish.md).
+    the gradient still resolves the remaining step: `solve` then takes up to `newton_steps` (3)
+    Newton steps (`finish`), each solving `H δ = −∇f` by conjugate gradients on exact
+    Hessian–vector products to a relative residual `newton_cg_rtol` (at most
+    `newton_cg_max_steps` products), the second and third only while the step before moved a
+    joint by more than `newton_tol` (0.02 mm). One step takes the worst joint-frame of those 16
+    clips from 1.18 to 0.028 mm of the float64 optimum, at 0.82× the warm `refine_batch`
+    throughput (lab/results/newton_finish.md); the later steps bring a clip whose untrusted limb
+    ends leave the energy flat (an NTU clip: 0.3 mm apart between run modes after one step) to
+    within 0.01 mm whatever program solves it (issue 36; lab/results/run_modes*.md).
 
     Arguments as `optx.LBFGS`'s, plus `resolution` (the search's, in ulps of the energy) and the
-    three `newton_*` (`newton_steps=0`: plain L-BFGS, as up to 0.5.8)."""
+    four `newton_*` (`newton_steps=0`: plain L-BFGS, as up to 0.5.8; `newton_steps=1`: 0.5.9–0.5.12)."""
 
     rtol: float
     atol: float
@@ -316,6 +320,7 @@ class ResolvedLBFGS(optx.AbstractLBFGS):
     newton_steps: int = eqx.field(static=True)
     newton_cg_rtol: float
     newton_cg_max_steps: int = eqx.field(static=True)
+    newton_tol: float
 
     def __init__(
         self,
@@ -326,43 +331,50 @@ class ResolvedLBFGS(optx.AbstractLBFGS):
         history_length: int = 10,
         resolution: float = 1.0,
         verbose: bool | Callable[..., None] = False,
-        newton_steps: int = 1,
+        newton_steps: int = 3,
         newton_cg_rtol: float = 0.03,
         newton_cg_max_steps: int = 100,
+        newton_tol: float = 2e-5,
     ):
         self.rtol, self.atol, self.norm = rtol, atol, norm
         self.use_inverse, self.history_length = use_inverse, history_length
         self.descent = optx.NewtonDescent()
         self.search = ResolvedArmijo(resolution=resolution)
         self.verbose = verbose if callable(verbose) else (_print_progress if verbose else _quiet)
-        if int(newton_steps) < 0 or int(newton_cg_max_steps) < 1 or not 0.0 < float(newton_cg_rtol) < 1.0:
+        if (int(newton_steps) < 0 or int(newton_cg_max_steps) < 1 or not 0.0 < float(newton_cg_rtol) < 1.0
+                or not float(newton_tol) >= 0.0):
             raise ValueError(
-                f"ResolvedLBFGS needs newton_steps >= 0, newton_cg_max_steps >= 1 and 0 < newton_cg_rtol < 1; got "
-                f"newton_steps={newton_steps}, newton_cg_max_steps={newton_cg_max_steps}, newton_cg_rtol={newton_cg_rtol}"
+                f"ResolvedLBFGS needs newton_steps >= 0, newton_cg_max_steps >= 1, 0 < newton_cg_rtol < 1 and "
+                f"newton_tol >= 0; got newton_steps={newton_steps}, newton_cg_max_steps={newton_cg_max_steps}, "
+                f"newton_cg_rtol={newton_cg_rtol}, newton_tol={newton_tol}"
             )
         self.newton_steps, self.newton_cg_rtol = int(newton_steps), float(newton_cg_rtol)
         self.newton_cg_max_steps = int(newton_cg_max_steps)
+        self.newton_tol = float(newton_tol)
 
     @property
     def resolution(self) -> float:
         return self.search.resolution
 
     def finish(
-        self, fn: Callable, y: Float[Array, "*shape"], args
+        self, fn: Callable, y: Float[Array, "*shape"], args, size: Callable | None = None
     ) -> tuple[Float[Array, "*shape"], Int[Array, ""], Int[Array, ""]]:
-        """`newton_steps` truncated Newton steps on `fn(y, args)` from where the L-BFGS
+        """Up to `newton_steps` truncated Newton steps on `fn(y, args)` from where the L-BFGS
         iteration stopped: `(y, steps taken, Hessian–vector products)`. A step is taken unless
         it raises the energy by more than 64 ulps (rounding) plus 10⁻⁴ of the decrease its
         quadratic model predicts: near the optimum the energy cannot tell steps apart, far from
         it (a solve stopped by its step cap) a Newton step can head for a saddle, and is refused.
         A refused step is halved up to three times (`NEWTON_BACKTRACK`) before it is given up:
         where an untrusted limb turns about its parent the full step overshoots (measured on an
-        NTU clip: +170 ulps refused, its half taken)."""
+        NTU clip: +170 ulps refused, its half taken). After the first step, another is taken
+        only while the last one moved something by more than `newton_tol` (`size(step)`, metres;
+        without `size` every step is taken): where the energy is flat (a limb untrusted at a
+        clip's end) one step leaves up to 0.3 mm, and the next ones find the same optimum
+        whatever program runs (issue 36)."""
         grad = jax.grad(fn)
-        taken = jnp.zeros((), jnp.int32)
-        products = jnp.zeros((), jnp.int32)
-        f0 = fn(y, args)
-        for _ in range(self.newton_steps):
+
+        def newton_step(carry):
+            y, f0, taken, products, _ = carry
             g, hvp = jax.linearize(lambda u: grad(u, args), y)
             delta, k = _truncated_cg(hvp, -g, self.newton_cg_rtol, self.newton_cg_max_steps)
             slack = 64.0 * jnp.finfo(f0.dtype).eps * jnp.abs(f0)
@@ -377,10 +389,18 @@ class ResolvedLBFGS(optx.AbstractLBFGS):
                 step = jnp.where(passes, t * delta, step)
                 f_new = jnp.where(passes, f1, f_new)
                 ok = ok | passes
-            delta = step
-            y = jnp.where(ok, y + delta, y)
+            y = jnp.where(ok, y + step, y)
             f0 = jnp.where(ok, f_new, f0)
-            taken, products = taken + (ok & jnp.any(delta != 0)).astype(jnp.int32), products + k
+            moved = ok & jnp.any(step != 0)
+            again = ok & (size(step) > self.newton_tol) if size is not None else jnp.asarray(True)
+            return y, f0, taken + moved.astype(jnp.int32), products + k, again
+
+        zero = jnp.zeros((), jnp.int32)
+        carry = (y, fn(y, args), zero, zero, jnp.asarray(True))
+        for i in range(self.newton_steps):
+            # A skipped step costs nothing on one clip; under vmap the cond runs both branches.
+            carry = newton_step(carry) if i == 0 else jax.lax.cond(carry[4], newton_step, lambda c: c, carry)
+        y, _, taken, products, _ = carry
         return y, taken, products
 
 
@@ -487,7 +507,13 @@ def solve(
         )
         w, steps, products = sol.value, sol.stats["num_steps"], jnp.zeros((), jnp.int32)
         if isinstance(solver, ResolvedLBFGS) and solver.newton_steps:
-            finished, taken, products = solver.finish(_normalised_energy, *jax.lax.stop_gradient((w, (k, pargs))))
+            frames = data.frame_mask > 0  # the padding's moves must not decide (issue 36)
+
+            def size(step):  # the largest joint move of a step, metres, on the clip's own frames
+                return jnp.max(jnp.where(frames[:, None, None], jnp.abs(pargs[3](step)), 0.0))
+
+            finished, taken, products = solver.finish(
+                _normalised_energy, *jax.lax.stop_gradient((w, (k, pargs))), size=size)
             # Only a converged iteration is finished (one cut by its step cap may be far from a
             # minimum); derivatives stay those of the implicit adjoint at the L-BFGS point.
             converged = sol.result == optx.RESULTS.successful
