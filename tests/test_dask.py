@@ -71,6 +71,21 @@ def test_dask_batch_equals_in_process_and_resumes(tmp_path, client):
     assert {p.name: p.stat().st_mtime_ns for p in there.glob("c*.npz")} == stamps
 
 
+def test_a_workers_warnings_reach_the_client(tmp_path, client):
+    """A file that warns on a worker (a dropped frame) warns on the client, as in-process: the
+    task records its warnings and the client re-emits them (the CLI prints them as one line)."""
+    from skeljax._timegrid import TimestampWarning
+
+    src = tmp_path / "in"
+    src.mkdir()
+    _, noisy = synth.kinect_like_demo(seed=0, severity="moderate", seconds=1.5)
+    clip = noisy.clip.frames(slice(0, 40))
+    times = np.delete(np.arange(41) / 30.0, 20)  # the frame at slot 20 was dropped
+    skeljax.write(src / "gap.npz", clip.replace(timestamps=times))
+    with pytest.warns(TimestampWarning, match=r"gap\.npz: 1 dropped frame\(s\)"):
+        assert run_batch([src], tmp_path / "there", progress=False, dask=client) == 0
+
+
 @pytest.mark.slow  # ~1–4 min: five worker deaths and restarts (each re-imports JAX)
 def test_dead_workers_are_survived_and_a_killer_file_is_reported(tmp_path, monkeypatch):
     src, out, marks = tmp_path / "in", tmp_path / "out", tmp_path / "marks"

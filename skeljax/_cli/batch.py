@@ -6,12 +6,14 @@ prints `error: …` and exits 2).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import glob
 import json
 import sys
 import threading
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, ClassVar
@@ -389,7 +391,10 @@ def run_on_cluster(
     def settle(group, fut) -> bool:
         """Merge one finished task; False when its worker died (the files become suspects)."""
         try:
-            report.absorb(fut.result())
+            partial = fut.result()
+            for category, message in partial.pop("warnings", ()):
+                warnings.warn(message, category, stacklevel=2)
+            report.absorb(partial)
         except distributed.KilledWorker:
             return False
         except Exception as e:  # the task itself raised: report its files, go on
@@ -425,6 +430,16 @@ def run_on_cluster(
         report.write()
 
 
+def _single_threaded_worker() -> bool:
+    """Whether this runs on a Dask worker with one thread (False outside a worker)."""
+    try:
+        from distributed import get_worker
+
+        return get_worker().state.nthreads == 1
+    except Exception:  # not on a worker, or another distributed version's attributes
+        return False
+
+
 def refine_files_task(
     files: list[str], targets: list[str], fmt_name: str, config: dict, input_format: str | None,
     topology: str | None, jax_flags: dict, batch_args: dict | None = None, write_options: dict | None = None,
@@ -443,15 +458,24 @@ def refine_files_task(
     enable_compilation_cache()
     report = BatchReport.scratch()
     pending = []
-    for f in files:
-        _dask._maybe_crash(f)
-        clips = read_input(f, input_format, topology, report)
-        if clips is not None:
-            pending.append((Path(f), clips))
-    target_of = {Path(f): Path(t) for f, t in zip(files, targets, strict=True)}
-    _refine_files(pending, target_of, FORMATS[fmt_name], RefineConfig.from_dict(config), "loop", report,
-                  batch_args=batch_args, write_options=write_options)
-    return report.partial()
+    # The worker's warnings (a file's dropped frames, …) go back with the result, so that the
+    # client shows them as an in-process batch does, not in a worker's log; only on a worker of
+    # one thread (`local:N`'s), since recording warnings is not thread-safe.
+    record = _single_threaded_worker()
+    with warnings.catch_warnings(record=True) if record else contextlib.nullcontext([]) as caught:
+        if record:
+            warnings.simplefilter("default")
+        for f in files:
+            _dask._maybe_crash(f)
+            clips = read_input(f, input_format, topology, report)
+            if clips is not None:
+                pending.append((Path(f), clips))
+        target_of = {Path(f): Path(t) for f, t in zip(files, targets, strict=True)}
+        _refine_files(pending, target_of, FORMATS[fmt_name], RefineConfig.from_dict(config), "loop", report,
+                      batch_args=batch_args, write_options=write_options)
+    out = report.partial()
+    out["warnings"] = [(w.category, str(w.message)) for w in caught]
+    return out
 
 
 @dataclasses.dataclass
