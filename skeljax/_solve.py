@@ -374,7 +374,7 @@ class ResolvedLBFGS(optx.AbstractLBFGS):
         grad = jax.grad(fn)
 
         def newton_step(carry):
-            y, f0, taken, products, _ = carry
+            i, y, f0, taken, products, _ = carry
             g, hvp = jax.linearize(lambda u: grad(u, args), y)
             delta, k = _truncated_cg(hvp, -g, self.newton_cg_rtol, self.newton_cg_max_steps)
             slack = 64.0 * jnp.finfo(f0.dtype).eps * jnp.abs(f0)
@@ -393,14 +393,14 @@ class ResolvedLBFGS(optx.AbstractLBFGS):
             f0 = jnp.where(ok, f_new, f0)
             moved = ok & jnp.any(step != 0)
             again = ok & (size(step) > self.newton_tol) if size is not None else jnp.asarray(True)
-            return y, f0, taken + moved.astype(jnp.int32), products + k, again
+            return i + 1, y, f0, taken + moved.astype(jnp.int32), products + k, again
 
+        # One compiled step in a loop (not `newton_steps` unrolled copies: compile time), run
+        # until a step moves less than `newton_tol`; under vmap, until every lane's has.
         zero = jnp.zeros((), jnp.int32)
-        carry = (y, fn(y, args), zero, zero, jnp.asarray(True))
-        for i in range(self.newton_steps):
-            # A skipped step costs nothing on one clip; under vmap the cond runs both branches.
-            carry = newton_step(carry) if i == 0 else jax.lax.cond(carry[4], newton_step, lambda c: c, carry)
-        y, _, taken, products, _ = carry
+        carry = (zero, y, fn(y, args), zero, zero, jnp.asarray(True))
+        carry = jax.lax.while_loop(lambda c: (c[0] < self.newton_steps) & c[5], newton_step, carry)
+        _, y, _, taken, products, _ = carry
         return y, taken, products
 
 
