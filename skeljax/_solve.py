@@ -296,18 +296,19 @@ class ResolvedLBFGS(optx.AbstractLBFGS):
     (lab/results/line_search.md).
 
     Where the energy's rounding stops the line search, in float32 up to ≈ 1 mm from the optimum,
-    the gradient still resolves the remaining step: `solve` then takes up to `newton_steps` (3)
+    the gradient still resolves the remaining step: `solve` then takes up to `newton_steps` (1)
     Newton steps (`finish`), each solving `H δ = −∇f` by conjugate gradients on exact
     Hessian–vector products to a relative residual `newton_cg_rtol` (at most
-    `newton_cg_max_steps` products), the second and third only while the step before moved a
+    `newton_cg_max_steps` products), each after the first only while the step before moved a
     joint by more than `newton_tol` (0.02 mm). One step takes the worst joint-frame of those 16
     clips from 1.18 to 0.028 mm of the float64 optimum, at 0.82× the warm `refine_batch`
-    throughput (lab/results/newton_finish.md); the later steps bring a clip whose untrusted limb
-    ends leave the energy flat (an NTU clip: 0.3 mm apart between run modes after one step) to
-    within 0.01 mm whatever program solves it (issue 36; lab/results/run_modes*.md).
+    throughput (lab/results/newton_finish.md). `newton_steps=3` brings a clip whose untrusted
+    limb ends leave the energy flat (an NTU clip: 0.17–0.32 mm apart between run modes after one
+    step) to within 0.005 mm whatever program solves it (issue 36; lab/results/run_modes_newton3.md),
+    but costs `search` and `tune` 1.6–1.9× (their vmapped lanes run until every lane is done).
 
     Arguments as `optx.LBFGS`'s, plus `resolution` (the search's, in ulps of the energy) and the
-    four `newton_*` (`newton_steps=0`: plain L-BFGS, as up to 0.5.8; `newton_steps=1`: 0.5.9–0.5.12)."""
+    four `newton_*` (`newton_steps=0`: plain L-BFGS, as up to 0.5.8)."""
 
     rtol: float
     atol: float
@@ -331,7 +332,7 @@ class ResolvedLBFGS(optx.AbstractLBFGS):
         history_length: int = 10,
         resolution: float = 1.0,
         verbose: bool | Callable[..., None] = False,
-        newton_steps: int = 3,
+        newton_steps: int = 1,
         newton_cg_rtol: float = 0.03,
         newton_cg_max_steps: int = 100,
         newton_tol: float = 2e-5,

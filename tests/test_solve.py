@@ -221,6 +221,17 @@ def test_the_newton_finish_is_taken_only_after_a_converged_lbfgs_and_is_configur
     assert (solver.newton_steps, solver.newton_cg_rtol, solver.newton_cg_max_steps) == (2, 0.01, 40)
     with pytest.raises(ValueError, match="newton_cg_rtol"):
         skeljax.ResolvedLBFGS(1e-6, 1e-6, newton_cg_rtol=1.5)
+    with pytest.raises(ValueError, match="newton_tol"):
+        skeljax.ResolvedLBFGS(1e-6, 1e-6, newton_tol=-1.0)
+    # More steps are taken only while the last one moved a joint by more than `newton_tol`: with a
+    # tolerance of 1 m the second is never taken (the same result as one step, bit for bit); with
+    # 0 every step that passes its test is.
+    loose = _solve(terms, p.y0, p.data, skeljax.ResolvedLBFGS(1e-6, 1e-6, newton_steps=3, newton_tol=1.0))
+    np.testing.assert_array_equal(np.asarray(loose.y[0]), np.asarray(finished.y[0]))
+    assert int(loose.steps) == int(finished.steps) and int(loose.linear_steps) == int(finished.linear_steps)
+    eager = _solve(terms, p.y0, p.data, skeljax.ResolvedLBFGS(1e-6, 1e-6, newton_steps=3, newton_tol=0.0))
+    assert int(eager.linear_steps) > int(finished.linear_steps) and int(eager.steps) >= int(finished.steps)
+    assert float(eager.energy_final) <= float(finished.energy_final) * (1 + 1e-12)
 
 
 def test_the_newton_finish_takes_float32_lbfgs_to_the_float64_optimum(tmp_path):
