@@ -34,6 +34,19 @@ The clip's state is the product over groups, one per frame.
   last frame) and per cut that starts or ends (`switch_cost`). (Charging a switch at the clip's
   edges too was tried: it makes a flip that runs to the clip's end lose to its complement.)
 
+**Facing** (`facing_weight`, after the Viterbi pass; not in a stream's `online_step`). A
+tracker that assumes its subject faces it reads a person who has turned round mirrored, for as
+long as they stay turned: the Kinect v1 of `benchmarks/real_gt.py` reports a heading of
+θ − 180° for a true θ beyond about ±100°. The reading stays continuous (its heading turns back
+instead of on), so continuity cannot see it; anatomy can. An elbow flexes one way only, so the
+chirality `c_t = Σ_elbows (u × f)·r / (|u||f||r|)` (`u` upper arm, `f` forearm, `r` the
+left-to-right shoulder line) keeps its sign under any rotation of a real body and changes it
+under a mirror. The clip's dominant sign is taken as the tracker's convention (a left-handed
+coordinate system has the other), and a two-state Viterbi pass (as read, or mirrored whole) with
+per-frame costs `w · relu(∓c_t)`, `facing_cost` per mirrored frame and `facing_switch_cost` per
+switch mirrors the stretches whose elbows bend the wrong way. Straight arms carry no evidence,
+so a mirrored stretch must show bent elbows.
+
 Everything is a pure function of arrays (jittable, `vmap`-able); padded frames cost nothing.
 """
 
@@ -50,6 +63,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from ._anatomy import body_layout
 from ._energy import _scalar
 from ._swap_groups import SwapGroup, swap_counts, swap_groups  # noqa: F401 (SwapGroup, swap_counts: re-exported)
 from ._topology import Topology
@@ -68,6 +82,7 @@ class _Tables:
     changed: np.ndarray  # [states, states] number of cuts that differ
     n_cuts: np.ndarray  # [states] number of cuts a state takes
     hamming: tuple[np.ndarray, ...]  # per group [options, options]: cuts that differ (sum: `changed`)
+    body: int  # the state that exchanges every group from its top pair down (the whole body mirrored)
 
 
 @functools.cache
@@ -108,7 +123,8 @@ def _tables(topology: Topology, max_depth: int) -> _Tables:
     # The product states in C order of the groups' options (the group-factored Viterbi step
     # reshapes a [states] message to [options of group 1, options of group 2, …]).
     assert np.array_equal(choice, np.indices([len(o) for o in options]).reshape(len(options), -1).T)
-    return _Tables(options, choice, perm, perm != np.arange(n), top, changed, n_cuts, hamming)
+    body = int(np.nonzero(top.all(1) & (n_cuts == len(groups)))[0][0]) if len(groups) else 0
+    return _Tables(options, choice, perm, perm != np.arange(n), top, changed, n_cuts, hamming, body)
 
 
 class SwapResult(eqx.Module):
@@ -276,6 +292,9 @@ class ViterbiSwaps(AbstractSwapRepair):
     having paid to switch back; its decision charges a path ending in a swap state that return,
     so a swap is adopted once its advantage pays for both of its switches, as offline (0: the
     prefix's plain best path; the carried Viterbi message is the same either way).
+    `facing_weight` w (per frame and unit of elbow chirality; 0 switches the facing pass off),
+    `facing_cost` (per mirrored frame) and `facing_switch_cost` (per switch) of the facing pass
+    (module docstring), which runs offline only: a stream's `online_step` does not apply it.
     """
 
     continuity_scale: Float[Array, ""] = eqx.field(default=0.05, converter=_scalar)
@@ -288,6 +307,10 @@ class ViterbiSwaps(AbstractSwapRepair):
     switch_cost: Float[Array, ""] = eqx.field(default=10.0, converter=_scalar)
     max_depth: int = eqx.field(default=3, static=True)
     online_return_cost: Float[Array, ""] = eqx.field(default=1.0, converter=_scalar)
+    facing_weight: Float[Array, ""] = eqx.field(default=3.0, converter=_scalar)
+    facing_cost: Float[Array, ""] = eqx.field(default=0.2, converter=_scalar)
+    facing_switch_cost: Float[Array, ""] = eqx.field(default=10.0, converter=_scalar)
+    facing_margin: Float[Array, ""] = eqx.field(default=0.25, converter=_scalar)
 
     def __check_init__(self):
         if self.max_depth < 1:
@@ -423,4 +446,66 @@ class ViterbiSwaps(AbstractSwapRepair):
             return SwapResult(jnp.broadcast_to(jnp.arange(j, dtype=jnp.int32), (f, j)), jnp.zeros((f, j), bool),
                               jnp.zeros((f,), jnp.int32))
         state = viterbi(self.costs(positions, valid, frame_mask, topology))
+        # A frame found mirrored reads the whole body mirrored, whatever the pass above chose
+        # there: inside a turned-away stretch its partial swaps follow the reading's noise
+        # (mirroring them instead measured 0.873 against 0.854× raw on the real pairs).
+        mirror = facing(jnp.asarray(tab.perm)[state], positions, valid, frame_mask, topology,
+                        self.facing_weight, self.facing_cost, self.facing_switch_cost, self.facing_margin)
+        state = jnp.where(mirror, tab.body, state)
         return SwapResult(jnp.asarray(tab.perm)[state], jnp.asarray(tab.swapped)[state] & frame_mask[:, None], state)
+
+
+def elbow_chirality(
+    positions: Float[Array, "frames joints 3"], valid: Bool[Array, "frames joints"], topology: Topology
+) -> Float[Array, " frames"]:
+    """`c_t = Σ_elbows (u × f)·r / (|u||f||r|)` (dimensionless, per frame; module docstring,
+    "Facing"): `u` the upper arm, `f` the forearm, `r` the left-to-right shoulder line; 0 where a
+    joint is missing or the topology has no shoulders or elbows. Its sign is the same for every
+    pose of a real body and changes under a mirror."""
+    lay = body_layout(topology)
+    c = jnp.zeros(positions.shape[0], positions.dtype)
+    if lay.shoulders is None:
+        return c
+    left, right = lay.shoulders
+    r = positions[:, right] - positions[:, left]
+    for (p, j, d, _), side in zip(lay.hinges, lay.hinge_side):
+        if side < 0:  # knees: straight for most of a standing clip, and measured weaker (docs/swaps.md)
+            continue
+        u, f = positions[:, j] - positions[:, p], positions[:, d] - positions[:, j]
+        norm = jnp.sqrt(sum_squares(u) * sum_squares(f) * sum_squares(r) + 1e-18)
+        ok = valid[:, p] & valid[:, j] & valid[:, d] & valid[:, left] & valid[:, right]
+        c = c + jnp.where(ok, jnp.sum(jnp.cross(u, f) * r, -1) / norm, 0.0)
+    return c
+
+
+def facing(
+    source: Int[Array, "frames joints"],
+    positions: Float[Array, "frames joints 3"],
+    valid: Bool[Array, "frames joints"],
+    frame_mask: Bool[Array, " frames"],
+    topology: Topology,
+    weight: Float[Array, ""],
+    cost: Float[Array, ""],
+    switch_cost: Float[Array, ""],
+    margin: Float[Array, ""] = 0.0,
+) -> Bool[Array, " frames"]:
+    """The frames to mirror whole (module docstring, "Facing"): a two-state Viterbi pass on the
+    elbow chirality of the positions read through `source` (the swap repair's), signed by the
+    clip's dominant chirality. All False where `weight` is 0."""
+    x = jnp.take_along_axis(positions, source[..., None], axis=1)
+    ok = jnp.take_along_axis(valid, source, axis=1) & frame_mask[:, None]
+    x = jnp.where(ok[..., None], x, 0.0)
+    c = elbow_chirality(x, ok, topology) * frame_mask.astype(positions.dtype)
+    c = c * jnp.where(jnp.sum(c) < 0, -1.0, 1.0)  # the clip's convention; padded frames add nothing
+    # Only chirality beyond `margin` is evidence: a straight arm's noise and a few degrees of
+    # hyperextension give either sign.
+    emission = jnp.stack([weight * jax.nn.relu(-c - margin), weight * jax.nn.relu(c - margin) + cost], axis=1)
+    emission = emission * frame_mask[:, None]
+    transition = switch_cost * jnp.array([[0.0, 1.0], [1.0, 0.0]], positions.dtype)
+
+    def forward(message, e):
+        return viterbi_push(message, transition, e)
+
+    last, back = jax.lax.scan(forward, emission[0], emission[1:])
+    states = viterbi_backtrack(last, jnp.concatenate([jnp.zeros_like(back[:1]), back]))
+    return (states == 1) & (weight > 0)

@@ -66,7 +66,9 @@ def _run(det, a, v, m, topology):
 
 
 def _detect(y: np.ndarray, topology, valid=None, det=None) -> np.ndarray:
-    det = ViterbiSwaps() if det is None else det
+    # `_motion`'s elbows bend either way (it is no body), so the facing pass, which reads their
+    # anatomy, is off here; `test_facing_*` test it on a body.
+    det = ViterbiSwaps(facing_weight=0.0) if det is None else det
     valid = np.ones(y.shape[:2], bool) if valid is None else valid
     out = _run(det, jnp.asarray(np.where(valid[..., None], y, 0.0)), jnp.asarray(valid), jnp.ones(len(y), bool), topology)
     return np.asarray(out.swapped)
@@ -302,3 +304,64 @@ def test_real_squats_are_not_swapped(shared_data):
     geometry = _detect(x, clip.topology, det=ViterbiSwaps(bone_cap=9.0))
     assert default.mean() < 0.002
     assert geometry.mean() > 0.02  # (8.7 %) the test tells the two apart
+
+
+def _mirror(topology) -> np.ndarray:
+    m = np.arange(topology.n_joints)
+    for a, b in topology.symmetric:
+        m[topology.index[a]], m[topology.index[b]] = topology.index[b], topology.index[a]
+    return m
+
+
+def test_facing_mirrors_a_turned_away_stretch_whole_and_only_it():
+    """A tracker reading a person turned away mirrors the whole body for seconds without a jump
+    (docs/swaps.md, "Turned away"): here the labels of frames 100–189 of a body's motion are
+    exchanged and the stretch's edges made continuous by fading the motion through the mirror
+    reading (so continuity alone sees nothing). The facing pass finds the stretch from the
+    elbows' chirality; in a left-handed coordinate system (x negated) just the same; and a clip
+    that is not mirrored is left alone."""
+    clip = synth.demo_motion(10.0)
+    topo = clip.topology
+    x = np.asarray(clip.positions, float)
+    y = x.copy()
+    y[100:190] = x[100:190][:, _mirror(topo)]
+    # fade into and out of the mirror reading over 8 frames at each edge: no jump to see
+    for k, w in enumerate(np.linspace(0, 1, 10)[1:-1]):
+        y[92 + k] = (1 - w) * x[92 + k] + w * x[92 + k][_mirror(topo)]
+        y[197 - k] = (1 - w) * x[197 - k] + w * x[197 - k][_mirror(topo)]
+    truth = np.zeros(len(y), bool)
+    truth[100:190] = True
+    body = _tables(topo, 3).body
+    for sign in (1.0, -1.0):
+        z = y * np.array([sign, 1.0, 1.0])
+        out = _run(ViterbiSwaps(), jnp.asarray(z), jnp.ones(z.shape[:2], bool), jnp.ones(len(z), bool), topo)
+        state = np.asarray(out.state)
+        mirrored = state == body
+        # the fades are half-mirrored: either reading is fine there, nowhere else
+        core = np.r_[0:92, 100:190, 198:len(y)]
+        np.testing.assert_array_equal(mirrored[core], truth[core])
+        off = _run(ViterbiSwaps(facing_weight=0.0), jnp.asarray(z), jnp.ones(z.shape[:2], bool), jnp.ones(len(z), bool), topo)
+        assert not np.asarray(off.swapped)[core][truth[core]].any()  # continuity alone does not see it
+        clean = _run(ViterbiSwaps(), jnp.asarray(x * np.array([sign, 1.0, 1.0])), jnp.ones(x.shape[:2], bool),
+                     jnp.ones(len(x), bool), topo)
+        assert not np.asarray(clean.swapped).any()
+
+
+def test_facing_ignores_padding():
+    """The facing decision of a clip padded with frames (a batch's bucket) is the unpadded one."""
+    clip = synth.demo_motion(6.0)
+    topo = clip.topology
+    x = np.asarray(clip.positions, float)
+    y = x.copy()
+    y[60:120] = x[60:120][:, _mirror(topo)]
+    for k, w in enumerate(np.linspace(0, 1, 10)[1:-1]):  # no jump at the edges, as in the test above
+        y[52 + k] = (1 - w) * x[52 + k] + w * x[52 + k][_mirror(topo)]
+        y[127 - k] = (1 - w) * x[127 - k] + w * x[127 - k][_mirror(topo)]
+    n = len(y)
+    alone = _run(ViterbiSwaps(), jnp.asarray(y), jnp.ones(y.shape[:2], bool), jnp.ones(n, bool), topo)
+    pad = np.concatenate([y, np.repeat(y[-1:][:, _mirror(topo)], 70, axis=0)])
+    mask = np.arange(len(pad)) < n
+    padded = _run(ViterbiSwaps(), jnp.asarray(pad), jnp.asarray(np.broadcast_to(mask[:, None], pad.shape[:2])),
+                  jnp.asarray(mask), topo)
+    np.testing.assert_array_equal(np.asarray(padded.state)[:n], np.asarray(alone.state))
+    assert (np.asarray(alone.state)[60:120] == _tables(topo, 3).body).all()
