@@ -20,7 +20,10 @@ For each trial with both files:
    constant in the camera frame plus a constant in a body frame (from the ground truth's
    shoulders and the vertical), 6 numbers per joint fitted by robust least squares on the raw
    Kinect of one fold of frames (alternating 4 s blocks) and applied to the other fold
-   (cross-fitting: every scored joint-frame uses offsets fitted on frames it is not in). Every
+   (cross-fitting: every scored joint-frame uses offsets fitted on frames it is not in), leaving
+   out the raw readings that are their mirror partner's (> 50 mm closer to the partner's
+   offset-free marker joint: subject 1 turns away and is read mirrored for seconds, and those
+   readings pulled the offsets toward the mirror; up to 0.5.13 they were fitted too). Every
    method is scored against the same target, so no method is favoured.
 
 Scored: mean joint error (MPJPE) of raw, the filters a user would pick (`skeljax.baselines`, their
@@ -34,7 +37,8 @@ The alignment's own uncertainty: the lag's correlation; the offsets' fold-to-fol
 the raw error with offsets fitted in-fold against cross-fitted.
 
 Run: `python benchmarks/real_gt.py [--configs default learned-prior swap-geometry no-swaps-no-fill paper FILE.toml '{"swaps": false}']
-[--quick] [--stem NAME]`; presets: default, learned-prior (`learned_prior = 0.05`), no-swaps, no-fill, no-swaps-no-fill, paper, swap-geometry (0.5.10's swap
+[--quick] [--stem NAME]`; presets: default, no-facing (the swap repair's facing pass off: 0.5.13's default),
+learned-prior (`learned_prior = 0.05`), no-swaps, no-fill, no-swaps-no-fill, paper, swap-geometry (0.5.10's swap
 repair). Writes `benchmarks/results/real_gt.md` and `.json` (stage ablations: `--stem real_gt_stages`).
 """
 
@@ -85,7 +89,9 @@ CONFIGS = {
     "no-swaps-no-fill": lambda: RefineConfig(swaps=False, fill=False),
     "paper": lambda: RefineConfig.paper(),
     # The swap repair's bone-geometry cost as in 0.5.10 (it made real squats read as leg swaps).
-    "swap-geometry": lambda: RefineConfig(swaps=ViterbiSwaps(bone_cap=9.0)),
+    "swap-geometry": lambda: RefineConfig(swaps=ViterbiSwaps(bone_cap=9.0, facing_weight=0.0)),
+    # The default without the facing pass (a person turned away read mirrored; 0.5.13's default).
+    "no-facing": lambda: RefineConfig(swaps=ViterbiSwaps(facing_weight=0.0)),
     # The learned motion prior (opt-in, docs/learned_prior.md) on the default.
     "learned-prior": lambda: RefineConfig(learned_prior=0.05),
 }
@@ -310,8 +316,13 @@ class Trial:
         ok &= np.isfinite(frames_r).all((-1, -2))[:, None]
         block = np.floor(tk / BLOCK_S).astype(int) % 2 == 0
         self.fold = block
-        coef_a = fit_offsets(raw, gt, ok, frames_r, block)
-        coef_b = fit_offsets(raw, gt, ok, frames_r, ~block)
+        # The offsets are fitted only where the raw reading is not its mirror partner's (against
+        # the offset-free markers): a person turned away is read mirrored by the Kinect for
+        # seconds (subject 1), and those readings would pull every offset toward the mirror.
+        fit_ok = ok & ~closer_to_partner(raw, gt, ok)
+        self.mirrored_fraction = float(1 - fit_ok[ok].mean()) if ok.any() else 0.0
+        coef_a = fit_offsets(raw, gt, fit_ok, frames_r, block)
+        coef_b = fit_offsets(raw, gt, fit_ok, frames_r, ~block)
         target_a = offset_target(gt, frames_r, coef_a)  # fitted on fold A: scores fold B
         target_b = offset_target(gt, frames_r, coef_b)
         self.target = np.where(block[:, None, None], target_b, target_a)
@@ -524,7 +535,7 @@ def run(data: Path = DEFAULT_DATA, configs: list[str] = ("default",), quick: boo
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--data", type=Path, default=DEFAULT_DATA)
-    p.add_argument("--configs", nargs="+", default=["default", "learned-prior", "swap-geometry", "no-swaps-no-fill", "paper"],
+    p.add_argument("--configs", nargs="+", default=["default", "no-facing", "learned-prior", "swap-geometry", "no-swaps-no-fill", "paper"],
                    help=f"presets ({', '.join(CONFIGS)}), TOML/JSON files or JSON objects of fields")
     p.add_argument("--quick", action="store_true", help="one trial per subject")
     p.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results")
