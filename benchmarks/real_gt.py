@@ -453,7 +453,8 @@ def score(trials: list[Trial], results: list[dict], configs: list[str]) -> dict:
                  "raw_in_fold_mm": _mean_mm(np.where(t.ok, np.linalg.norm(t.raw - t.target_in_fold, axis=-1), np.nan)),
                  "raw_cross_fitted_mm": _mean_mm(t.raw_error),
                  "scored_joint_frames": int(t.ok.sum()), "frames": int(t.ok.shape[0]),
-                 "gross_fraction": float(np.mean(t.gross[t.ok]))}
+                 "gross_fraction": float(np.mean(t.gross[t.ok])),
+                 "mirrored_fraction": t.mirrored_fraction}
         for t in trials
     }
     table["joints"] = names
@@ -506,13 +507,14 @@ def format_tables(table: dict, configs: list[str]) -> str:
     lines += ["", f"Raw joint-frames > 50 mm closer to the mirror partner's target: "
               f"{100 * table['raw_true_swap_fraction']:.2f} %.", "",
               "Alignment (its uncertainty: lag correlation; the offsets' fold-to-fold difference; raw error with "
-              "offsets fitted in-fold vs cross-fitted):", "",
+              "offsets fitted in-fold vs cross-fitted; the raw joint-frames left out of the offset fit as their mirror "
+              "partner's):", "",
               "| trial | lag s | correlation | offset fold diff mm | raw in-fold mm | raw cross-fitted mm | "
-              "scored joint-frames | raw > 100 mm |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
+              "scored joint-frames | raw > 100 mm | mirrored (not fitted) |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for t, a in table["alignment"].items():
         lines.append(f"| {t} | {a['lag_s']:.3f} | {a['lag_correlation']:.3f} | {a['offset_fold_difference_mm']:.1f} | "
                      f"{a['raw_in_fold_mm']:.1f} | {a['raw_cross_fitted_mm']:.1f} | {a['scored_joint_frames']} | "
-                     f"{100 * a['gross_fraction']:.1f} % |")
+                     f"{100 * a['gross_fraction']:.1f} % | {100 * a['mirrored_fraction']:.1f} % |")
     return "\n".join(lines) + "\n"
 
 

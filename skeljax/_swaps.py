@@ -43,7 +43,7 @@ chirality `c_t = Σ_elbows (u × f)·r / (|u||f||r|)` (`u` upper arm, `f` forear
 left-to-right shoulder line) keeps its sign under any rotation of a real body and changes it
 under a mirror. The clip's dominant sign is taken as the tracker's convention (a left-handed
 coordinate system has the other), and a two-state Viterbi pass (as read, or mirrored whole) with
-per-frame costs `w · relu(∓c_t)`, `facing_cost` per mirrored frame and `facing_switch_cost` per
+per-frame costs `w · relu(∓c_t − facing_margin)`, `facing_cost` per mirrored frame and `facing_switch_cost` per
 switch mirrors the stretches whose elbows bend the wrong way. Straight arms carry no evidence,
 so a mirrored stretch must show bent elbows.
 
@@ -487,7 +487,7 @@ def facing(
     weight: Float[Array, ""],
     cost: Float[Array, ""],
     switch_cost: Float[Array, ""],
-    margin: Float[Array, ""] = 0.0,
+    margin: Float[Array, ""],
 ) -> Bool[Array, " frames"]:
     """The frames to mirror whole (module docstring, "Facing"): a two-state Viterbi pass on the
     elbow chirality of the positions read through `source` (the swap repair's), signed by the
