@@ -13,14 +13,15 @@ error (mm) is reported over:
 with ratios to raw and to the default, and the refinement's cost per frame (warm: each program is
 compiled on the first segment of its bucket length, whose time is reported apart as `compile`).
 
-Configurations: `default` (`RefineConfig()`), and `default + learned_prior w, min_frames m` for
+Configurations: `default` (`RefineConfig()`), with `--pose-prior W` the default plus the static
+pose prior `PosePriorTerm(weight=W)` fitted on the learned prior's own training clips (`--prior-data`), and `default + learned_prior w, min_frames m` for
 each weight in `--weights` and stretch threshold in `--min-frames` (`LearnedPriorTerm(weight=w,
 min_frames=m)` added to the default, the packaged weights), and the same with `--model PATH` for
 another file. Severities: `failures` (long occlusions and misplaced limbs) and `severe` (the preset
 noise at its worst); `moderate` has no untrusted stretch of 45 frames (the term is inactive).
 
 Run: `python benchmarks/learned_prior.py [--quick] [--stride K] [--weights 0.05 0.1] [--min-frames 45]
-[--severities failures severe] [--set mocap] [--stem NAME]` (the defaults: all 40 held-out segments; `--set mocap`
+[--severities failures severe] [--set mocap] [--pose-prior W [--prior-data DIR]] [--stem NAME]` (the defaults: all 40 held-out segments; `--set mocap`
 the development clips); writes `benchmarks/results/<stem>.json` and `.md`
 (default stem `learned_prior`, `learned_prior_quick` with `--quick`).
 
@@ -86,13 +87,30 @@ def masks(cor: synth.Corrupted) -> dict[str, np.ndarray]:
     }
 
 
+def pose_prior_config(weight: float, prior_data: Path, log=print) -> RefineConfig:
+    """The default plus `PosePriorTerm(weight)`, its PPCA (`fit_pose_prior`, 12 components,
+    mirrored) fitted on the learned prior's own training clips (`train_prior.load`: the same
+    data, so the comparison is of the models, not of what they saw)."""
+    from skeljax import PosePriorTerm, fit_pose_prior
+    from train_prior import DEFAULT_DATA, load
+
+    train, _, _ = load(prior_data or DEFAULT_DATA)
+    prior = fit_pose_prior(train, "kinect_v2_21", n_components=12)
+    log(f"pose prior: {len(train)} training clips, {prior.frames} frames (mirrored), k = 12")
+    base = RefineConfig()
+    return base.replace(terms=(*base.terms, PosePriorTerm(prior, weight=weight)))
+
+
 def run(data: Path, which: str, stride: int, quick: bool, weights: list[float], model: str | None,
-        severities: list[str], min_frames: list[float] = (16.0,), log=print) -> dict:
+        severities: list[str], min_frames: list[float] = (16.0,), log=print, pose_prior: float | None = None,
+        prior_data: Path | None = None) -> dict:
     enable_compilation_cache()
     segments = load_segments(data, quick, which)[::stride]
     log(f"{len(segments)} segments, {sum(s.clean.n_frames for s in segments)} frames")
     base = RefineConfig()
     configs = {"default": base}
+    if pose_prior is not None:
+        configs[f"default + pose_prior {pose_prior:g}"] = pose_prior_config(pose_prior, prior_data, log)
     for mf in min_frames:
         for w in weights:
             for label, m in (("", "packaged"), *(((f" ({Path(model).name})", model),) if model else ())):
@@ -252,6 +270,10 @@ def main(argv=None) -> int:
     p.add_argument("--rounds", type=int, default=2, help="with --cost")
     p.add_argument("--repeats", type=int, default=3, help="with --cost: warm calls per case")
     p.add_argument("--cost-case", help=argparse.SUPPRESS)
+    p.add_argument("--pose-prior", type=float, default=None, metavar="W",
+                   help="also the default + PosePriorTerm(W), fitted on the learned prior's training clips")
+    p.add_argument("--prior-data", type=Path, default=None,
+                   help="with --pose-prior: the training BVH files (docs/learned_prior.md, the data card; default: train_prior's)")
     args = p.parse_args(argv)
     t0 = time.perf_counter()
     if args.cost_case:
@@ -281,7 +303,8 @@ def main(argv=None) -> int:
         (args.out / f"{stem}.json").write_text(json.dumps(_json_safe(result), indent=1) + "\n")
         print(text)
         return 0
-    result = run(args.data, args.which, args.stride, args.quick, args.weights, args.model, args.severities, args.min_frames)
+    result = run(args.data, args.which, args.stride, args.quick, args.weights, args.model, args.severities, args.min_frames,
+                 pose_prior=args.pose_prior, prior_data=args.prior_data)
     result["wall_seconds"] = time.perf_counter() - t0
     command = " ".join(["python benchmarks/learned_prior.py", *(argv if argv is not None else sys.argv[1:])])
     result["command"] = command
