@@ -86,7 +86,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import skeljax
-from skeljax import RefineConfig, baselines, synth
+from skeljax import RefineConfig, ViterbiSwaps, baselines, synth
 from skeljax._topology import get_topology
 
 import accuracy  # noqa: E402
@@ -622,6 +622,7 @@ def calibrate_rates(real: dict, model: synth.NoiseModel, distance: float, iterat
 
 COMPARED = {  # row -> real_gt method name, config
     "skeljax default": ("skeljax default", "default", lambda: RefineConfig()),
+    "skeljax no-facing": ("skeljax no-facing", "no-facing", lambda: RefineConfig(swaps=ViterbiSwaps(facing_weight=0.0))),
     "skeljax no-swaps": ("skeljax no-swaps", "no-swaps", lambda: RefineConfig(swaps=False)),
     "skeljax no-swaps-no-fill": ("skeljax no-swaps-no-fill", "no-swaps-no-fill",
                                  lambda: RefineConfig(swaps=False, fill=False)),
@@ -697,14 +698,35 @@ def real_ratios(trials: list[real_gt.Trial], data: Path, json_path: Path, quick:
     return out
 
 
+TURNED_AWAY = 100.0  # degrees: the Kinect v1 of the pairs reads a person turned beyond it mirrored (real_gt.py)
+
+
+def turned_frames(trials: list[real_gt.Trial]) -> float:
+    """Fraction of the real pairs' scored frames read mirrored by the markers (at least half of the
+    frame's valid joints closer to their partner's target by > 50 mm; at least 6 valid)."""
+    n = sum(int((t.ok.sum(1) >= 6).sum()) for t in trials)
+    k = sum(int(((t.true_swap.sum(1) >= t.ok.sum(1) / 2) & (t.ok.sum(1) >= 6)).sum()) for t in trials)
+    return k / max(n, 1)
+
+
 def synthetic_ratios(segments, preset: str, seed0: int, log=print) -> dict:
-    """Ratio to raw of each compared method on mocap segments mapped to Kinect v1 and corrupted."""
+    """Ratio to raw of each compared method on mocap segments mapped to Kinect v1 and corrupted;
+    `NAME+turned`: the preset with `turned_away_heading = TURNED_AWAY` (a person turned away read
+    mirrored)."""
     # 12-joint sum, count, 20-joint sum, count; 12-joint sums over raw error > 100 mm and ≤ 100 mm, counts
     sums = {m: [0.0, 0, 0.0, 0, 0.0, 0, 0.0, 0] for m in ["raw", *COMPARED]}
-    model = synth.noise_model(preset)
+    name, _, variant = preset.partition("+")
+    model = synth.noise_model(name)
+    if variant == "turned":
+        model = dataclasses.replace(model, turned_away_heading=TURNED_AWAY)
+    elif variant:
+        raise SystemExit(f"--presets: unknown variant {variant!r} of {name!r} (only NAME+turned)")
     start = time.perf_counter()
+    turned, frames = 0, 0
     for i, seg in enumerate(segments):
         clean = to_kinect_v1(seg.clean)
+        turned += int(np.sum(np.abs(np.degrees(synth.heading(clean))) > TURNED_AWAY))
+        frames += clean.n_frames
         noisy = synth.corrupt(clean, model, seed=seed0 + i).clip
         outs = {"raw": np.asarray(noisy.positions, float)}
         for row, (_, _, make) in COMPARED.items():
@@ -729,6 +751,7 @@ def synthetic_ratios(segments, preset: str, seed0: int, log=print) -> dict:
                "gross_mm": 1e3 * s[4] / s[5] if s[5] else float("nan"), "clean_mm": 1e3 * s[6] / s[7],
                "gross_ratio": (s[4] / s[5]) / (raw[4] / raw[5]) if s[5] else float("nan"),
                "clean_ratio": (s[6] / s[7]) / (raw[6] / raw[7]), "gross_fraction": s[5] / s[1]} for m, s in sums.items()}
+    out["turned_fraction"] = turned / max(frames, 1)
     return out
 
 
@@ -857,6 +880,13 @@ def format_report(res: dict) -> str:
                      + " | ".join(f"{b['synthetic'][p][m]['ratio_20']:.3f}" for p in presets) + " |")
         L.append(f"| raw MPJPE mm | {b['real']['raw']['mpjpe_mm']:.1f} ({b['real']['raw'].get('trials', '')}) | {b['real']['raw']['mpjpe_good_mm']:.1f} | "
                  + " | ".join(f"{b['synthetic'][p]['raw']['mpjpe_mm']:.1f}" for p in presets) + " | " + " | " * (len(presets) - 1) + " |")
+        if "real_turned_fraction" in b:
+            turned = next((b["synthetic"][p]["turned_fraction"] for p in presets if "turned_fraction" in b["synthetic"][p]), None)
+            L += ["", f"Turned away: {100 * b['real_turned_fraction']:.1f} % of the real pairs' frames are read mirrored "
+                  "(by the markers: at least half of a frame's joints closer to their partner's target by > 50 mm; all "
+                  f"of them subject 1's). `NAME+turned` is the preset with `turned_away_heading = {TURNED_AWAY:g}`: "
+                  "every frame of a segment turned beyond it is read mirrored"
+                  + (f" ({100 * turned:.1f} % of the segments' frames)." if turned is not None else ".")]
         L += ["", "Split by the raw error (> 100 mm: the gross failures; ≤ 100 mm: the rest), MPJPE × raw there "
               "(real: all trials, as real_gt.py scores them):", "",
               "| method | real > 100 mm | real ≤ 100 mm | " + " | ".join(f"{p} > 100 mm | {p} ≤ 100 mm" for p in presets) + " |",
@@ -880,6 +910,7 @@ def format_report(res: dict) -> str:
                 text += (" = " if abs(key(c) - key(a)) < 0.001 else " < ") + c
             return text
 
+        L.append(f"- real (all trials): {order(lambda m: b['real'][m]['ratio_all'])}")
         L.append(f"- real (r ≥ 0.8): {order(lambda m: b['real'][m]['ratio_good'])}")
         for p in presets:
             L.append(f"- synthetic {p}: {order(lambda m, p=p: b['synthetic'][p][m]['ratio'])}")
@@ -887,7 +918,7 @@ def format_report(res: dict) -> str:
 
 
 def run(data: Path = DEFAULT_DATA, quick: bool = False, benchmark: bool = True, stride: int = 1,
-        max_segments: int | None = None, which: str = "mocap", presets=("kinect_v1_real", "moderate", "failures"),
+        max_segments: int | None = None, which: str = "mocap", presets=("kinect_v1_real", "moderate", "failures", "kinect_v1_real+turned"),
         real_json: Path | None = None, calibrate: bool = False, log=print) -> dict:
     t0 = time.perf_counter()
     trials = real_gt.load_trials(data)
@@ -912,10 +943,11 @@ def run(data: Path = DEFAULT_DATA, quick: bool = False, benchmark: bool = True, 
         json_path = real_json or Path(__file__).resolve().parent / "results" / "real_gt.json"
         ratios = real_ratios(trials, data, json_path, quick, log)
         segments = accuracy.load_segments(data, quick, which)[::stride][:max_segments]
+        real_turned = turned_frames(trials)
         syn_b = {p: synthetic_ratios(segments, p, 7000 + 100 * i, log) for i, p in enumerate(presets)}
         sources = sorted({r["source"] for m, r in ratios.items() if m != "raw"})
         out["benchmark"] = {
-            "real": ratios, "synthetic": syn_b,
+            "real": ratios, "synthetic": syn_b, "real_turned_fraction": real_turned,
             "segments": [{"name": s.name, "frames": s.clean.n_frames} for s in segments],
             "real_note": f"MPJPE pooled over scored joint-frames, {len(trials)} trials (all) and the "
                          f"{len(good)} with r ≥ {GOOD_CORR}; source: {', '.join(sources)}",
@@ -935,7 +967,8 @@ def main(argv=None) -> int:
     p.add_argument("--stride", type=int, default=1, help="every k-th mocap segment")
     p.add_argument("--max-segments", type=int, default=None)
     p.add_argument("--set", dest="which", default="mocap", choices=("mocap", "mocap_extra"))
-    p.add_argument("--presets", nargs="+", default=["kinect_v1_real", "moderate", "failures"])
+    p.add_argument("--presets", nargs="+", default=["kinect_v1_real", "moderate", "failures", "kinect_v1_real+turned"],
+                   help="noise presets of synth; NAME+turned: with turned_away_heading = 100 (a person turned away read mirrored)")
     p.add_argument("--real-json", type=Path, default=None, help="real_gt results (default benchmarks/results/real_gt.json)")
     p.add_argument("--no-benchmark", action="store_true", help="the statistics only")
     p.add_argument("--calibrate", action="store_true", help="re-run the rotation-rate calibration on demo_motion")

@@ -9,10 +9,11 @@ clean motion:
   a wave and punches towards the camera), built by forward kinematics on a fixed adult skeleton.
   No external data, no licence question.
 - `place_in_camera`: puts a world-frame clip (y up, metres; e.g. `skeljax.read("x.bvh")[0]`) in
-  front of a virtual Kinect, in the camera's coordinates.
+  front of a virtual Kinect, in the camera's coordinates; `heading` is a placed clip's facing
+  direction per frame (0 facing the camera).
 - `NoiseModel` / `corrupt`: seeded, documented corruption (depth-dependent coloured jitter, bone
   "breathing" along the optical axis, tracked outlier bursts, occlusion episodes with inferred and
-  not-tracked joints, left/right limb swaps, misplaced and rotated limbs), with masks saying which
+  not-tracked joints, left/right limb swaps, misplaced and rotated limbs, a person turned away read mirrored), with masks saying which
   mechanism hit which joint; presets `SEVERITIES`, `FAILURES` and `KINECT_V1_REAL` (fitted to real
   Kinect v1 residuals against marker joint centres).
 - `kinect_like_demo`: both together.
@@ -40,6 +41,7 @@ __all__ = [
     "NoiseModel",
     "corrupt",
     "demo_motion",
+    "heading",
     "kinect_like_demo",
     "noise_model",
     "place_in_camera",
@@ -271,6 +273,17 @@ def facing_angle(clip: Clip) -> float:
     return float(np.arctan2(mean[0], mean[2]))
 
 
+def heading(clip: Clip) -> np.ndarray:
+    """Per-frame heading of a clip in camera coordinates (y up, +z the optical axis; as from
+    `place_in_camera`), radians in (−π, π]: the horizontal facing direction `(left − right) × y`
+    measured from −z (0 = facing the camera; ±π = the back to it). NaN without hips or shoulders."""
+    lat = _lateral_axis(clip)
+    if lat is None:
+        return np.full(clip.n_frames, np.nan)
+    face = np.cross(lat, np.array([0.0, 1.0, 0.0]))
+    return np.arctan2(face[:, 0], -face[:, 2])
+
+
 def place_in_camera(
     clip: Clip,
     distance: float | int = 2.5,
@@ -398,6 +411,13 @@ class NoiseModel:
     number of frames in `body_swap_frames`. States stay tracked. Overlapping swaps compose (a joint
     swapped twice is back in place); `Corrupted.swap_kind` says which kind hit a joint-frame.
 
+    **Turned away** (`turned_away_heading`, degrees; None: off): a tracker that assumes its subject
+    faces it reads a person turned round mirrored. Every frame whose clean heading (`heading`: the
+    horizontal facing direction's angle from facing the camera) is beyond ±`turned_away_heading`
+    has every symmetric pair exchanged (swap kind "turned"), for as long as the person stays
+    turned; no random draw, so motion that does not turn is unaffected (the Kinect v1 of the
+    lifting pairs reads a heading θ beyond about ±100° as θ − 180°, `benchmarks/real_gt.py`).
+
     **Occlusions**: episodes arrive at `occlusion_rate` per second and last a uniform time in
     `occlusion_seconds`; each hides one limb chain (an elbow or a knee and the joints below it),
     which becomes *inferred* (state 1) and either freezes at its position at the episode's start
@@ -475,8 +495,11 @@ class NoiseModel:
     rotate_angle: tuple[float, float] = (10.0, 80.0)
     rotate_arm_frames: tuple[int, int] = (1, 60)
     rotate_leg_frames: tuple[int, int] = (1, 60)
+    turned_away_heading: float | None = None
 
     def __post_init__(self):
+        if self.turned_away_heading is not None and not 0 < self.turned_away_heading <= 180:
+            raise ValueError(f"NoiseModel.turned_away_heading must be in (0, 180] degrees or None, got {self.turned_away_heading}")
         if self.jitter_vertical is not None and not self.jitter_vertical >= 0:
             raise ValueError(f"NoiseModel.jitter_vertical must be ≥ 0 or None, got {self.jitter_vertical}")
         for name in ("jitter_sigma", "jitter_lateral", "breathing_sigma", "outlier_rate", "swap_rate",
@@ -572,6 +595,10 @@ KINECT_V1_REAL = NoiseModel(
     # True swaps (> 50 mm closer to the partner's target): arms 0.2 %, legs 1.6 % of joint-frames, 0.8 %
     # pooled (synthetic 0.3 %, 0.8 %; a leg's rotation makes some too).
     limb_swap_rate=0.01, limb_swap_frames=(3, 30),
+    # Not turned away (`turned_away_heading` None): fitted on trials where nobody turns. Subject 1's
+    # shoulder line turns past ±100° in 7–38 % of the frames of trials 1l/1r/1w, and there the Kinect
+    # reports a heading of θ − 180° (the whole body mirrored, docs/swaps.md); kinect_error_model.py's
+    # `kinect_v1_real+turned` adds that (turned_away_heading = 100).
 )
 
 
@@ -689,7 +716,7 @@ def _limbs(topology: Topology) -> list[list[tuple[int, int]]]:
 
 
 # Codes of `Corrupted.swap_kind`.
-SWAP_KINDS: dict[int, str] = {0: "none", 1: "arm", 2: "leg", 3: "body"}
+SWAP_KINDS: dict[int, str] = {0: "none", 1: "arm", 2: "leg", 3: "body", 4: "turned"}
 # Codes of `Corrupted.failure_kind` (misplaced limbs reported tracked).
 FAILURE_KINDS: dict[int, str] = {0: "none", 1: "collapse", 2: "snap", 3: "mirror", 4: "rotate"}
 
@@ -845,6 +872,11 @@ def corrupt(clip: Clip, model: NoiseModel | str = "moderate", seed: int = 0) -> 
         for _ in range(r_body.poisson(model.body_swap_rate * seconds)):
             start = int(r_body.integers(n_frames))
             events.append((3, every, start, start + int(r_body.integers(model.body_swap_frames[0], model.body_swap_frames[1] + 1))))
+    if n_frames and model.turned_away_heading is not None and topo.symmetric:
+        turned = np.abs(np.degrees(heading(clip))) > model.turned_away_heading
+        every = [(topo.index[a], topo.index[b]) for a, b in topo.symmetric]
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], turned.astype(np.int8), [0]])))
+        events += [(4, every, int(a), int(b)) for a, b in zip(edges[0::2], edges[1::2])]
     for kind, pairs, start, stop in sorted(events, key=lambda e: e[2]):
         sl = slice(start, min(stop, n_frames))
         for a, b in pairs:

@@ -267,6 +267,7 @@ def _bent_elbow(demo, prior):
     return clean, clean.replace(positions=pos), base, base.replace(terms=(*base.terms, *_terms(prior)))
 
 
+@pytest.mark.slow  # heavy (≥ 35 s on 2 cores): `pytest -m slow`
 def test_terms_run_through_refine_and_refine_batch(demo, prior):
     clean, clip, base, with_terms = _bent_elbow(demo, prior)
     pos = np.asarray(clip.positions)

@@ -102,7 +102,7 @@ def background(tmp_path_factory):
     jobs = {
         "sharded": subprocess.Popen(
             [sys.executable, "-c", SHARDED_SCRIPT, str(root / "sharded.npz"), str(root / "three.npz")],
-            env=dict(env, XLA_FLAGS="--xla_force_host_platform_device_count=4"),
+            env=dict(env, XLA_FLAGS=(env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4").strip()),
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
         ),
         "cli": subprocess.Popen(

@@ -58,6 +58,7 @@ def test_hide_observations_is_seeded_and_only_hides_tracked(pair):
         search.hide_observations(clip, 1.5)
 
 
+@pytest.mark.slow  # heavy (≥ 35 s on 2 cores): `pytest -m slow`
 def test_ratio_grid_is_one_program_and_matches_single_solves(pair):
     clean, clip = pair
     ratios = [0.5, 2.0, 8.0, 41.25]
@@ -389,7 +390,8 @@ def test_search_with_the_bracket_criterion(tmp_path, pair):
     assert float(picked.lambda_accel) == pytest.approx(data["best"]["weights"]["lambda_accel"])
 
 
-@pytest.mark.parametrize("strategy", ["loop", "vmap"])
+# The loop compiles a program per lane (≥ 35 s on 2 cores): `pytest -m slow`; vmap runs by default.
+@pytest.mark.parametrize("strategy", [pytest.param("loop", marks=pytest.mark.slow), "vmap"])
 def test_a_lane_whose_probes_fail_is_left_out_with_a_warning(pair, monkeypatch, strategy):
     # Up to 0.5.9 one lane whose implicit-adjoint CG ran to its cap (λ2/λ1 = 1000 on a real NTU
     # body) raised out of the whole search. Here the probes fail, as optimistix raises, for the
@@ -488,6 +490,7 @@ def test_widened_extends_the_edge(pair):
     assert inner.edges() == {} and search.widened(inner, axes) is None
 
 
+@pytest.mark.slow  # heavy (≥ 35 s on 2 cores): `pytest -m slow`
 def test_tune_and_a_ground_truth_free_search_work_in_a_float32_process(tmp_path):
     # The suite runs in float64. In float32 (the CLI's default) the adjoint's CG never reached
     # its 1e-8 tolerance (tune raised), and the influence probes of gcv / sure / the default

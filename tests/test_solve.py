@@ -234,6 +234,7 @@ def test_the_newton_finish_is_taken_only_after_a_converged_lbfgs_and_is_configur
     assert float(eager.energy_final) <= float(finished.energy_final) * (1 + 1e-12)
 
 
+@pytest.mark.slow  # heavy (≥ 35 s on 2 cores): `pytest -m slow`
 def test_the_newton_finish_takes_float32_lbfgs_to_the_float64_optimum(tmp_path):
     # In float32 L-BFGS stops where the energy's rounding no longer resolves its line search,
     # here 0.24 mm from the optimum; the gradient still resolves the rest, and one truncated

@@ -337,3 +337,23 @@ def test_rotated_limbs_keep_bone_lengths_and_new_fields_default_off(clean):
     corr = synth.corrupt(clip, dataclasses.replace(QUIET, jitter_sigma=0.001, jitter_parent_corr=0.8), seed=5).jitter
     e, w = idx["ElbowLeft"], idx["WristLeft"]
     assert np.corrcoef(corr[:, e, 2], corr[:, w, 2])[0, 1] > 0.6
+
+
+def test_turned_away_reads_the_body_mirrored():
+    # heading: 0 facing the camera, ±180° the back to it; place_in_camera's yaw turns the person.
+    facing = synth.place_in_camera(synth.demo_motion(seconds=10.0, seed=1))
+    back = synth.place_in_camera(synth.demo_motion(seconds=10.0, seed=1), yaw=140.0)  # turns in and out
+    assert np.abs(np.degrees(synth.heading(facing))).max() < 90
+    assert np.abs(np.degrees(synth.heading(back))).min() > 80
+    model = dataclasses.replace(QUIET, turned_away_heading=100.0)
+    assert not synth.corrupt(facing, model, seed=2).swapped.any()  # no turn, no mirror: no random draw
+    cor = synth.corrupt(back, model, seed=2)
+    turned = np.abs(np.degrees(synth.heading(back))) > 100.0
+    assert 0 < turned.sum() < back.n_frames
+    idx = back.topology.index
+    for a, b in back.topology.symmetric:  # every left/right pair exchanged exactly where turned
+        assert (cor.swapped[:, idx[a]] == turned).all() and (cor.swap_kind[turned, idx[a]] == 4).all()
+        np.testing.assert_allclose(cor.clip.positions[turned, idx[a]], back.positions[turned, idx[b]])
+    assert not cor.swapped[:, idx["SpineBase"]].any()
+    with pytest.raises(ValueError, match="turned_away_heading"):
+        NoiseModel(turned_away_heading=0.0)
