@@ -117,7 +117,7 @@ if TYPE_CHECKING:  # what static tools see; at run time each name is imported on
     from ._weighting import TrustedWeighting as TrustedWeighting
     from ._weighting import Weights as Weights
 
-__version__ = "0.5.14"
+__version__ = "0.5.15"
 
 # Imported on first use (PEP 562), so that `skeljax refine` does not pay for them at start-up.
 _LAZY = {

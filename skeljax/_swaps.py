@@ -45,7 +45,10 @@ under a mirror. The clip's dominant sign is taken as the tracker's convention (a
 coordinate system has the other), and a two-state Viterbi pass (as read, or mirrored whole) with
 per-frame costs `w · relu(∓c_t − facing_margin)`, `facing_cost` per mirrored frame and `facing_switch_cost` per
 switch mirrors the stretches whose elbows bend the wrong way. Straight arms carry no evidence,
-so a mirrored stretch must show bent elbows.
+so a mirrored stretch must show bent elbows; nor do elbows that contradict each other (one beyond
+the margin each way): a mirror flips both, while one arm's failure (a hand hidden and reported at
+the hip, `synth`'s snap) bends one elbow any way (0.5.14 summed them: one motion-capture segment
+with `synth.FAILURES` had its last 34 frames mirrored, 71.7 against 26.2 mm; `lab/facing_rules.py`).
 
 Everything is a pure function of arrays (jittable, `vmap`-able); padded frames cost nothing.
 """
@@ -457,25 +460,24 @@ class ViterbiSwaps(AbstractSwapRepair):
 
 def elbow_chirality(
     positions: Float[Array, "frames joints 3"], valid: Bool[Array, "frames joints"], topology: Topology
-) -> Float[Array, " frames"]:
-    """`c_t = Σ_elbows (u × f)·r / (|u||f||r|)` (dimensionless, per frame; module docstring,
-    "Facing"): `u` the upper arm, `f` the forearm, `r` the left-to-right shoulder line; 0 where a
-    joint is missing or the topology has no shoulders or elbows. Its sign is the same for every
-    pose of a real body and changes under a mirror."""
+) -> Float[Array, "frames elbows"]:
+    """Per elbow `(u × f)·r / (|u||f||r|)` (dimensionless, per frame; module docstring, "Facing"):
+    `u` the upper arm, `f` the forearm, `r` the left-to-right shoulder line; 0 where a joint is
+    missing; no column where the topology has no shoulders or elbows. Its sign is the same for
+    every pose of a real body and changes under a mirror."""
     lay = body_layout(topology)
-    c = jnp.zeros(positions.shape[0], positions.dtype)
-    if lay.shoulders is None:
-        return c
-    left, right = lay.shoulders
-    r = positions[:, right] - positions[:, left]
-    for (p, j, d, _), side in zip(lay.hinges, lay.hinge_side):
-        if side < 0:  # knees: straight for most of a standing clip, and measured weaker (docs/swaps.md)
-            continue
-        u, f = positions[:, j] - positions[:, p], positions[:, d] - positions[:, j]
-        norm = jnp.sqrt(sum_squares(u) * sum_squares(f) * sum_squares(r) + 1e-18)
-        ok = valid[:, p] & valid[:, j] & valid[:, d] & valid[:, left] & valid[:, right]
-        c = c + jnp.where(ok, jnp.sum(jnp.cross(u, f) * r, -1) / norm, 0.0)
-    return c
+    columns = []
+    if lay.shoulders is not None:
+        left, right = lay.shoulders
+        r = positions[:, right] - positions[:, left]
+        for (p, j, d, _), side in zip(lay.hinges, lay.hinge_side):
+            if side < 0:  # knees: straight for most of a standing clip, and measured weaker (docs/swaps.md)
+                continue
+            u, f = positions[:, j] - positions[:, p], positions[:, d] - positions[:, j]
+            norm = jnp.sqrt(sum_squares(u) * sum_squares(f) * sum_squares(r) + 1e-18)
+            ok = valid[:, p] & valid[:, j] & valid[:, d] & valid[:, left] & valid[:, right]
+            columns.append(jnp.where(ok, jnp.sum(jnp.cross(u, f) * r, -1) / norm, 0.0))
+    return jnp.stack(columns, axis=1) if columns else jnp.zeros((positions.shape[0], 0), positions.dtype)
 
 
 def facing(
@@ -495,8 +497,12 @@ def facing(
     x = jnp.take_along_axis(positions, source[..., None], axis=1)
     ok = jnp.take_along_axis(valid, source, axis=1) & frame_mask[:, None]
     x = jnp.where(ok[..., None], x, 0.0)
-    c = elbow_chirality(x, ok, topology) * frame_mask.astype(positions.dtype)
-    c = c * jnp.where(jnp.sum(c) < 0, -1.0, 1.0)  # the clip's convention; padded frames add nothing
+    per_elbow = elbow_chirality(x, ok, topology) * frame_mask.astype(positions.dtype)[:, None]
+    per_elbow = per_elbow * jnp.where(jnp.sum(per_elbow) < 0, -1.0, 1.0)  # the clip's convention; padding adds nothing
+    # A mirror flips both elbows; one arm's failure (a hand reported at the hip) bends one elbow
+    # any way. Elbows that contradict each other beyond `margin` are no evidence.
+    contradict = jnp.any(per_elbow > margin, axis=1) & jnp.any(per_elbow < -margin, axis=1)
+    c = jnp.where(contradict, 0.0, jnp.sum(per_elbow, axis=1))
     # Only chirality beyond `margin` is evidence: a straight arm's noise and a few degrees of
     # hyperextension give either sign.
     emission = jnp.stack([weight * jax.nn.relu(-c - margin), weight * jax.nn.relu(c - margin) + cost], axis=1)

@@ -97,20 +97,31 @@ def test_grid_2d_and_loop_strategy_agree(pair):
     np.testing.assert_allclose(g.lambda1, [[0.1, 0.1], [0.4, 0.4]])
     np.testing.assert_allclose(g.lambda2, [[2.0, 8.25], [2.0, 8.25]])
     assert g.values[g.best_index] == g.values.min()
-    loop = search.grid([clip], [0.1, 0.4], [2.0, 8.25], "mpjpe", [clean], TIGHT, strategy="loop")
-    np.testing.assert_allclose(loop.values, g.values, rtol=0, atol=TOL)
-    for strategy in ("vmap", "loop"):  # progress: the solves to run, then the count as they finish
-        events = []
-        search.weight_grid([clip], {"lambda1": [0.1, 0.4], "lambda2": [2.0, 8.25]}, "mpjpe", [clean], TIGHT,
-                           strategy=strategy, progress=events.append)
-        assert events[0] == {"event": "start", "total": 5}  # 4 points and the config's own, 1 clip
-        done = [e["done"] for e in events[1:]]
-        assert all(e["event"] == "solved" and e["total"] == 5 for e in events[1:])
-        assert done == sorted(done) and done[-1] == 5 and len(done) == (1 if strategy == "vmap" else 5)
+    _check_progress(clip, clean, "vmap")
     with pytest.raises(ValueError, match="needs references"):
         search.grid([clip], [0.2], [8.25], "mpjpe")
     with pytest.raises(ValueError, match="positive"):
         search.grid([clip], [0.0], [8.25], "holdout")
+
+
+def _check_progress(clip, clean, strategy):
+    """Progress events: the solves to run, then the count as they finish."""
+    events = []
+    search.weight_grid([clip], {"lambda1": [0.1, 0.4], "lambda2": [2.0, 8.25]}, "mpjpe", [clean], TIGHT,
+                       strategy=strategy, progress=events.append)
+    assert events[0] == {"event": "start", "total": 5}  # 4 points and the config's own, 1 clip
+    done = [e["done"] for e in events[1:]]
+    assert all(e["event"] == "solved" and e["total"] == 5 for e in events[1:])
+    assert done == sorted(done) and done[-1] == 5 and len(done) == (1 if strategy == "vmap" else 5)
+
+
+@pytest.mark.slow  # the loop strategy compiles its own solve (≥ 35 s on 2 cores): `pytest -m slow`
+def test_grid_loop_strategy_agrees_with_vmap(pair):
+    clean, clip = pair
+    g = search.grid([clip], [0.1, 0.4], [2.0, 8.25], "mpjpe", [clean], TIGHT)
+    loop = search.grid([clip], [0.1, 0.4], [2.0, 8.25], "mpjpe", [clean], TIGHT, strategy="loop")
+    np.testing.assert_allclose(loop.values, g.values, rtol=0, atol=TOL)
+    _check_progress(clip, clean, "loop")
 
 
 def test_only_the_ratio_moves_the_minimiser(pair):
@@ -323,10 +334,39 @@ def test_influence_trace_through_the_solve_matches_finite_differences(pair):
     assert np.asarray(div_u)[reliable].sum() == pytest.approx(fd_u[reliable].sum(), rel=1e-3, abs=1e-6)
 
 
-def test_search_without_reference_picks_and_writes_a_config(tmp_path, pair):
+def test_search_command_picks_writes_a_config_and_reports_only(tmp_path, pair):
     clean, clip = pair
     skeljax.write(tmp_path / "take_raw.npz", clip)
     skeljax.write(tmp_path / "take_clean.npz", clean)
+    log = tmp_path / "log.txt"
+    # References are paired by stem (a role word like _raw / _clean is ignored).
+    with open(log, "w") as fh:
+        rc = run_search([tmp_path / "take_raw.npz"], references=[tmp_path / "take_clean.npz"], ratios=[2.0, 8.0],
+                        accel_ratios=[1.0], widen=0, output=tmp_path / "s.json", config=TIGHT,
+                        write_config_to=tmp_path / "picked.toml", out=fh, strategy="loop")
+    assert rc == 0
+    text = log.read_text()
+    assert "criterion mpjpe" in text
+    data = json.loads((tmp_path / "s.json").read_text())
+    picked = skeljax.RefineConfig.load(tmp_path / "picked.toml")
+    assert float(picked.lambda2) == pytest.approx(data["best"]["weights"]["lambda2"])
+    assert picked.solver.rtol == pytest.approx(1e-9)  # the rest of the configuration is kept
+    assert f"flags: --lambda2 {data['best']['weights']['lambda2']:.6g}" in text
+    # A report-only criterion prints no best and writes no configuration.
+    with open(log, "w") as fh:
+        run_search([tmp_path / "take_raw.npz"], criterion="bone_variance", ratios=[2.0, 8.0], accel_ratios=[1.0],
+                   output=tmp_path / "bv.json", config=TIGHT, out=fh, strategy="loop")
+    text = log.read_text()
+    assert "best:" not in text and "flags:" not in text and "report only" in text
+    assert json.loads((tmp_path / "bv.json").read_text())["best"] is None
+    with pytest.raises(skeljax.InputError, match="report-only"):
+        run_search([tmp_path / "take_raw.npz"], criterion="energy", write_config_to=tmp_path / "x.toml", output=None)
+
+
+@pytest.mark.slow  # heavy (≥ 35 s on 2 cores): `pytest -m slow`
+def test_search_without_reference_picks_and_writes_a_config(tmp_path, pair):
+    clean, clip = pair
+    skeljax.write(tmp_path / "take_raw.npz", clip)
     log = tmp_path / "log.txt"
     with open(log, "w") as fh:
         rc = run_search([tmp_path / "take_raw.npz"], criterion="block_holdout", ratios=[2.0, 8.0],
@@ -347,20 +387,6 @@ def test_search_without_reference_picks_and_writes_a_config(tmp_path, pair):
     # The edge warning / widening: a grid whose best is on an edge was widened (rounds), or says so.
     if data["rounds"][0]["edges"]:
         assert len(data["rounds"]) == 2
-    # References are paired by stem (a role word like _raw / _clean is ignored).
-    with open(log, "w") as fh:
-        run_search([tmp_path / "take_raw.npz"], references=[tmp_path / "take_clean.npz"], ratios=[2.0, 8.0],
-                   accel_ratios=[1.0], widen=0, output=None, config=TIGHT, out=fh, strategy="loop")
-    assert "criterion mpjpe" in log.read_text()
-    # A report-only criterion prints no best and writes no configuration.
-    with open(log, "w") as fh:
-        run_search([tmp_path / "take_raw.npz"], criterion="bone_variance", ratios=[2.0, 8.0], accel_ratios=[1.0],
-                   output=tmp_path / "bv.json", config=TIGHT, out=fh, strategy="loop")
-    text = log.read_text()
-    assert "best:" not in text and "flags:" not in text and "report only" in text
-    assert json.loads((tmp_path / "bv.json").read_text())["best"] is None
-    with pytest.raises(skeljax.InputError, match="report-only"):
-        run_search([tmp_path / "take_raw.npz"], criterion="energy", write_config_to=tmp_path / "x.toml", output=None)
 
 
 @pytest.mark.slow  # GCV's probes compile a linearised solve (≈ 1 min on 2 cores): `pytest -m slow`

@@ -9,7 +9,7 @@ import pytest
 
 import skeljax
 from skeljax import synth
-from skeljax._swaps import ViterbiSwaps, _tables, swap_counts, swap_groups, viterbi, viterbi_push
+from skeljax._swaps import ViterbiSwaps, _tables, elbow_chirality, swap_counts, swap_groups, viterbi, viterbi_push
 
 PRESETS = sorted(skeljax.PRESETS)
 
@@ -365,3 +365,29 @@ def test_facing_ignores_padding():
                   jnp.asarray(mask), topo)
     np.testing.assert_array_equal(np.asarray(padded.state)[:n], np.asarray(alone.state))
     assert (np.asarray(alone.state)[60:120] == _tables(topo, 3).body).all()
+
+
+def test_facing_takes_no_evidence_from_elbows_that_contradict_each_other():
+    """One arm's hand reported at the hip (a tracking failure, `synth`'s snap) bends that elbow
+    any way. Where the other elbow bends the right way the two contradict each other and carry no
+    facing evidence: their sum (the evidence up to 0.5.14) points the wrong way on such frames,
+    and none of them is mirrored. A mirror flips both elbows and is still found."""
+    clip = synth.place_in_camera(synth.demo_motion(12.0, seed=3))
+    topo = clip.topology
+    quiet = synth.NoiseModel(jitter_sigma=0.0, breathing_sigma=0.0, breathing_mean=0.0, outlier_rate=0.0,
+                             swap_rate=0.0, occlusion_rate=0.0, snap_rate=0.4, failure_frames=(40, 60))
+    cor = synth.corrupt(clip, quiet, seed=8)  # 0.5.14 mirrored 49 of its frames (lab/facing_rules.py)
+    y = np.asarray(cor.clip.positions, float)
+    ones = jnp.ones(y.shape[:2], bool), jnp.ones(len(y), bool)
+    c = np.array(elbow_chirality(jnp.asarray(y), ones[0], topo))
+    assert c.shape == (len(y), 2)
+    c *= np.sign(c.sum())  # the clip's convention
+    margin = float(ViterbiSwaps().facing_margin)
+    contradicting = (c.max(1) > margin) & (c.min(1) < -margin) & (c.sum(1) < -margin)
+    assert contradicting.sum() > 10 and (cor.failure_kind == 2).any(1)[contradicting].all()
+    body = _tables(topo, 3).body
+    state = np.asarray(_run(ViterbiSwaps(), jnp.asarray(y), *ones, topo).state)
+    assert not (state[contradicting] == body).any()
+    mirrored = np.where(np.arange(len(y))[:, None, None] >= 200, y[:, _mirror(topo)], y)
+    found = np.asarray(_run(ViterbiSwaps(), jnp.asarray(mirrored), *ones, topo).state) == body
+    assert found[200:].mean() > 0.9 and not found[:150].any()
