@@ -121,6 +121,9 @@ def main(argv=None) -> int:
     p.add_argument("--one", default=None, help=argparse.SUPPRESS)  # child process: one rule, JSON on stdout
     p.add_argument("--out", type=Path, default=HERE / "results")
     a = p.parse_args(argv)
+    sys.path.insert(0, str(HERE.parent / "benchmarks"))
+    from accuracy import write_results
+
     if a.one:
         print(json.dumps(measure(a.one)))
         return 0
@@ -143,11 +146,8 @@ def main(argv=None) -> int:
     for rule, r in table.items():
         lines.append(f"| {rule} | {r['segment']['mm']:.1f} | {', '.join(map(str, r['snap_mirrored_frames']))} | "
                      + " | ".join(f"{r['real_mm'][t]:.1f}" for t in trials) + " |")
-    text = "\n".join(lines)
-    print(text)
-    a.out.mkdir(parents=True, exist_ok=True)
-    (a.out / "facing_rules.md").write_text(f"`python lab/facing_rules.py {' '.join(argv or sys.argv[1:])}`\n\n{text}\n")
-    (a.out / "facing_rules.json").write_text(json.dumps(table, indent=1))
+    command = f"`python lab/facing_rules.py {' '.join(argv or sys.argv[1:])}`"
+    write_results(a.out, "facing_rules", command + "\n\n" + "\n".join(lines) + "\n", table)
     return 0
 
 

@@ -29,6 +29,7 @@ sys.path.insert(0, str(HERE.parent / "benchmarks"))
 import numpy as np  # noqa: E402
 
 import real_gt  # noqa: E402
+from accuracy import write_results  # noqa: E402
 import skeljax  # noqa: E402
 
 
@@ -95,11 +96,8 @@ def main(argv=None) -> int:
         lines.append(f"| {n} | {r['decided_mirrored']:.3f} | {r['marker_mirrored']:.3f} | {r['switches']} | "
                      f"{r['switch_frames']:.3f} | " + " | ".join(
                          "{all:.1f} / {switch:.1f} / {other:.1f} / {gross:.1f}".format(**r[m]) for m in methods) + " |")
-    text = "\n".join(lines)
-    print(text)
-    a.out.mkdir(parents=True, exist_ok=True)
-    (a.out / "facing_switch.md").write_text(f"`python lab/facing_switch.py {' '.join(argv or sys.argv[1:])}`\n\n{text}\n")
-    (a.out / "facing_switch.json").write_text(json.dumps(table, indent=1))
+    command = f"`python lab/facing_switch.py {' '.join(argv or sys.argv[1:])}`"
+    write_results(a.out, "facing_switch", command + "\n\n" + "\n".join(lines) + "\n", table)
     return 0
 
 
