@@ -49,12 +49,15 @@ estimator returns the real gross rates. The script prints the fitted values besi
 and every statistic of the preset's corruption of `demo_motion` beside the real one.
 
 **Does the synthetic benchmark predict the real one?** The ratio to raw of the MPJPE of
-`RefineConfig()`, `RefineConfig(swaps=False)`, `RefineConfig(swaps=False, fill=False)`,
-`RefineConfig.paper()` and the Butterworth 6 Hz filter: on the real pairs (all trials, as
+`RefineConfig()`, the same without the swap repair's facing pass (`no-facing`),
+`RefineConfig(swaps=False)`, `RefineConfig(swaps=False, fill=False)`, `RefineConfig.paper()` and
+the Butterworth 6 Hz filter: on the real pairs (all trials, as
 `real_gt.py` scores them, read from `benchmarks/results/real_gt.json` where it exists and has the
 method, else computed with `real_gt.run_methods`/`score`; and on the good-alignment trials only),
 beside the same on motion-capture segments (`accuracy.load_segments`, `../shared/data/mocap`)
-corrupted with `kinect_v1_real`, and with the old presets `moderate` and `failures` for contrast.
+corrupted with `kinect_v1_real`, and with the old presets `moderate` and `failures` for contrast;
+`kinect_v1_real+turned` adds a person turned away read mirrored (`turned_away_heading = 100`, as the
+real Kinect v1 does; the preset itself was fitted on trials where nobody turns).
 The mocap clips are read onto Kinect v2's 21 joints; here they are mapped onto Kinect v1's 20
 (HipCenter = SpineBase, Spine = SpineMid, ShoulderCenter = SpineShoulder, Neck dropped, the rest by
 name), so that both sides run on the `kinect_v1` topology and are scored on the same 12 joints
@@ -62,7 +65,7 @@ name), so that both sides run on the `kinect_v1` topology and are scored on the 
 box, the box occluding the legs), the mocap clips walking, kicks, punches, waves.
 
 Run: `python benchmarks/kinect_error_model.py [--quick] [--stride K] [--max-segments N]
-[--set mocap|mocap_extra] [--no-benchmark]`; writes `benchmarks/results/kinect_error_model.md`
+[--set mocap|mocap_extra] [--presets NAME ... | NAME+turned] [--no-benchmark]`; writes `benchmarks/results/kinect_error_model.md`
 and `.json` (`--quick`: the three 120-frame quick segments; the real side then, where it must be
 computed, only on the good-alignment trials).
 """
