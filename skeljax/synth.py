@@ -13,8 +13,8 @@ clean motion:
   direction per frame (0 facing the camera).
 - `NoiseModel` / `corrupt`: seeded, documented corruption (depth-dependent coloured jitter, bone
   "breathing" along the optical axis, tracked outlier bursts, occlusion episodes with inferred and
-  not-tracked joints, left/right limb swaps, misplaced and rotated limbs, a person turned away read mirrored), with masks saying which
-  mechanism hit which joint; presets `SEVERITIES`, `FAILURES` and `KINECT_V1_REAL` (fitted to real
+  not-tracked joints, left/right limb swaps, misplaced and rotated limbs, a person turned away
+  read mirrored), with masks saying which mechanism hit which joint; presets `SEVERITIES`, `FAILURES` and `KINECT_V1_REAL` (fitted to real
   Kinect v1 residuals against marker joint centres).
 - `kinect_like_demo`: both together.
 
@@ -628,7 +628,7 @@ class Corrupted:
     - `outlier`: bool `[frames, joints]`, joint-frames displaced by an outlier burst (tracked).
     - `swapped`: bool `[frames, joints]`, joint-frames holding the other side's position (tracked).
     - `swap_kind`: int8 `[frames, joints]`, the kind of swap behind `swapped` (`SWAP_KINDS`: 0 none,
-      1 arm, 2 leg, 3 whole body; the last event wins where events overlap).
+      1 arm, 2 leg, 3 whole body, 4 turned away; the last event wins where events overlap).
     - `inferred`: bool `[frames, joints]`, occluded joint-frames reported inferred (state 1).
     - `not_tracked`: bool `[frames, joints]`, occluded joint-frames reported not tracked (state 0).
     - `failure_kind`: int8 `[frames, joints]`, misplaced-limb failures reported tracked
