@@ -10,7 +10,9 @@ column, so that `facing`'s own rule sees nothing to contradict):
 - `agree`: the sum, but 0 where the two elbows contradict each other beyond `facing_margin`
   (a mirror flips both; one failing arm bends one): the default since 0.5.15;
 - `both`: `2 · sign · min(|c_L|, |c_R|)` where both have the same sign, else 0 (both elbows must
-  show it).
+  show it);
+- `agree-hip`: `agree`, and no evidence from an elbow whose wrist is within 0.15 m of its own
+  hip (where a tracker puts a hand it lost).
 
 Measured: (a) the motion-capture segment where `kinect_error_model.py`'s `failures` column found
 the pass harmful (bandai punch, `synth.FAILURES`, seed 7202: MPJPE over the 12 scored joints), (b)
@@ -54,11 +56,14 @@ def _rule(name: str):
             u, f = positions[:, j] - positions[:, p], positions[:, d] - positions[:, j]
             norm = jnp.sqrt(sum_squares(u) * sum_squares(f) * sum_squares(r) + 1e-18)
             ok = valid[:, p] & valid[:, j] & valid[:, d] & valid[:, left] & valid[:, right]
+            if name == "agree-hip" and lay.hips is not None:  # a wrist at its hip: where a lost hand is put
+                hip = lay.hips[0] if p == left else lay.hips[1]
+                ok = ok & (jnp.sqrt(sum_squares(positions[:, d] - positions[:, hip])) > 0.15)
             cs.append(jnp.where(ok, jnp.sum(jnp.cross(u, f) * r, -1) / norm, 0.0))
         a, b = cs
         if name == "sum":
             c = a + b
-        elif name == "agree":
+        elif name in ("agree", "agree-hip"):
             m = 0.25  # ViterbiSwaps().facing_margin
             c = jnp.where((a * b < 0) & (jnp.minimum(jnp.abs(a), jnp.abs(b)) > m), 0.0, a + b)
         elif name == "both":
@@ -117,7 +122,7 @@ def measure(rule: str) -> dict:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--rules", nargs="*", default=["sum", "agree", "both"])
+    p.add_argument("--rules", nargs="*", default=["sum", "agree", "both", "agree-hip"])
     p.add_argument("--one", default=None, help=argparse.SUPPRESS)  # child process: one rule, JSON on stdout
     p.add_argument("--out", type=Path, default=HERE / "results")
     a = p.parse_args(argv)
