@@ -60,7 +60,8 @@ def main(argv=None) -> int:
         repair = eqx.filter_jit(lambda d, a, v, m: d(a, v, m, topo))
         ident = jnp.broadcast_to(jnp.arange(topo.n_joints, dtype=jnp.int32), valid.shape)
         alone = eqx.filter_jit(lambda d, a, v, m: facing(ident, a, v, m, topo, d.facing_weight, d.facing_cost,
-                                                         d.facing_switch_cost, d.facing_margin))
+                                                         d.facing_switch_cost, d.facing_margin,
+                                                         d.facing_hip_radius))
         t_repair = _median_seconds(lambda: repair(det, x, valid, mask).state, args.repeats)
         t_facing = _median_seconds(lambda: alone(det, x, valid, mask), args.repeats)
         config = skeljax.RefineConfig()

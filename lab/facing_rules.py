@@ -43,7 +43,7 @@ def _rule(name: str):
     from skeljax._anatomy import body_layout
     from skeljax._trust import sum_squares
 
-    def chirality(positions, valid, topology):
+    def chirality(positions, valid, topology, hip_radius=0.0):  # its own rule instead of hip_radius
         lay = body_layout(topology)
         if lay.shoulders is None:
             return jnp.zeros((positions.shape[0], 1), positions.dtype)

@@ -48,7 +48,9 @@ switch mirrors the stretches whose elbows bend the wrong way. Straight arms carr
 so a mirrored stretch must show bent elbows; nor do elbows that contradict each other (one beyond
 the margin each way): a mirror flips both, while one arm's failure (a hand hidden and reported at
 the hip, `synth`'s snap) bends one elbow any way (0.5.14 summed them: one motion-capture segment
-with `synth.FAILURES` had its last 34 frames mirrored, 71.7 against 26.2 mm; `lab/facing_rules.py`).
+with `synth.FAILURES` had its last 34 frames mirrored, 71.7 against 26.2 mm; `lab/facing_rules.py`);
+nor does an elbow whose wrist lies within `facing_hip_radius` of its own hip, where a tracker puts
+a hand it lost (with the other arm straight there is nothing to contradict it).
 
 Everything is a pure function of arrays (jittable, `vmap`-able); padded frames cost nothing.
 """
@@ -297,7 +299,9 @@ class ViterbiSwaps(AbstractSwapRepair):
     prefix's plain best path; the carried Viterbi message is the same either way).
     `facing_weight` w (per frame and unit of elbow chirality; 0 switches the facing pass off),
     `facing_cost` (per mirrored frame) and `facing_switch_cost` (per switch) of the facing pass
-    (module docstring), which runs offline only: a stream's `online_step` does not apply it.
+    (module docstring), which runs offline only: a stream's `online_step` does not apply it;
+    `facing_hip_radius` (m, 0.15): an elbow whose wrist lies this close to its own hip gives no
+    facing evidence (0: every elbow does).
     """
 
     continuity_scale: Float[Array, ""] = eqx.field(default=0.05, converter=_scalar)
@@ -314,6 +318,7 @@ class ViterbiSwaps(AbstractSwapRepair):
     facing_cost: Float[Array, ""] = eqx.field(default=0.2, converter=_scalar)
     facing_switch_cost: Float[Array, ""] = eqx.field(default=10.0, converter=_scalar)
     facing_margin: Float[Array, ""] = eqx.field(default=0.25, converter=_scalar)
+    facing_hip_radius: Float[Array, ""] = eqx.field(default=0.15, converter=_scalar)
 
     def __check_init__(self):
         if self.max_depth < 1:
@@ -453,18 +458,23 @@ class ViterbiSwaps(AbstractSwapRepair):
         # there: inside a turned-away stretch its partial swaps follow the reading's noise
         # (mirroring them instead measured 0.873 against 0.854× raw on the real pairs).
         mirror = facing(jnp.asarray(tab.perm)[state], positions, valid, frame_mask, topology,
-                        self.facing_weight, self.facing_cost, self.facing_switch_cost, self.facing_margin)
+                        self.facing_weight, self.facing_cost, self.facing_switch_cost, self.facing_margin,
+                        self.facing_hip_radius)
         state = jnp.where(mirror, tab.body, state)
         return SwapResult(jnp.asarray(tab.perm)[state], jnp.asarray(tab.swapped)[state] & frame_mask[:, None], state)
 
 
 def elbow_chirality(
-    positions: Float[Array, "frames joints 3"], valid: Bool[Array, "frames joints"], topology: Topology
+    positions: Float[Array, "frames joints 3"],
+    valid: Bool[Array, "frames joints"],
+    topology: Topology,
+    hip_radius: Float[Array, ""] | float = 0.0,
 ) -> Float[Array, "frames elbows"]:
     """Per elbow `(u × f)·r / (|u||f||r|)` (dimensionless, per frame; module docstring, "Facing"):
     `u` the upper arm, `f` the forearm, `r` the left-to-right shoulder line; 0 where a joint is
-    missing; no column where the topology has no shoulders or elbows. Its sign is the same for
-    every pose of a real body and changes under a mirror."""
+    missing or the wrist lies within `hip_radius` (m) of its own side's hip; no column where the
+    topology has no shoulders or elbows. Its sign is the same for every pose of a real body and
+    changes under a mirror."""
     lay = body_layout(topology)
     columns = []
     if lay.shoulders is not None:
@@ -476,6 +486,10 @@ def elbow_chirality(
             u, f = positions[:, j] - positions[:, p], positions[:, d] - positions[:, j]
             norm = jnp.sqrt(sum_squares(u) * sum_squares(f) * sum_squares(r) + 1e-18)
             ok = valid[:, p] & valid[:, j] & valid[:, d] & valid[:, left] & valid[:, right]
+            if lay.hips is not None:  # a wrist at its own hip is where a tracker puts a hand it lost
+                hip = lay.hips[0] if p == left else lay.hips[1]
+                at_hip = valid[:, hip] & (sum_squares(positions[:, d] - positions[:, hip]) < hip_radius**2)
+                ok = ok & ~at_hip
             columns.append(jnp.where(ok, jnp.sum(jnp.cross(u, f) * r, -1) / norm, 0.0))
     return jnp.stack(columns, axis=1) if columns else jnp.zeros((positions.shape[0], 0), positions.dtype)
 
@@ -490,6 +504,7 @@ def facing(
     cost: Float[Array, ""],
     switch_cost: Float[Array, ""],
     margin: Float[Array, ""],
+    hip_radius: Float[Array, ""],
 ) -> Bool[Array, " frames"]:
     """The frames to mirror whole (module docstring, "Facing"): a two-state Viterbi pass on the
     elbow chirality of the positions read through `source` (the swap repair's), signed by the
@@ -497,7 +512,7 @@ def facing(
     x = jnp.take_along_axis(positions, source[..., None], axis=1)
     ok = jnp.take_along_axis(valid, source, axis=1) & frame_mask[:, None]
     x = jnp.where(ok[..., None], x, 0.0)
-    per_elbow = elbow_chirality(x, ok, topology) * frame_mask.astype(positions.dtype)[:, None]
+    per_elbow = elbow_chirality(x, ok, topology, hip_radius) * frame_mask.astype(positions.dtype)[:, None]
     per_elbow = per_elbow * jnp.where(jnp.sum(per_elbow) < 0, -1.0, 1.0)  # the clip's convention; padding adds nothing
     # A mirror flips both elbows; one arm's failure (a hand reported at the hip) bends one elbow
     # any way. Elbows that contradict each other beyond `margin` are no evidence.

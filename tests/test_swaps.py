@@ -371,7 +371,8 @@ def test_facing_takes_no_evidence_from_elbows_that_contradict_each_other():
     """One arm's hand reported at the hip (a tracking failure, `synth`'s snap) bends that elbow
     any way. Where the other elbow bends the right way the two contradict each other and carry no
     facing evidence: their sum (the evidence up to 0.5.14) points the wrong way on such frames,
-    and none of them is mirrored. A mirror flips both elbows and is still found."""
+    and none of them is mirrored. Where the other arm is straight, an elbow whose wrist is at its
+    own hip carries none (`facing_hip_radius`). A mirror flips both elbows and is still found."""
     clip = synth.place_in_camera(synth.demo_motion(12.0, seed=3))
     topo = clip.topology
     quiet = synth.NoiseModel(jitter_sigma=0.0, breathing_sigma=0.0, breathing_mean=0.0, outlier_rate=0.0,
@@ -386,8 +387,11 @@ def test_facing_takes_no_evidence_from_elbows_that_contradict_each_other():
     contradicting = (c.max(1) > margin) & (c.min(1) < -margin) & (c.sum(1) < -margin)
     assert contradicting.sum() > 10 and (cor.failure_kind == 2).any(1)[contradicting].all()
     body = _tables(topo, 3).body
-    state = np.asarray(_run(ViterbiSwaps(), jnp.asarray(y), *ones, topo).state)
+    state = np.asarray(_run(ViterbiSwaps(facing_hip_radius=0.0), jnp.asarray(y), *ones, topo).state)
     assert not (state[contradicting] == body).any()
+    # With the other arm straight there is nothing to contradict: the hand at the hip gives it away.
+    assert (state == body).sum() > 10
+    assert not (np.asarray(_run(ViterbiSwaps(), jnp.asarray(y), *ones, topo).state) == body).any()
     mirrored = np.where(np.arange(len(y))[:, None, None] >= 200, y[:, _mirror(topo)], y)
     found = np.asarray(_run(ViterbiSwaps(), jnp.asarray(mirrored), *ones, topo).state) == body
     assert found[200:].mean() > 0.9 and not found[:150].any()
