@@ -1,5 +1,5 @@
 """What the swap repair's facing pass (0.5.14) costs: the whole repair (`ViterbiSwaps()(...)`,
-costs, Viterbi pass and facing pass) beside the facing pass alone (`skeljax._swaps.facing`) and a
+costs, Viterbi pass and facing pass) beside the facing pass alone (`ViterbiSwaps.facing`) and a
 whole `skeljax.refine`, jitted, float32 (as the CLI), median of `--repeats` warm calls, on a
 moderately corrupted `demo_motion` of each length (Kinect v2, 25 joints).
 
@@ -46,7 +46,7 @@ def main(argv=None) -> int:
 
     import skeljax
     from skeljax import ViterbiSwaps, synth
-    from skeljax._swaps import _tables, facing
+    from skeljax._swaps import _tables
 
     rows = []
     for n in args.frames:
@@ -59,9 +59,7 @@ def main(argv=None) -> int:
         det = ViterbiSwaps()
         repair = eqx.filter_jit(lambda d, a, v, m: d(a, v, m, topo))
         ident = jnp.broadcast_to(jnp.arange(topo.n_joints, dtype=jnp.int32), valid.shape)
-        alone = eqx.filter_jit(lambda d, a, v, m: facing(ident, a, v, m, topo, d.facing_weight, d.facing_cost,
-                                                         d.facing_switch_cost, d.facing_margin,
-                                                         d.facing_hip_radius))
+        alone = eqx.filter_jit(lambda d, a, v, m: d.facing(ident, a, v, m, topo))
         t_repair = _median_seconds(lambda: repair(det, x, valid, mask).state, args.repeats)
         t_facing = _median_seconds(lambda: alone(det, x, valid, mask), args.repeats)
         config = skeljax.RefineConfig()

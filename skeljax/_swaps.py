@@ -457,11 +457,42 @@ class ViterbiSwaps(AbstractSwapRepair):
         # A frame found mirrored reads the whole body mirrored, whatever the pass above chose
         # there: inside a turned-away stretch its partial swaps follow the reading's noise
         # (mirroring them instead measured 0.873 against 0.854× raw on the real pairs).
-        mirror = facing(jnp.asarray(tab.perm)[state], positions, valid, frame_mask, topology,
-                        self.facing_weight, self.facing_cost, self.facing_switch_cost, self.facing_margin,
-                        self.facing_hip_radius)
+        mirror = self.facing(jnp.asarray(tab.perm)[state], positions, valid, frame_mask, topology)
         state = jnp.where(mirror, tab.body, state)
         return SwapResult(jnp.asarray(tab.perm)[state], jnp.asarray(tab.swapped)[state] & frame_mask[:, None], state)
+
+    def facing(
+        self,
+        source: Int[Array, "frames joints"],
+        positions: Float[Array, "frames joints 3"],
+        valid: Bool[Array, "frames joints"],
+        frame_mask: Bool[Array, " frames"],
+        topology: Topology,
+    ) -> Bool[Array, " frames"]:
+        """The frames to mirror whole (module docstring, "Facing"): a two-state Viterbi pass on the
+        elbow chirality of the positions read through `source` (the swap repair's), signed by the
+        clip's dominant chirality. All False where `facing_weight` is 0."""
+        x = jnp.take_along_axis(positions, source[..., None], axis=1)
+        ok = jnp.take_along_axis(valid, source, axis=1) & frame_mask[:, None]
+        x = jnp.where(ok[..., None], x, 0.0)
+        per_elbow = elbow_chirality(x, ok, topology, self.facing_hip_radius)
+        per_elbow = per_elbow * frame_mask.astype(positions.dtype)[:, None]
+        per_elbow = per_elbow * jnp.where(jnp.sum(per_elbow) < 0, -1.0, 1.0)  # the clip's convention; padding adds nothing
+        # A mirror flips both elbows; one arm's failure (a hand reported at the hip) bends one elbow
+        # any way. Elbows that contradict each other beyond `margin` are no evidence.
+        margin, weight = self.facing_margin, self.facing_weight
+        contradict = jnp.any(per_elbow > margin, axis=1) & jnp.any(per_elbow < -margin, axis=1)
+        c = jnp.where(contradict, 0.0, jnp.sum(per_elbow, axis=1))
+        # Only chirality beyond `margin` is evidence: a straight arm's noise and a few degrees of
+        # hyperextension give either sign.
+        emission = jnp.stack([weight * jax.nn.relu(-c - margin),
+                              weight * jax.nn.relu(c - margin) + self.facing_cost], axis=1)
+        emission = emission * frame_mask[:, None]
+        transition = self.facing_switch_cost * jnp.array([[0.0, 1.0], [1.0, 0.0]], positions.dtype)
+
+        last, back = jax.lax.scan(lambda m, e: viterbi_push(m, transition, e), emission[0], emission[1:])
+        states = viterbi_backtrack(last, jnp.concatenate([jnp.zeros_like(back[:1]), back]))
+        return (states == 1) & (weight > 0)
 
 
 def elbow_chirality(
@@ -492,41 +523,3 @@ def elbow_chirality(
                 ok = ok & ~at_hip
             columns.append(jnp.where(ok, jnp.sum(jnp.cross(u, f) * r, -1) / norm, 0.0))
     return jnp.stack(columns, axis=1) if columns else jnp.zeros((positions.shape[0], 0), positions.dtype)
-
-
-def facing(
-    source: Int[Array, "frames joints"],
-    positions: Float[Array, "frames joints 3"],
-    valid: Bool[Array, "frames joints"],
-    frame_mask: Bool[Array, " frames"],
-    topology: Topology,
-    weight: Float[Array, ""],
-    cost: Float[Array, ""],
-    switch_cost: Float[Array, ""],
-    margin: Float[Array, ""],
-    hip_radius: Float[Array, ""],
-) -> Bool[Array, " frames"]:
-    """The frames to mirror whole (module docstring, "Facing"): a two-state Viterbi pass on the
-    elbow chirality of the positions read through `source` (the swap repair's), signed by the
-    clip's dominant chirality. All False where `weight` is 0."""
-    x = jnp.take_along_axis(positions, source[..., None], axis=1)
-    ok = jnp.take_along_axis(valid, source, axis=1) & frame_mask[:, None]
-    x = jnp.where(ok[..., None], x, 0.0)
-    per_elbow = elbow_chirality(x, ok, topology, hip_radius) * frame_mask.astype(positions.dtype)[:, None]
-    per_elbow = per_elbow * jnp.where(jnp.sum(per_elbow) < 0, -1.0, 1.0)  # the clip's convention; padding adds nothing
-    # A mirror flips both elbows; one arm's failure (a hand reported at the hip) bends one elbow
-    # any way. Elbows that contradict each other beyond `margin` are no evidence.
-    contradict = jnp.any(per_elbow > margin, axis=1) & jnp.any(per_elbow < -margin, axis=1)
-    c = jnp.where(contradict, 0.0, jnp.sum(per_elbow, axis=1))
-    # Only chirality beyond `margin` is evidence: a straight arm's noise and a few degrees of
-    # hyperextension give either sign.
-    emission = jnp.stack([weight * jax.nn.relu(-c - margin), weight * jax.nn.relu(c - margin) + cost], axis=1)
-    emission = emission * frame_mask[:, None]
-    transition = switch_cost * jnp.array([[0.0, 1.0], [1.0, 0.0]], positions.dtype)
-
-    def forward(message, e):
-        return viterbi_push(message, transition, e)
-
-    last, back = jax.lax.scan(forward, emission[0], emission[1:])
-    states = viterbi_backtrack(last, jnp.concatenate([jnp.zeros_like(back[:1]), back]))
-    return (states == 1) & (weight > 0)

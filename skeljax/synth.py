@@ -257,14 +257,19 @@ def _lateral_axis(clip: Clip) -> np.ndarray | None:
     return sum(clip.positions[:, idx[a]] - clip.positions[:, idx[b]] for a, b in pairs)
 
 
+def _face_direction(clip: Clip) -> np.ndarray | None:
+    """Per-frame facing direction `(left − right) × y` of a y-up clip (horizontal, not unit), or
+    None without hips or shoulders."""
+    lat = _lateral_axis(clip)
+    return None if lat is None else np.cross(lat, np.array([0.0, 1.0, 0.0]))
+
+
 def facing_angle(clip: Clip) -> float:
     """Mean horizontal facing direction of a y-up clip, radians: `atan2(x, z)` of
     `(left − right) × up`, averaged as unit vectors over frames (0 = facing +z)."""
-    lat = _lateral_axis(clip)
-    if lat is None:
+    face = _face_direction(clip)
+    if face is None:
         return 0.0
-    face = np.cross(lat, np.array([0.0, 1.0, 0.0]))
-    face[:, 1] = 0.0
     norm = np.linalg.norm(face, axis=-1, keepdims=True)
     ok = np.isfinite(norm[:, 0]) & (norm[:, 0] > 1e-9)
     if not ok.any():
@@ -277,11 +282,8 @@ def heading(clip: Clip) -> np.ndarray:
     """Per-frame heading of a clip in camera coordinates (y up, +z the optical axis; as from
     `place_in_camera`), radians in (−π, π]: the horizontal facing direction `(left − right) × y`
     measured from −z (0 = facing the camera; ±π = the back to it). NaN without hips or shoulders."""
-    lat = _lateral_axis(clip)
-    if lat is None:
-        return np.full(clip.n_frames, np.nan)
-    face = np.cross(lat, np.array([0.0, 1.0, 0.0]))
-    return np.arctan2(face[:, 0], -face[:, 2])
+    face = _face_direction(clip)
+    return np.full(clip.n_frames, np.nan) if face is None else np.arctan2(face[:, 0], -face[:, 2])
 
 
 def place_in_camera(
